@@ -1,0 +1,96 @@
+"""The WSAQF control Lyapunov function, its gradient and Sontag's controller, in CasADi.
+
+States are ``(n_dims, n_points)`` CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).
+
+Energy (paper eq. V1)::
+
+    V(x) = x^T P_0 x + sum_l max(sigma_l(x), 0)^2,     sigma_l(x) = x^T P_l (x - mu_l)
+
+Gradient (paper eq. Vnabla, with symmetric P_l)::
+
+    grad V(x) = 2 P_0 x + sum_l 2 max(sigma_l, 0) P_l (2 x - mu_l)
+
+Sontag's controller (paper eq. uopt) with a = grad V . v_hat, b = grad V,
+rho = rho_0 sqrt(a^2 + |b|^4)::
+
+    u = -max(a + rho, 0) b / |b|^2
+
+It is evaluated in the algebraically equal form ``u = -max(a_n + rho_n, 0) b_n`` with the unit
+vector ``b_n = b/|b|``, ``a_n = b_n . v_hat`` and ``rho_n = rho_0 sqrt(a_n^2 + |b|^2)``, where
+``b_n`` is computed after dividing ``b`` by its largest component.  That form never squares a
+tiny ``|b|`` into a division, so ``u`` is finite for |x| down to the smallest subnormal double,
+and ``u(0) = 0`` exactly.  Every guarded division uses the ``y + (y == 0)`` substitution so
+that the *derivatives* (needed by the fit) are finite at ``x = 0`` as well.
+
+With this ``u`` the closed loop ``f = v_hat + u`` gives ``dV/dt = b . f = min(a, -rho) < 0`` for
+every ``x != 0`` whatever the parameters: ``x^T grad V(x) > 0`` away from the origin for SPD
+``P_l`` (Lemma 1 of Becerra-Mora & Acosta 2024), so ``b != 0`` there.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+__all__ = ["energy", "energy_gradient", "sontag_control"]
+
+Sym = ca.MX | ca.SX | ca.DM
+
+
+def _sigma(x: Sym, p: Sym, mu: Sym) -> Sym:
+    n = x.shape[1]
+    return ca.sum1(x * ca.mtimes(p, x - ca.repmat(mu, 1, n)))
+
+
+def energy(x: Sym, p0: Sym, p_asym: list[Sym], mu_asym: list[Sym]) -> Sym:
+    """WSAQF energy V(x), shape (1, n_points).
+
+    Parameters
+    ----------
+    x : (d, n_points)
+    p0 : (d, d) symmetric positive definite
+    p_asym : L entries of (d, d) symmetric positive definite P_l (L may be 0)
+    mu_asym : L entries of (d, 1)
+    """
+    out = ca.sum1(x * ca.mtimes(p0, x))
+    for p, mu in zip(p_asym, mu_asym):
+        out = out + ca.fmax(_sigma(x, p, mu), 0) ** 2
+    return out
+
+
+def energy_gradient(x: Sym, p0: Sym, p_asym: list[Sym], mu_asym: list[Sym]) -> Sym:
+    """Closed-form grad V(x) for symmetric P_l, shape (d, n_points)."""
+    n = x.shape[1]
+    d = x.shape[0]
+    out = 2 * ca.mtimes(p0, x)
+    for p, mu in zip(p_asym, mu_asym):
+        active = ca.fmax(_sigma(x, p, mu), 0)
+        out = out + 2 * ca.repmat(active, d, 1) * ca.mtimes(p, 2 * x - ca.repmat(mu, 1, n))
+    return out
+
+
+def _nonzero(y: Sym) -> Sym:
+    """``y`` where ``y != 0``, else 1 (for guarded divisions; derivative unchanged elsewhere)."""
+    return y + (y == 0)
+
+
+def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym) -> Sym:
+    """Sontag's universal formula ``u = -max(a + rho, 0) b / |b|^2``, shape (d, n_points).
+
+    Parameters
+    ----------
+    v_hat : (d, n_points) open-loop field (GMR)
+    grad : (d, n_points) b = grad V
+    rho0 : rho_0 > 0
+    """
+    d = grad.shape[0]
+    largest = ca.fabs(grad[0, :])
+    for i in range(1, d):
+        largest = ca.fmax(largest, ca.fabs(grad[i, :]))
+    b_scaled = grad / ca.repmat(_nonzero(largest), d, 1)
+    norm2_scaled = ca.sum1(b_scaled * b_scaled)  # in [1, d] when grad != 0, else 0
+    b_unit = b_scaled / ca.repmat(ca.sqrt(_nonzero(norm2_scaled)), d, 1)
+    a_unit = ca.sum1(b_unit * v_hat)
+    grad_norm2 = largest * largest * norm2_scaled
+    s = a_unit * a_unit + grad_norm2
+    rho_unit = rho0 * ca.sqrt(_nonzero(s)) * (s > 0)
+    return -ca.repmat(ca.fmax(a_unit + rho_unit, 0), d, 1) * b_unit

@@ -1,0 +1,559 @@
+"""The fit: one NLP built symbolically in CasADi and solved by Ipopt (paper Algorithm 1).
+
+Minimise ``J = 1/(2 N M) sum |v - f(x)|^2`` over every sample, with the closed-loop field
+``f = v_hat + u`` (GMR plus Sontag's correction), jointly over the GMR parameters (priors on the
+simplex, means, precisions, regression gains) and the Lyapunov function (``P_0``, ``P_l``,
+``mu_l``).  See :mod:`clfgmr.params` for the decision vector and its SPD parametrisation.
+
+Procedure
+---------
+1. Scale the data (:class:`clfgmr.demos.Scaling`).
+2. Warm start: scikit-learn GMM on ``[x, v]``; ``P_l = I``, ``mu_l = 0`` (the paper's start).
+3. CLF pre-fit (``clf_prefit=True``, default): Ipopt over the Lyapunov parameters alone with the
+   GMR fixed, so that the correction starts where it is needed instead of fighting the demos.
+4. Joint fit: Ipopt over every parameter. The max() terms make ``J`` non-smooth, so Ipopt's own
+   tolerance is rarely met; the fit also stops when the best ``J`` has improved by less than
+   ``stall_tol`` (relative) over the last ``stall_iter`` iterations.
+
+The whole objective is one CasADi MX graph whose operations act on ``(d, N)`` matrices of all
+samples at once; no Python loop over samples grows the graph.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .clf import energy_gradient, sontag_control
+from .demos import Demonstrations, Scaling
+from .gmr import GMMParameters, RegressionGMM, fit_gmm, gmr_field, responsibilities
+from .params import Layout
+
+__all__ = ["FitOptions", "FitProgress", "FitResult", "FitError", "fit", "objective_function"]
+
+FloatArray = NDArray[np.float64]
+logger = logging.getLogger("clfgmr.fit")
+
+HessianMode = Literal["exact", "limited-memory"]
+
+#: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
+_RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
+_MIN_DIAG = 1e-3
+
+
+class FitError(RuntimeError):
+    """The solver failed. ``status`` is Ipopt's return status, ``result`` the partial record."""
+
+    def __init__(self, message: str, status: str, result: FitResult | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.result = result
+
+
+class FitWarning(UserWarning):
+    """The fit stopped early (iteration limit) but improved the objective."""
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Hyperparameters of :func:`fit` (validated on construction).
+
+    Parameters
+    ----------
+    n_gaussians : int
+        K, the number of Gaussians (paper: 5 in 2-D, 12 in 3-D).
+    n_asym : int
+        L, the number of asymmetric quadratic terms in V (0 gives a pure quadratic).
+    rho0 : float
+        Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
+    max_iter : int
+        Ipopt iteration limit of the joint fit.
+    tol : float
+        Ipopt's convergence tolerance.
+    stall_tol, stall_iter : float, int
+        Stop when the best J improved by less than ``stall_tol`` (relative) over the last
+        ``stall_iter`` iterations. ``stall_tol=0`` disables the rule.
+    hessian : {"exact", "limited-memory"}
+        Ipopt's Hessian: CasADi's exact Hessian of J or L-BFGS.
+    clf_prefit : bool
+        Fit the Lyapunov function first with the GMR fixed (recommended).
+    refit_experts : bool
+        Replace the GMM's conditional-mean gains by least-squares gains for the same gating
+        before the fit (closed form; lowers the warm-start J of GMR alone).
+    subsample : int
+        Solve first on every ``subsample``-th sample, then refine on all data (1 = off).
+    random_state : int or None
+        Seed of the GMM warm start.
+    ipopt_options : mapping
+        Extra Ipopt options (names without the ``ipopt.`` prefix). Unknown names are rejected.
+    """
+
+    n_gaussians: int = 5
+    n_asym: int = 1
+    rho0: float = 0.1
+    max_iter: int = 1000
+    tol: float = 1e-8
+    stall_tol: float = 1e-3
+    stall_iter: int = 20
+    hessian: HessianMode = "exact"
+    clf_prefit: bool = True
+    refit_experts: bool = True
+    subsample: int = 1
+    random_state: int | None = 0
+    ipopt_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_int("n_gaussians", self.n_gaussians, 1)
+        _check_int("n_asym", self.n_asym, 0)
+        _check_int("max_iter", self.max_iter, 1)
+        _check_int("stall_iter", self.stall_iter, 1)
+        _check_int("subsample", self.subsample, 1)
+        if not _is_real(self.rho0) or not 0 < self.rho0 < 1:
+            raise ValueError(f"rho0 must be a number in (0, 1), got {self.rho0!r}")
+        if not _is_real(self.tol) or not self.tol > 0:
+            raise ValueError(f"tol must be > 0, got {self.tol!r}")
+        if not _is_real(self.stall_tol) or not self.stall_tol >= 0:
+            raise ValueError(f"stall_tol must be >= 0, got {self.stall_tol!r}")
+        if self.hessian not in ("exact", "limited-memory"):
+            raise ValueError(f"hessian must be 'exact' or 'limited-memory', got {self.hessian!r}")
+        for flag in ("clf_prefit", "refit_experts"):
+            if not isinstance(getattr(self, flag), bool):
+                raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")
+        if self.random_state is not None and not isinstance(self.random_state, (int, np.integer)):
+            raise ValueError(f"random_state must be an int or None, got {self.random_state!r}")
+        if not isinstance(self.ipopt_options, Mapping):
+            raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
+        for key in self.ipopt_options:
+            if not isinstance(key, str):
+                raise ValueError(f"Ipopt option names must be strings, got {key!r}")
+            if key in _RESERVED_IPOPT:
+                raise ValueError(f"Ipopt option {key!r} is set by FitOptions; use the matching field instead")
+        _check_ipopt_options(self.ipopt_options)
+        object.__setattr__(self, "ipopt_options", MappingProxyType(dict(self.ipopt_options)))
+
+
+@dataclass(frozen=True)
+class FitProgress:
+    """One progress report: stage ('clf' or 'joint'), Ipopt iteration, J, seconds since start."""
+
+    stage: str
+    iteration: int
+    objective: float
+    elapsed: float
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What the fit did.
+
+    ``objective_*`` values are J in internal (scaled) units.
+    """
+
+    success: bool
+    status: str
+    message: str
+    iterations: int
+    objective_gmr: float
+    objective_warm_start: float
+    objective_after_clf_prefit: float
+    objective: float
+    wall_time: float
+    stages: tuple[dict[str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class _Fitted:
+    """Internal: fitted parameters in internal units (consumed by :mod:`clfgmr.model`)."""
+
+    gmm: GMMParameters
+    p0: FloatArray
+    p_asym: FloatArray
+    mu_asym: FloatArray
+    scaling: Scaling
+    rho0: float
+
+
+def _check_int(name: str, value: Any, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_ipopt_options(extra: Mapping[str, Any]) -> None:
+    """Let Ipopt itself vet names and values on a one-variable probe problem."""
+    if not extra:
+        return
+    x = ca.MX.sym("x")
+    opts = {f"ipopt.{k}": v for k, v in extra.items()}
+    opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False})
+    try:
+        ca.nlpsol("clfgmr_probe", "ipopt", {"x": x, "f": x**2}, opts)
+    except RuntimeError as err:
+        text = str(err).strip().splitlines()[-1]
+        raise ValueError(f"invalid Ipopt option in {dict(extra)!r}: {text}") from err
+
+
+# --- the NLP ----------------------------------------------------------------------------------
+
+
+def _closed_loop(x: ca.MX, sym: dict[str, Any], rho0: float) -> tuple[ca.MX, ca.MX]:
+    """(v_hat, f) for the symbolic parameter views ``sym`` (internal units)."""
+    v_hat = gmr_field(x, sym["priors"], sym["mu_x"], sym["precision_chol"], sym["gains"], sym["offsets"])
+    p0 = ca.mtimes(sym["p0_chol"], sym["p0_chol"].T)
+    p_asym = [ca.mtimes(r, r.T) for r in sym["p_chol"]]
+    grad = energy_gradient(x, p0, p_asym, sym["mu_asym"])
+    u = sontag_control(v_hat, grad, rho0)
+    return v_hat, v_hat + u
+
+
+def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float) -> ca.Function:
+    """CasADi Function ``theta -> (J_closed_loop, J_gmr_alone)`` on data x, v (n, d), internal units."""
+    theta = ca.MX.sym("theta", layout.size)
+    xs = ca.DM(np.ascontiguousarray(x.T))
+    vs = ca.DM(np.ascontiguousarray(v.T))
+    v_hat, f = _closed_loop(xs, layout.unpack_sym(theta), rho0)
+    n = x.shape[0]
+    j_cl = ca.sumsqr(vs - f) / (2 * n)
+    j_gmr = ca.sumsqr(vs - v_hat) / (2 * n)
+    return ca.Function("clfgmr_objective", [theta], [j_cl, j_gmr], ["theta"], ["J", "J_gmr"])
+
+
+class _Monitor(ca.Callback):
+    """Ipopt iteration callback: records J, keeps the best iterate, applies the stall rule."""
+
+    def __init__(
+        self,
+        n_x: int,
+        n_g: int,
+        stage: str,
+        start: float,
+        stall_tol: float,
+        stall_iter: int,
+        progress: Callable[[FitProgress], None] | None,
+    ) -> None:
+        ca.Callback.__init__(self)
+        self.n_x, self.n_g = n_x, n_g
+        self.stage, self.start = stage, start
+        self.stall_tol, self.stall_iter = stall_tol, stall_iter
+        self.progress = progress
+        self.history: list[float] = []
+        self.best_f = math.inf
+        self.best_x: FloatArray | None = None
+        self.stalled = False
+        self.error: BaseException | None = None
+        self.construct(f"clfgmr_monitor_{stage}", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.n_x)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.n_g)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: list[ca.DM]) -> list[int]:
+        try:
+            f = float(arg[ca.nlpsol_out().index("f")])
+            x = np.array(arg[ca.nlpsol_out().index("x")]).reshape(-1)
+            self.history.append(f)
+            if math.isfinite(f) and f < self.best_f and np.all(np.isfinite(x)):
+                self.best_f, self.best_x = f, x
+            it = len(self.history) - 1
+            if self.progress is not None:
+                self.progress(FitProgress(self.stage, it, f, time.perf_counter() - self.start))
+            if logger.isEnabledFor(logging.DEBUG) or it % 25 == 0:
+                logger.info("%s iter %4d  J=%.6g  %.2fs", self.stage, it, f, time.perf_counter() - self.start)
+            if self.stall_tol > 0 and len(self.history) > self.stall_iter:
+                past = min(self.history[: -self.stall_iter])
+                if past - self.best_f <= self.stall_tol * abs(self.best_f):
+                    self.stalled = True
+                    return [1]
+        except Exception as err:  # noqa: BLE001 - re-raised after the solver returns
+            self.error = err
+            return [1]
+        return [0]
+
+
+def _solve(
+    name: str,
+    theta: ca.MX,
+    objective: ca.MX,
+    constraint: ca.MX | None,
+    x0: FloatArray,
+    lbx: FloatArray,
+    ubx: FloatArray,
+    options: FitOptions,
+    max_iter: int,
+    start: float,
+    progress: Callable[[FitProgress], None] | None,
+) -> dict[str, Any]:
+    g = constraint if constraint is not None else ca.MX(0, 1)
+    n_g = int(g.shape[0])
+    monitor = _Monitor(theta.shape[0], n_g, name, start, options.stall_tol, options.stall_iter, progress)
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "iteration_callback": monitor,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": max_iter,
+        "ipopt.tol": options.tol,
+        "ipopt.hessian_approximation": options.hessian,
+    }
+    for key, value in options.ipopt_options.items():
+        opts[f"ipopt.{key}"] = value
+    solver = ca.nlpsol(f"clfgmr_{name}", "ipopt", {"x": theta, "f": objective, "g": g}, opts)
+    t0 = time.perf_counter()
+    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0)
+    stats = solver.stats()
+    if monitor.error is not None:
+        raise monitor.error
+    x_final = np.array(sol["x"]).reshape(-1)
+    f_final = float(sol["f"])
+    best_x, best_f = monitor.best_x, monitor.best_f
+    if not (np.all(np.isfinite(x_final)) and math.isfinite(f_final)) or (best_x is not None and best_f < f_final):
+        if best_x is not None:
+            x_final, f_final = best_x, best_f
+    status = str(stats.get("return_status", "unknown"))
+    if monitor.stalled:
+        status = "Stalled"
+    return {
+        "stage": name,
+        "x": x_final,
+        "f": f_final,
+        "status": status,
+        "iterations": int(stats.get("iter_count", len(monitor.history))),
+        "time": time.perf_counter() - t0,
+        "history": monitor.history,
+    }
+
+
+_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Stalled"}
+_LIMIT = {"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded"}
+
+
+def _warm_start(demos: Demonstrations, options: FitOptions) -> tuple[Scaling, FloatArray, FloatArray, GMMParameters]:
+    x, v = demos.stacked()
+    scaling = Scaling.from_data(x, v)
+    xs = x / scaling.position_scale
+    vs = v / scaling.velocity_scale
+    gmm = fit_gmm(xs, vs, options.n_gaussians, options.random_state)
+    return scaling, xs, vs, gmm
+
+
+def _refit_experts(reg: RegressionGMM, xs: FloatArray, vs: FloatArray, ridge: float = 1e-8) -> RegressionGMM:
+    """Least-squares experts for the GMM's gating: the GMR field is linear in (A_k, c_k), so
+    with the responsibilities gamma_k(x) held fixed the velocity-optimal gains solve one linear
+    least-squares problem (a tiny ridge keeps it well posed for components with little data)."""
+    k, d = reg.mu_x.shape
+    x = ca.MX.sym("x", d, xs.shape[0])
+    gamma_fn = ca.Function(
+        "gamma",
+        [x],
+        [responsibilities(x, ca.DM(reg.priors), [ca.DM(m) for m in reg.mu_x], [ca.DM(w) for w in reg.precision_chol])],
+    )
+    gamma = np.array(gamma_fn(xs.T)).T  # (n, K)
+    features = np.hstack([xs, np.ones((xs.shape[0], 1))])  # (n, d + 1)
+    design = (gamma[:, :, None] * features[:, None, :]).reshape(xs.shape[0], k * (d + 1))
+    gram = design.T @ design
+    gram[np.diag_indices_from(gram)] += ridge * max(1.0, float(np.trace(gram)) / gram.shape[0])
+    coef = np.linalg.solve(gram, design.T @ vs).reshape(k, d + 1, d)  # coef[k] maps [x, 1] -> v
+    gains = np.transpose(coef[:, :d, :], (0, 2, 1))
+    offsets = coef[:, d, :]
+    return RegressionGMM(reg.priors, reg.mu_x, reg.precision_chol, gains, offsets, reg.conditional_cov)
+
+
+def _initial_theta(layout: Layout, reg: RegressionGMM) -> FloatArray:
+    d, l = layout.n_dims, layout.n_asym
+    return layout.pack(
+        reg.priors,
+        reg.mu_x,
+        reg.precision_chol,
+        reg.gains,
+        reg.offsets,
+        np.eye(d),
+        np.tile(np.eye(d), (l, 1, 1)),
+        np.zeros((l, d)),
+    )
+
+
+def _bounds(layout: Layout, theta0: FloatArray) -> tuple[FloatArray, FloatArray]:
+    lbx = np.full(layout.size, -np.inf)
+    ubx = np.full(layout.size, np.inf)
+    sl = layout.slices()
+    lbx[sl["priors"]] = 1e-6
+    ubx[sl["priors"]] = 1 - 1e-6
+    lbx[layout.diagonal_mask()] = _MIN_DIAG
+    return lbx, ubx
+
+
+def fit(
+    demos: Demonstrations,
+    options: FitOptions | None = None,
+    *,
+    progress: Callable[[FitProgress], None] | None = None,
+    **kwargs: Any,
+) -> Any:
+    """Fit a provably convergent guidance model to demonstrations.
+
+    Parameters
+    ----------
+    demos : Demonstrations
+        States relative to the target (target = origin), physical units.
+    options : FitOptions, optional
+        Hyperparameters; alternatively pass its fields as keywords
+        (``fit(demos, n_gaussians=5, n_asym=1, rho0=0.1, random_state=0)``).
+    progress : callable, optional
+        Called with a :class:`FitProgress` after every Ipopt iteration.
+
+    Returns
+    -------
+    GuidanceModel
+        The fitted model; ``model.fit_result`` is the :class:`FitResult`.
+
+    Raises
+    ------
+    FitError
+        Ipopt failed (``err.status`` holds its status).
+    """
+    from .model import GuidanceModel
+
+    if options is None:
+        options = FitOptions(**kwargs)
+    elif kwargs:
+        raise TypeError("give either options or keyword hyperparameters, not both")
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos must be a Demonstrations, got {type(demos).__name__}")
+
+    start = time.perf_counter()
+    scaling, xs, vs, gmm = _warm_start(demos, options)
+    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym)
+    warm_reg = gmm.to_regression()
+    j_em = None
+    if options.refit_experts:
+        j_em = float(objective_function(layout, xs, vs, options.rho0)(_initial_theta(layout, warm_reg))[1])
+        warm_reg = _refit_experts(warm_reg, xs, vs)
+    theta0 = _initial_theta(layout, warm_reg)
+    lbx, ubx = _bounds(layout, theta0)
+    objective = objective_function(layout, xs, vs, options.rho0)
+    j_warm, j_gmr = (float(v) for v in objective(theta0))
+    logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
+
+    stages: list[dict[str, Any]] = []
+    theta = theta0
+    j_prefit = j_warm
+    n_gmr = layout.gmr_size
+
+    datasets = [(xs, vs)]
+    if options.subsample > 1:
+        sub = demos.subsample(options.subsample)
+        xsub, vsub = sub.stacked()
+        datasets.insert(0, (xsub / scaling.position_scale, vsub / scaling.velocity_scale))
+
+    if options.clf_prefit and layout.size > n_gmr:
+        xd, vd = datasets[0]
+        clf_theta = ca.MX.sym("clf", layout.size - n_gmr)
+        full = ca.vertcat(ca.DM(theta[:n_gmr]), clf_theta)
+        j_clf = objective_function(layout, xd, vd, options.rho0)(full)[0]
+        res = _solve("clf", clf_theta, j_clf, None, theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress)
+        stages.append(res)
+        theta = np.r_[theta[:n_gmr], res["x"]]
+        j_prefit = float(objective(theta)[0])
+
+    sym = ca.MX.sym("theta", layout.size)
+    simplex = ca.sum1(sym[layout.slices()["priors"]]) - 1
+    for i, (xd, vd) in enumerate(datasets):
+        stage = "joint" if i == len(datasets) - 1 else "joint_subsampled"
+        j_sym = objective_function(layout, xd, vd, options.rho0)(sym)[0]
+        res = _solve(stage, sym, j_sym, simplex, theta, lbx, ubx, options, options.max_iter, start, progress)
+        stages.append(res)
+        theta = res["x"]
+
+    last = stages[-1]
+    j_final = float(objective(theta)[0])
+    wall = time.perf_counter() - start
+    status = last["status"]
+    iterations = sum(s["iterations"] for s in stages)
+    result = FitResult(
+        success=status in _SUCCESS,
+        status=status,
+        message=_MESSAGES.get(status, status),
+        iterations=iterations,
+        objective_gmr=j_gmr,
+        objective_warm_start=j_warm,
+        objective_after_clf_prefit=j_prefit,
+        objective=j_final,
+        wall_time=wall,
+        stages=tuple({k: v for k, v in s.items() if k not in ("x",)} for s in stages),
+    )
+    if not np.all(np.isfinite(theta)):
+        raise FitError(f"the fit produced non-finite parameters (Ipopt status {status})", status, result)
+    if status not in _SUCCESS:
+        if status in _LIMIT and j_final < j_warm:
+            warnings.warn(
+                f"Ipopt stopped at its limit ({status}) after {iterations} iterations; "
+                f"J improved from {j_warm:.4g} to {j_final:.4g} and the model is returned",
+                FitWarning,
+                stacklevel=2,
+            )
+        else:
+            raise FitError(f"Ipopt failed: {status} ({_MESSAGES.get(status, 'see Ipopt documentation')})", status, result)
+
+    fitted = _fitted_from_theta(layout, theta, gmm, scaling, options.rho0)
+    return GuidanceModel._from_fit(fitted, result, options)
+
+
+_MESSAGES = {
+    "Solve_Succeeded": "Ipopt converged to its tolerance",
+    "Solved_To_Acceptable_Level": "Ipopt converged to its acceptable tolerance",
+    "Stalled": "J stopped improving (stall rule)",
+    "Maximum_Iterations_Exceeded": "iteration limit reached",
+    "Maximum_WallTime_Exceeded": "wall-time limit reached",
+    "Maximum_CpuTime_Exceeded": "CPU-time limit reached",
+    "Restoration_Failed": "Ipopt's restoration phase failed",
+    "Invalid_Number_Detected": "NaN or inf met in the objective or its derivatives",
+    "Infeasible_Problem_Detected": "the constraints look infeasible",
+    "User_Requested_Stop": "stopped by a callback",
+}
+
+
+def _fitted_from_theta(layout: Layout, theta: FloatArray, warm: GMMParameters, scaling: Scaling, rho0: float) -> _Fitted:
+    p = layout.unpack(theta)
+    warm_reg = warm.to_regression()
+    reg = RegressionGMM(
+        priors=p["priors"] / p["priors"].sum(),
+        mu_x=p["mu_x"],
+        precision_chol=p["precision_chol"],
+        gains=p["gains"],
+        offsets=p["offsets"],
+        conditional_cov=warm_reg.conditional_cov,
+    )
+    r0 = p["p0_chol"]
+    p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
+    return _Fitted(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], scaling, rho0)

@@ -1,0 +1,224 @@
+"""Gaussian mixture warm start (scikit-learn) and the GMR velocity field, written once in CasADi.
+
+Two equivalent descriptions of the same mixture are used:
+
+* the *joint* form of the paper, a GMM over ``[x, v]`` with priors ``pi_k``, means
+  ``mu_k = [mu_k^x, mu_k^v]`` and covariances ``Sigma_k`` (what model files store and what the
+  ``gmr`` package takes), and
+* the *regression* form that the field actually depends on::
+
+      W_k   lower-triangular, positive diagonal, W_k^T W_k = (Sigma_k^x)^-1
+      A_k = Sigma_k^vx (Sigma_k^x)^-1,     c_k = mu_k^v - A_k mu_k^x
+
+  so that ``v_hat(x) = sum_k gamma_k(x) (A_k x + c_k)`` and
+  ``log(pi_k N(x; mu_k^x, Sigma_k^x)) = log pi_k + sum_i log W_k,ii - |W_k (x - mu_k^x)|^2 / 2 + const``.
+
+  The conditional covariance ``Sigma_k^v - A_k Sigma_k^xv`` does not enter ``v_hat``; it is carried
+  along unchanged so that the joint form can be rebuilt. The fit works in this form: the field is
+  linear in ``(A_k, c_k)``, and ``W_k`` stays triangular with a bounded diagonal, which keeps
+  ``Sigma_k^x`` symmetric positive definite by construction.
+
+Symbolic functions take states as a ``(n_dims, n_points)`` CasADi matrix, *one column per point*,
+so the same expression serves one point (code generation) and all data at once (the fit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights"]
+
+FloatArray = NDArray[np.float64]
+Sym = ca.MX | ca.SX | ca.DM
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class GMMParameters:
+    """Joint GMM over ``[x, v]``.
+
+    Attributes
+    ----------
+    priors : ndarray, shape (K,)
+    means : ndarray, shape (K, 2 d)
+    covariances : ndarray, shape (K, 2 d, 2 d)
+    """
+
+    priors: FloatArray
+    means: FloatArray
+    covariances: FloatArray
+
+    def __post_init__(self) -> None:
+        priors = np.asarray(self.priors, dtype=float)
+        means = np.asarray(self.means, dtype=float)
+        covs = np.asarray(self.covariances, dtype=float)
+        if priors.ndim != 1 or priors.size < 1:
+            raise ValueError(f"priors must have shape (K,), got {priors.shape}")
+        k = priors.size
+        if means.ndim != 2 or means.shape[0] != k or means.shape[1] % 2:
+            raise ValueError(f"means must have shape ({k}, 2d), got {means.shape}")
+        if covs.shape != (k, means.shape[1], means.shape[1]):
+            raise ValueError(f"covariances must have shape ({k}, {means.shape[1]}, {means.shape[1]}), got {covs.shape}")
+        for name, arr in (("priors", priors), ("means", means), ("covariances", covs)):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} contain NaN or inf")
+        if np.any(priors <= 0) or abs(priors.sum() - 1.0) > 1e-9:
+            raise ValueError(f"priors must be > 0 and sum to 1, got {priors!r}")
+        for i, c in enumerate(covs):
+            if not np.allclose(c, c.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(c).max())):
+                raise ValueError(f"covariance {i} is not symmetric")
+            if np.linalg.eigvalsh(0.5 * (c + c.T)).min() <= 0:
+                raise ValueError(f"covariance {i} is not positive definite")
+        object.__setattr__(self, "priors", priors)
+        object.__setattr__(self, "means", means)
+        object.__setattr__(self, "covariances", covs)
+
+    @property
+    def n_components(self) -> int:
+        return int(self.priors.size)
+
+    @property
+    def n_dims(self) -> int:
+        """State dimension d (the GMM is over 2 d variables)."""
+        return int(self.means.shape[1] // 2)
+
+    def transformed(self, position_scale: FloatArray, velocity_scale: FloatArray) -> GMMParameters:
+        """The same mixture in other units: ``x -> position_scale * x``, ``v -> velocity_scale * v``."""
+        t = np.r_[position_scale, velocity_scale]
+        return GMMParameters(self.priors, self.means * t, self.covariances * np.outer(t, t))
+
+    def to_regression(self) -> RegressionGMM:
+        d = self.n_dims
+        w, a, c, cond = [], [], [], []
+        for mu, sigma in zip(self.means, self.covariances):
+            sxx, svx, svv = sigma[:d, :d], sigma[d:, :d], sigma[d:, d:]
+            chol = np.linalg.cholesky(sxx)
+            w_k = np.linalg.solve(chol, np.eye(d))
+            w_k = np.tril(w_k)
+            a_k = np.linalg.solve(sxx, svx.T).T
+            w.append(w_k)
+            a.append(a_k)
+            c.append(mu[d:] - a_k @ mu[:d])
+            cond_k = svv - a_k @ svx.T
+            cond.append(0.5 * (cond_k + cond_k.T))
+        return RegressionGMM(self.priors, self.means[:, :d].copy(), np.array(w), np.array(a), np.array(c), np.array(cond))
+
+
+@dataclass(frozen=True)
+class RegressionGMM:
+    """The regression form of a GMM (see the module docstring).
+
+    Attributes
+    ----------
+    priors : (K,);  mu_x : (K, d);  precision_chol : (K, d, d) lower triangular W_k;
+    gains : (K, d, d) A_k;  offsets : (K, d) c_k;  conditional_cov : (K, d, d)
+    """
+
+    priors: FloatArray
+    mu_x: FloatArray
+    precision_chol: FloatArray
+    gains: FloatArray
+    offsets: FloatArray
+    conditional_cov: FloatArray
+
+    def to_joint(self) -> GMMParameters:
+        k, d = self.mu_x.shape
+        means = np.zeros((k, 2 * d))
+        covs = np.zeros((k, 2 * d, 2 * d))
+        for i in range(k):
+            w = self.precision_chol[i]
+            sxx = np.linalg.inv(w.T @ w)
+            sxx = 0.5 * (sxx + sxx.T)
+            a = self.gains[i]
+            svx = a @ sxx
+            svv = svx @ a.T + self.conditional_cov[i]
+            means[i, :d] = self.mu_x[i]
+            means[i, d:] = a @ self.mu_x[i] + self.offsets[i]
+            covs[i] = np.block([[sxx, svx.T], [svx, 0.5 * (svv + svv.T)]])
+        priors = np.asarray(self.priors, dtype=float)
+        return GMMParameters(priors / priors.sum(), means, covs)
+
+
+def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int | None) -> GMMParameters:
+    """EM warm start: scikit-learn ``GaussianMixture`` (full covariances) on ``[x, v]``.
+
+    Parameters
+    ----------
+    x, v : ndarray, shape (n_samples, d)
+        Positions and velocities, internal units.
+    """
+    from sklearn.mixture import GaussianMixture
+
+    data = np.hstack([x, v])
+    if data.shape[0] < n_components:
+        raise ValueError(f"{data.shape[0]} samples cannot support {n_components} Gaussians")
+    gmm = GaussianMixture(
+        n_components=n_components,
+        covariance_type="full",
+        random_state=random_state,
+        reg_covar=1e-6,
+        n_init=1,
+        max_iter=500,
+    )
+    gmm.fit(data)
+    priors = gmm.weights_ / gmm.weights_.sum()
+    covs = 0.5 * (gmm.covariances_ + np.transpose(gmm.covariances_, (0, 2, 1)))
+    return GMMParameters(priors, gmm.means_, covs)
+
+
+# --- symbolic field ---------------------------------------------------------------------------
+
+
+def log_weights(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
+    """``log(pi_k N(x; mu_k^x, Sigma_k^x))`` for every component, shape (K, n_points).
+
+    Parameters
+    ----------
+    x : (d, n_points) states (one column per point)
+    priors : (K, 1) priors (need not be normalised; only ratios matter)
+    mu_x : K entries of (d, 1)
+    precision_chol : K entries of (d, d) lower-triangular W_k
+    """
+    d = x.shape[0]
+    n = x.shape[1]
+    rows = []
+    for k, (mu, w) in enumerate(zip(mu_x, precision_chol)):
+        z = ca.mtimes(w, x - ca.repmat(mu, 1, n))
+        const = ca.log(priors[k]) + ca.sum1(ca.log(ca.diag(w))) - 0.5 * d * _LOG_2PI
+        rows.append(const - 0.5 * ca.sum1(z * z))
+    return ca.vertcat(*rows)
+
+
+def responsibilities(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
+    """gamma_k(x), shape (K, n_points), by log-sum-exp (no underflow far from every Gaussian)."""
+    lw = log_weights(x, priors, mu_x, precision_chol)
+    k = lw.shape[0]
+    top = lw[0, :]
+    for i in range(1, k):
+        top = ca.fmax(top, lw[i, :])
+    e = ca.exp(lw - ca.repmat(top, k, 1))
+    return e / ca.repmat(ca.sum1(e), k, 1)
+
+
+def gmr_field(
+    x: Sym,
+    priors: Sym,
+    mu_x: list[Sym],
+    precision_chol: list[Sym],
+    gains: list[Sym],
+    offsets: list[Sym],
+) -> Sym:
+    """GMR velocity ``v_hat(x) = sum_k gamma_k(x) (A_k x + c_k)``, shape (d, n_points)."""
+    n = x.shape[1]
+    d = x.shape[0]
+    gamma = responsibilities(x, priors, mu_x, precision_chol)
+    out = 0
+    for k, (a, c) in enumerate(zip(gains, offsets)):
+        local = ca.mtimes(a, x) + ca.repmat(c, 1, n)
+        out = out + ca.repmat(gamma[k, :], d, 1) * local
+    return out

@@ -1,0 +1,159 @@
+"""Packing of the model parameters into one decision vector (numeric and symbolic).
+
+The decision vector of the fit holds, in internal units and in this order::
+
+    priors (K) | mu_x (K d) | W_k lower triangles (K t) | A_k (K d d) | c_k (K d)
+    | R_0 lower triangle (t) | R_l lower triangles (L t) | mu_l (L d)
+
+with ``t = d (d + 1) / 2``.  ``W_k`` is the lower-triangular factor of the GMR precision
+(``W_k^T W_k = (Sigma_k^x)^-1``) and ``R_l`` the Cholesky factor of ``P_l = R_l R_l^T``; their
+diagonal entries carry positive lower bounds, which makes every ``Sigma_k^x`` and ``P_l``
+symmetric positive definite by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Layout:
+    n_dims: int
+    n_gaussians: int
+    n_asym: int
+
+    @property
+    def n_tri(self) -> int:
+        return self.n_dims * (self.n_dims + 1) // 2
+
+    def _sizes(self) -> list[tuple[str, int]]:
+        d, k, l, t = self.n_dims, self.n_gaussians, self.n_asym, self.n_tri
+        return [
+            ("priors", k),
+            ("mu_x", k * d),
+            ("precision_chol", k * t),
+            ("gains", k * d * d),
+            ("offsets", k * d),
+            ("p0_chol", t),
+            ("p_chol", l * t),
+            ("mu_asym", l * d),
+        ]
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, size in self._sizes():
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(s for _, s in self._sizes())
+
+    @property
+    def gmr_size(self) -> int:
+        return self.slices()["p0_chol"].start
+
+    def tri_indices(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.tril_indices(self.n_dims)
+
+    def diagonal_mask(self) -> np.ndarray:
+        """Boolean mask of the entries that are diagonals of a triangular factor."""
+        rows, cols = self.tri_indices()
+        diag = rows == cols
+        mask = np.zeros(self.size, dtype=bool)
+        sl = self.slices()
+        mask[sl["precision_chol"]] = np.tile(diag, self.n_gaussians)
+        mask[sl["p0_chol"]] = diag
+        mask[sl["p_chol"]] = np.tile(diag, self.n_asym)
+        return mask
+
+    # -- numeric ------------------------------------------------------------------------------
+    def pack(
+        self,
+        priors: FloatArray,
+        mu_x: FloatArray,
+        precision_chol: FloatArray,
+        gains: FloatArray,
+        offsets: FloatArray,
+        p0_chol: FloatArray,
+        p_chol: FloatArray,
+        mu_asym: FloatArray,
+    ) -> FloatArray:
+        rows, cols = self.tri_indices()
+        parts = [
+            np.ravel(priors),
+            np.ravel(mu_x),
+            np.concatenate([w[rows, cols] for w in precision_chol]) if len(precision_chol) else np.zeros(0),
+            np.ravel(gains),
+            np.ravel(offsets),
+            np.asarray(p0_chol)[rows, cols],
+            np.concatenate([r[rows, cols] for r in p_chol]) if len(p_chol) else np.zeros(0),
+            np.ravel(mu_asym),
+        ]
+        out = np.concatenate(parts).astype(float)
+        if out.size != self.size:
+            raise ValueError(f"packed {out.size} values, layout needs {self.size}")
+        return out
+
+    def unpack(self, theta: FloatArray) -> dict[str, FloatArray]:
+        d, k, l = self.n_dims, self.n_gaussians, self.n_asym
+        sl = self.slices()
+        theta = np.asarray(theta, dtype=float)
+
+        def tri(values: FloatArray, count: int) -> FloatArray:
+            out = np.zeros((count, d, d))
+            rows, cols = self.tri_indices()
+            for i in range(count):
+                out[i][rows, cols] = values[i * self.n_tri : (i + 1) * self.n_tri]
+            return out
+
+        return {
+            "priors": theta[sl["priors"]].copy(),
+            "mu_x": theta[sl["mu_x"]].reshape(k, d),
+            "precision_chol": tri(theta[sl["precision_chol"]], k),
+            "gains": theta[sl["gains"]].reshape(k, d, d),
+            "offsets": theta[sl["offsets"]].reshape(k, d),
+            "p0_chol": tri(theta[sl["p0_chol"]], 1)[0],
+            "p_chol": tri(theta[sl["p_chol"]], l),
+            "mu_asym": theta[sl["mu_asym"]].reshape(l, d),
+        }
+
+    # -- symbolic -----------------------------------------------------------------------------
+    def unpack_sym(self, theta: ca.MX) -> dict[str, list[ca.MX] | ca.MX]:
+        """Symbolic views: lists of (d, d) / (d, 1) MX matrices (row-major like numpy)."""
+        d, k, l, t = self.n_dims, self.n_gaussians, self.n_asym, self.n_tri
+        sl = self.slices()
+        rows, cols = self.tri_indices()
+
+        def block(name: str, i: int, size: int) -> ca.MX:
+            start = sl[name].start + i * size
+            return theta[start : start + size]
+
+        def tri(name: str, i: int) -> ca.MX:
+            v = block(name, i, t)
+            entries = [[ca.MX(0) for _ in range(d)] for _ in range(d)]
+            for j, (r, c) in enumerate(zip(rows, cols)):
+                entries[r][c] = v[j]
+            return ca.vertcat(*[ca.horzcat(*row) for row in entries])
+
+        def square(name: str, i: int) -> ca.MX:
+            # numpy row-major order: reshape(d, d) of the block
+            return ca.reshape(block(name, i, d * d), d, d).T
+
+        return {
+            "priors": theta[sl["priors"]],
+            "mu_x": [block("mu_x", i, d) for i in range(k)],
+            "precision_chol": [tri("precision_chol", i) for i in range(k)],
+            "gains": [square("gains", i) for i in range(k)],
+            "offsets": [block("offsets", i, d) for i in range(k)],
+            "p0_chol": tri("p0_chol", 0),
+            "p_chol": [tri("p_chol", i) for i in range(l)],
+            "mu_asym": [block("mu_asym", i, d) for i in range(l)],
+        }

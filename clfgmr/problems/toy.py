@@ -1,0 +1,105 @@
+"""Small problems with known answers.
+
+* :func:`one_d_three_gaussians` - the paper's 1-D illustration (Figs. 5-6): a nonlinear scalar
+  system whose demonstrations three Gaussians describe well, but whose GMR alone does not stop
+  at the target.
+* :func:`linear_spiral` - ``x' = A x`` with ``A = [[-a, -w], [w, -a]]``: ``V = |x|^2`` is a
+  Lyapunov function (``A + A^T = -2 a I``) and the single-Gaussian GMR ``v = A x`` is exact.
+* :func:`planted_model` / :func:`planted_demos` - a guidance model with chosen parameters and
+  the demonstrations that its own closed loop produces, so a fit with the same K and L can
+  reach ``J = 0``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..demos import Demonstrations, Scaling
+from ..gmr import RegressionGMM
+from ..model import GuidanceModel
+
+__all__ = ["one_d_three_gaussians", "linear_spiral", "linear_spiral_model", "planted_model", "planted_demos"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _rk4(f, x0: FloatArray, dt: float, n: int) -> FloatArray:  # type: ignore[no-untyped-def]
+    out = np.zeros((n + 1, x0.size))
+    out[0] = x0
+    x = x0.astype(float)
+    for i in range(n):
+        k1 = f(x)
+        k2 = f(x + dt / 2 * k1)
+        k3 = f(x + dt / 2 * k2)
+        k4 = f(x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out[i + 1] = x
+    return out
+
+
+def one_d_three_gaussians(n_samples: int = 200, starts: tuple[float, ...] = (1.0, 0.9, 1.1)) -> Demonstrations:
+    """Demonstrations of ``x' = -x (1.2 + sin(4 x)) / 2`` from ``starts`` (seconds, metres).
+
+    The speed profile has a slow stretch near ``x = 0.8`` and a fast one near ``x = 0.4``:
+    three Gaussians capture it (``n_gaussians=3``).
+    """
+
+    def f(x: FloatArray) -> FloatArray:
+        return -x * (1.2 + np.sin(4 * x)) / 2
+
+    dt = 8.0 / n_samples
+    positions = [_rk4(f, np.array([s]), dt, n_samples - 1) for s in starts]
+    velocities = [f(p) for p in positions]
+    return Demonstrations.from_arrays(positions, dt=dt, velocities=velocities)
+
+
+def linear_spiral(a: float = 1.0, w: float = 2.0, n_samples: int = 200, n_demos: int = 3) -> tuple[Demonstrations, FloatArray]:
+    """Demonstrations of ``x' = A x`` from points on a circle of radius 1, and ``A``."""
+    a_mat = np.array([[-a, -w], [w, -a]])
+    angles = np.linspace(0, 2 * np.pi, n_demos, endpoint=False) + 0.3
+    dt = 4.0 / n_samples
+    positions = [_rk4(lambda x: a_mat @ x, np.array([np.cos(t), np.sin(t)]), dt, n_samples - 1) for t in angles]
+    velocities = [p @ a_mat.T for p in positions]
+    return Demonstrations.from_arrays(positions, dt=dt, velocities=velocities), a_mat
+
+
+def linear_spiral_model(a_mat: FloatArray, rho0: float = 0.1) -> GuidanceModel:
+    """One-Gaussian model whose GMR is exactly ``v = A x`` and whose energy is ``V = |x|^2``."""
+    d = a_mat.shape[0]
+    reg = RegressionGMM(
+        priors=np.ones(1),
+        mu_x=np.zeros((1, d)),
+        precision_chol=np.eye(d)[None],
+        gains=a_mat[None],
+        offsets=np.zeros((1, d)),
+        conditional_cov=0.1 * np.eye(d)[None],
+    )
+    return GuidanceModel(reg.to_joint(), np.eye(d), np.zeros((0, d, d)), np.zeros((0, d)), Scaling.identity(d), rho0)
+
+
+def planted_model(rho0: float = 0.1) -> GuidanceModel:
+    """A 2-D, K=3, L=1 model with fixed parameters (internal units = physical units)."""
+    d = 2
+    reg = RegressionGMM(
+        priors=np.array([0.3, 0.4, 0.3]),
+        mu_x=np.array([[-0.8, 0.5], [-0.4, -0.2], [-0.05, 0.0]]),
+        precision_chol=np.array([[[3.0, 0.0], [0.5, 2.5]], [[2.5, 0.0], [-0.3, 3.0]], [[4.0, 0.0], [0.0, 4.0]]]),
+        gains=np.array([[[-0.5, 1.0], [-1.2, -0.6]], [[-0.8, -0.4], [0.6, -0.9]], [[-1.5, 0.0], [0.0, -1.5]]]),
+        offsets=np.array([[0.3, -0.2], [0.1, 0.3], [0.0, 0.0]]),
+        conditional_cov=np.tile(0.05 * np.eye(d), (3, 1, 1)),
+    )
+    p0 = np.array([[1.0, 0.2], [0.2, 0.8]])
+    p1 = np.array([[[0.6, -0.1], [-0.1, 0.4]]])
+    mu1 = np.array([[-0.3, 0.2]])
+    return GuidanceModel(reg.to_joint(), p0, p1, mu1, Scaling.identity(d), rho0)
+
+
+def planted_demos(model: GuidanceModel | None = None, n_samples: int = 150, dt: float = 0.04) -> Demonstrations:
+    """Closed-loop rollouts of :func:`planted_model` from three starts, with exact velocities."""
+    model = planted_model() if model is None else model
+    starts = np.array([[-1.0, 0.6], [-0.9, 0.9], [-1.1, 0.3]])
+    traj = model.rollout(starts, dt, n_samples - 1)
+    positions = list(traj)
+    velocities = [model.velocity(p) for p in positions]
+    return Demonstrations.from_arrays(positions, dt=dt, velocities=velocities)

@@ -1,0 +1,88 @@
+"""GMR field against the independent `gmr` package, and the joint <-> regression conversion."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from clfgmr.gmr import GMMParameters, fit_gmm, gmr_field, responsibilities
+
+gmr = pytest.importorskip("gmr")
+
+
+def random_gmm(k: int, d: int, seed: int) -> GMMParameters:
+    rng = np.random.default_rng(seed)
+    priors = rng.uniform(0.2, 1.0, k)
+    means = rng.normal(size=(k, 2 * d))
+    covs = []
+    for _ in range(k):
+        a = rng.normal(size=(2 * d, 2 * d))
+        covs.append(a @ a.T / (2 * d) + 0.2 * np.eye(2 * d))
+    return GMMParameters(priors / priors.sum(), means, np.array(covs))
+
+
+def field_fn(params: GMMParameters, n: int) -> ca.Function:
+    reg = params.to_regression()
+    x = ca.MX.sym("x", params.n_dims, n)
+    v = gmr_field(x, ca.DM(reg.priors), [ca.DM(m) for m in reg.mu_x], [ca.DM(w) for w in reg.precision_chol],
+                  [ca.DM(a) for a in reg.gains], [ca.DM(c) for c in reg.offsets])
+    return ca.Function("f", [x], [v])
+
+
+@pytest.mark.parametrize(("k", "d", "seed"), [(1, 1, 0), (3, 1, 1), (5, 2, 2), (12, 3, 3)])
+def test_gmr_matches_gmr_package(k, d, seed):
+    params = random_gmm(k, d, seed)
+    rng = np.random.default_rng(seed + 100)
+    x = rng.normal(scale=1.5, size=(400, d))
+    ours = np.array(field_fn(params, x.shape[0])(x.T)).T
+    reference = gmr.GMM(n_components=k, priors=params.priors, means=params.means,
+                        covariances=params.covariances).predict(np.arange(d), x)
+    # Both compute the same conditional mean in double precision; 1e-10 leaves room for the
+    # different (but exact) algebra: triangular solves here, matrix inverses there.
+    np.testing.assert_allclose(ours, reference, rtol=0, atol=1e-10 * max(1.0, np.abs(reference).max()))
+
+
+def test_joint_regression_round_trip():
+    params = random_gmm(4, 3, 7)
+    back = params.to_regression().to_joint()
+    np.testing.assert_allclose(back.priors, params.priors, atol=1e-14)
+    np.testing.assert_allclose(back.means, params.means, atol=1e-12)
+    np.testing.assert_allclose(back.covariances, params.covariances, atol=1e-11)
+
+
+def test_responsibilities_far_from_every_gaussian_are_finite():
+    params = random_gmm(5, 2, 3)
+    reg = params.to_regression()
+    # exponents here are ~ -1e10: a naive exp() underflows every component to 0 and 0/0 = NaN
+    far = np.array([[1e5, -1e5], [-3e5, 2e5], [0.0, 1e6]]).T
+    x = ca.MX.sym("x", 2, 3)
+    g = ca.Function("g", [x], [responsibilities(x, ca.DM(reg.priors), [ca.DM(m) for m in reg.mu_x],
+                                                [ca.DM(w) for w in reg.precision_chol])])
+    gamma = np.array(g(far))
+    assert np.all(np.isfinite(gamma))
+    np.testing.assert_allclose(gamma.sum(axis=0), 1.0, atol=1e-12)
+    v = np.array(field_fn(params, 3)(far))
+    assert np.all(np.isfinite(v))
+
+
+def test_fit_gmm_is_seeded():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 2))
+    v = -x + 0.1 * rng.normal(size=(300, 2))
+    a = fit_gmm(x, v, 3, random_state=4)
+    b = fit_gmm(x, v, 3, random_state=4)
+    np.testing.assert_array_equal(a.means, b.means)
+    assert a.n_components == 3 and a.n_dims == 2
+
+
+def test_gmm_parameters_validation():
+    good = random_gmm(2, 1, 0)
+    with pytest.raises(ValueError, match="sum to 1"):
+        GMMParameters(good.priors * 2, good.means, good.covariances)
+    bad = good.covariances.copy()
+    bad[0] = -np.eye(2)
+    with pytest.raises(ValueError, match="positive definite"):
+        GMMParameters(good.priors, good.means, bad)
+    with pytest.raises(ValueError, match="shape"):
+        GMMParameters(good.priors, good.means[:, :1], good.covariances)
