@@ -407,8 +407,11 @@ def _bounds(layout: Layout, theta0: FloatArray) -> tuple[FloatArray, FloatArray]
     lbx = np.full(layout.size, -np.inf)
     ubx = np.full(layout.size, np.inf)
     sl = layout.slices()
-    lbx[sl["priors"]] = 1e-6
-    ubx[sl["priors"]] = 1 - 1e-6
+    if layout.n_gaussians == 1:  # the simplex is a point
+        lbx[sl["priors"]] = ubx[sl["priors"]] = 1.0
+    else:
+        lbx[sl["priors"]] = 1e-6
+        ubx[sl["priors"]] = 1 - 1e-6
     lbx[layout.diagonal_mask()] = _MIN_DIAG
     return lbx, ubx
 

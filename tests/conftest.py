@@ -4,18 +4,12 @@ from __future__ import annotations
 
 import warnings
 
-import numpy as np
 import pytest
 
-from clfgmr import FitOptions, fit
+from clfgmr import fit
+
+from helpers import quick_options
 from clfgmr.problems import toy
-
-
-def quick_options(**overrides):
-    """Small, fast fits for tests: the structure (stability) holds whatever the fit quality."""
-    base = dict(n_gaussians=5, n_asym=1, rho0=0.1, max_iter=150, stall_tol=1e-3, stall_iter=15, random_state=0)
-    base.update(overrides)
-    return FitOptions(**base)
 
 
 @pytest.fixture(scope="session")
@@ -39,12 +33,3 @@ def lasa_fits():
             warnings.simplefilter("ignore")
             out[name] = (demos, fit(demos, quick_options()))
     return out
-
-
-def random_box(demos, n, factor=3.0, seed=0):
-    """n uniform points in the data's bounding box scaled by ``factor`` about its centre."""
-    x, _ = demos.stacked()
-    lo, hi = x.min(axis=0), x.max(axis=0)
-    centre, half = (lo + hi) / 2, (hi - lo) / 2 * factor
-    rng = np.random.default_rng(seed)
-    return centre + rng.uniform(-1, 1, size=(n, x.shape[1])) * half

@@ -1,0 +1,187 @@
+"""The fit: options, objective decrease, structural stability, convergence of rollouts."""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from clfgmr import Demonstrations, FitError, FitOptions, FitWarning, fit
+from clfgmr.problems import toy
+
+from helpers import quick_options, random_box
+
+
+# --- options ------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"n_gaussians": 0}, "n_gaussians"),
+        ({"n_gaussians": 2.5}, "n_gaussians"),
+        ({"n_asym": -1}, "n_asym"),
+        ({"rho0": 0.0}, "rho0"),
+        ({"rho0": 1.5}, "rho0"),
+        ({"rho0": float("nan")}, "rho0"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"tol": -1.0}, "tol"),
+        ({"hessian": "newton"}, "hessian"),
+        ({"subsample": 0}, "subsample"),
+        ({"random_state": "seed"}, "random_state"),
+        ({"ipopt_options": {"no_such_option": 1}}, "no_such_option"),
+        ({"ipopt_options": {"mu_strategy": "sideways"}}, "mu_strategy"),
+        ({"ipopt_options": {"max_iter": 5}}, "max_iter"),
+    ],
+)
+def test_invalid_options_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        FitOptions(**kwargs)
+
+
+def test_options_are_frozen_and_accept_ipopt_pass_through():
+    opts = FitOptions(ipopt_options={"mu_strategy": "adaptive"})
+    with pytest.raises(AttributeError):
+        opts.rho0 = 0.5  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        opts.ipopt_options["x"] = 1  # type: ignore[index]
+
+
+def test_fit_rejects_options_and_keywords_together():
+    demos, _ = toy.linear_spiral()
+    with pytest.raises(TypeError):
+        fit(demos, FitOptions(), n_gaussians=3)
+
+
+# --- known answers ------------------------------------------------------------------------------
+def test_linear_spiral_is_learned_exactly():
+    """x' = A x is one Gaussian's GMR exactly, and V = |x|^2 certifies it: J must go to ~0."""
+    demos, a_mat = toy.linear_spiral()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, quick_options(n_gaussians=1, n_asym=0, max_iter=300))
+    r = model.fit_result
+    assert r.objective < 1e-6 * r.objective_warm_start + 1e-9
+    x = random_box(demos, 500, factor=1.0)
+    np.testing.assert_allclose(model.velocity(x), x @ a_mat.T, atol=2e-3 * np.abs(x @ a_mat.T).max())
+
+
+def test_planted_model_fit_lowers_j_and_is_stable(planted_fit):
+    demos, model = planted_fit
+    r = model.fit_result
+    assert r.objective < r.objective_warm_start
+    assert r.objective < r.objective_gmr
+    assert r.objective <= r.objective_after_clf_prefit
+    assert np.isfinite(r.objective) and r.iterations > 0 and r.wall_time > 0
+    assert_lyapunov_everywhere(model, demos)
+
+
+def assert_lyapunov_everywhere(model, demos, n=10_000):
+    """V > 0 and dV/dt = grad V . f < 0 at n random points of a box 3x the data extent."""
+    fn = model.casadi_function()
+    x = ca.SX.sym("x", model.n_dims)
+    out = fn(x)
+    vdot = ca.Function("vdot", [x], [out[3], ca.mtimes(ca.jacobian(out[3], x), out[0])]).map(n)
+    pts = random_box(demos, n, factor=3.0, seed=1)
+    v, vd = (np.array(o).ravel() for o in vdot(pts.T))
+    assert np.all(v > 0), f"V <= 0 at {pts[v <= 0][:3]}"
+    assert np.all(vd < 0), f"dV/dt >= 0 at {pts[vd >= 0][:3]} ({vd[vd >= 0][:3]})"
+
+
+@pytest.mark.parametrize("shape", ["Angle", "Sshape"])
+def test_lasa_models_are_lyapunov_stable_on_a_wide_box(lasa_fits, shape):
+    demos, model = lasa_fits[shape]
+    assert_lyapunov_everywhere(model, demos)
+
+
+@pytest.mark.parametrize("shape", ["Angle", "Sshape"])
+def test_lasa_fit_lowers_objective(lasa_fits, shape):
+    _, model = lasa_fits[shape]
+    r = model.fit_result
+    assert r.objective < r.objective_warm_start
+    assert r.objective < r.objective_gmr
+
+
+def test_lasa_rollouts_reach_the_target_where_gmr_alone_does_not(lasa_fits):
+    """From every demo start (all 7 demos of each shape, 4 of them unseen in training), the
+    closed loop ends within 1 % of the workspace of the target; GMR alone misses in some case."""
+    from clfgmr.problems.lasa import load_shape
+
+    gmr_missed = []
+    for shape, (train, model) in lasa_fits.items():
+        every = load_shape(shape)
+        tol = 0.01 * every.extent()
+        duration = max(t[-1] for t in every.times)
+        starts = np.array([p[0] for p in every.positions])
+        dt = duration / 500
+        closed = model.rollout(starts, dt, 5 * 500)[:, -1]
+        dist = np.linalg.norm(closed, axis=1)
+        assert np.all(dist < tol), f"{shape}: closed-loop final distances {dist} (tolerance {tol:.3g})"
+        with np.errstate(all="ignore"):
+            open_loop = model.rollout(starts, dt, 5 * 500, field="gmr")[:, -1]
+        open_dist = np.linalg.norm(open_loop, axis=1)
+        gmr_missed.append(np.any(~np.isfinite(open_dist) | (open_dist >= tol)))
+    assert any(gmr_missed), "GMR alone reached the target from every start: this case shows nothing"
+
+
+# --- solver outcomes --------------------------------------------------------------------------
+def test_iteration_limit_returns_model_with_warning():
+    demos = toy.planted_demos()
+    with pytest.warns(FitWarning, match="limit"):
+        model = fit(demos, quick_options(n_gaussians=3, max_iter=3, stall_tol=0.0))
+    assert model.fit_result.status == "Maximum_Iterations_Exceeded"
+    assert not model.fit_result.success
+    assert model.fit_result.objective < model.fit_result.objective_warm_start
+
+
+def test_solver_failure_raises_fit_error_with_status():
+    demos = toy.planted_demos()
+    with pytest.raises(FitError) as info:
+        fit(demos, quick_options(n_gaussians=3, clf_prefit=False, ipopt_options={"max_cpu_time": 1e-12}))
+    assert info.value.status == "Maximum_CpuTime_Exceeded"
+    assert info.value.result is not None
+
+
+def test_progress_callback_and_quiet_logging(caplog):
+    demos, _ = toy.linear_spiral(n_samples=60)
+    seen = []
+    with caplog.at_level(logging.WARNING, logger="clfgmr"):
+        fit(demos, quick_options(n_gaussians=1, n_asym=0, max_iter=20), progress=seen.append)
+    assert seen and all(p.objective >= 0 and p.elapsed >= 0 for p in seen)
+    assert {p.stage for p in seen} <= {"clf", "joint", "joint_subsampled"}
+    assert not caplog.records  # quiet by default
+
+
+def test_fitted_model_is_seeded():
+    demos = toy.one_d_three_gaussians(n_samples=80)
+    a = fit(demos, quick_options(n_gaussians=3, n_asym=1, max_iter=30))
+    b = fit(demos, quick_options(n_gaussians=3, n_asym=1, max_iter=30))
+    x = np.linspace(-0.2, 1.3, 50)[:, None]
+    np.testing.assert_array_equal(a.velocity(x), b.velocity(x))
+    assert np.all(np.isfinite(a.velocity(x)))
+
+
+def test_one_dimensional_problem_converges():
+    demos = toy.one_d_three_gaussians()
+    model = fit(demos, quick_options(n_gaussians=3, n_asym=1))
+    assert model.fit_result.objective < model.fit_result.objective_gmr
+    end = model.rollout(np.array([[1.0], [1.3], [-0.5]]), 0.05, 400)[:, -1]
+    assert np.all(np.abs(end) < 0.01)
+
+
+def test_demonstrations_validation():
+    from clfgmr import DemonstrationError
+
+    with pytest.raises(DemonstrationError, match="list"):
+        Demonstrations.from_arrays(np.zeros((10, 2)), dt=0.1)
+    with pytest.raises(DemonstrationError, match="exactly one"):
+        Demonstrations.from_arrays([np.zeros((10, 2))])
+    bad = np.random.default_rng(0).normal(size=(10, 2))
+    bad[4, 1] = np.nan
+    with pytest.raises(DemonstrationError, match="sample 4, column 1"):
+        Demonstrations.from_arrays([bad], dt=0.1)
+    with pytest.raises(DemonstrationError, match="increase strictly"):
+        Demonstrations.from_arrays([np.arange(10.0)[:, None]], times=[np.r_[0, 1, 2, 2, 4, 5, 6, 7, 8, 9.0]])
+    with pytest.raises(DemonstrationError, match="never changes"):
+        Demonstrations.from_arrays([np.ones((10, 2))], dt=0.1)

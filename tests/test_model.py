@@ -1,0 +1,177 @@
+"""The fitted model: closed forms, CasADi Function use, rollouts, persistence."""
+
+from __future__ import annotations
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from clfgmr import ModelFileError, load_model
+from clfgmr.problems import toy
+
+
+def test_linear_model_closed_form():
+    """GMR = A x with V = |x|^2: a + rho < 0 everywhere, so u = 0 and f = A x exactly."""
+    _, a_mat = toy.linear_spiral()
+    model = toy.linear_spiral_model(a_mat)
+    x = np.random.default_rng(0).normal(size=(300, 2))
+    np.testing.assert_allclose(model.velocity(x), x @ a_mat.T, rtol=1e-14, atol=1e-14)
+    assert np.all(model.control(x) == 0)
+    np.testing.assert_allclose(model.energy(x), np.sum(x * x, axis=1), rtol=1e-14)
+
+
+def test_rollout_matches_matrix_exponential():
+    _, a_mat = toy.linear_spiral()
+    model = toy.linear_spiral_model(a_mat)
+    x0 = np.array([[1.0, 0.0], [0.3, -0.8]])
+    dt, n = 0.01, 300
+    traj = model.rollout(x0, dt, n)
+    assert traj.shape == (2, n + 1, 2)
+    exact = np.array([[expm(a_mat * dt * i) @ s for i in range(n + 1)] for s in x0])
+    # classical RK4: global error O(dt^4) ~ 1e-8 here
+    np.testing.assert_allclose(traj, exact, atol=1e-8)
+    single = model.rollout(x0[0], dt, 5)
+    assert single.shape == (6, 2)
+    np.testing.assert_array_equal(single, traj[0, :6])
+
+
+def test_outputs_agree_and_are_in_physical_units(planted_fit):
+    demos, model = planted_fit
+    x = np.vstack(demos.positions)[::7]
+    np.testing.assert_allclose(model.velocity(x), model.gmr_velocity(x) + model.control(x), rtol=1e-12, atol=1e-14)
+    assert model.energy(x).shape == (x.shape[0],)
+    assert model.velocity(x[0]).shape == (2,)
+    with pytest.raises(ValueError, match="shape"):
+        model.velocity(np.zeros((4, 3)))
+
+
+def test_casadi_function_inside_a_user_optimal_control_problem(planted_fit):
+    """The exported Function is usable on MX symbols in the user's own NLP."""
+    _, model = planted_fit
+    f = model.casadi_function()
+    assert f.name() == "clfgmr_guidance"
+    assert f.name_in() == ["x"] and f.name_out() == ["v", "v_gmr", "u", "V"]
+    n, h = 20, 0.05
+    opti = ca.Opti()
+    xs = opti.variable(2, n + 1)
+    ws = opti.variable(2, n)  # extra thrust on top of the learned guidance
+    opti.subject_to(xs[:, 0] == ca.DM([-0.9, 0.5]))
+    for k in range(n):
+        opti.subject_to(xs[:, k + 1] == xs[:, k] + h * (f(xs[:, k])[0] + ws[:, k]))
+    opti.subject_to(xs[:, n] == ca.DM([-0.5, 0.1]))  # reach a waypoint, not the target
+    opti.minimize(ca.sumsqr(ws))
+    opti.solver("ipopt", {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes"})
+    sol = opti.solve()
+    x_opt, w_opt = sol.value(xs), sol.value(ws)
+    residual = x_opt[:, 1:] - x_opt[:, :-1] - h * (model.velocity(x_opt[:, :-1].T).T + w_opt)
+    assert np.abs(residual).max() < 1e-7
+    np.testing.assert_allclose(x_opt[:, n], [-0.5, 0.1], atol=1e-7)
+
+
+def test_gmm_parameters_in_physical_units_reproduce_gmr(planted_fit):
+    gmr = pytest.importorskip("gmr")
+    demos, model = planted_fit
+    p = model.gmm_parameters()
+    x = np.vstack(demos.positions)[::5]
+    ref = gmr.GMM(n_components=p.n_components, priors=p.priors, means=p.means, covariances=p.covariances).predict([0, 1], x)
+    np.testing.assert_allclose(model.gmr_velocity(x), ref, atol=1e-10 * np.abs(ref).max())
+
+
+def test_lasa_model_gmr_in_physical_units(lasa_fits):
+    """Non-trivial scaling (LASA is in mm): the physical GMM equals the gmr package's GMR."""
+    gmr = pytest.importorskip("gmr")
+    demos, model = lasa_fits["Angle"]
+    assert not np.allclose(model.scaling.position_scale, 1.0)
+    p = model.gmm_parameters()
+    x = np.vstack(demos.positions)
+    ref = gmr.GMM(n_components=p.n_components, priors=p.priors, means=p.means, covariances=p.covariances).predict([0, 1], x)
+    np.testing.assert_allclose(model.gmr_velocity(x), ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
+# --- persistence --------------------------------------------------------------------------------
+def test_save_load_identical_predictions(planted_fit, tmp_path):
+    demos, model = planted_fit
+    path = tmp_path / "model.json"
+    model.save(path)
+    back = load_model(path)
+    x = np.vstack([np.vstack(demos.positions), np.random.default_rng(3).normal(size=(200, 2)) * 3])
+    for method in ("velocity", "gmr_velocity", "control", "energy"):
+        np.testing.assert_array_equal(getattr(back, method)(x), getattr(model, method)(x))
+    assert back.content_hash == model.content_hash
+    assert back.fit_result.objective == model.fit_result.objective
+
+
+def test_save_refuses_to_overwrite(planted_fit, tmp_path):
+    _, model = planted_fit
+    path = tmp_path / "model.json"
+    path.write_text("precious")
+    with pytest.raises(FileExistsError, match="force"):
+        model.save(path)
+    assert path.read_text() == "precious"
+    model.save(path, force=True)
+    assert load_model(path).n_gaussians == model.n_gaussians
+
+
+def _rehash(doc):
+    import hashlib
+
+    canonical = json.dumps(doc["model"], sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    doc["sha256"] = hashlib.sha256(canonical).hexdigest()
+    return doc
+
+
+def test_tampered_and_corrupt_files_are_rejected(planted_fit, tmp_path):
+    _, model = planted_fit
+    path = tmp_path / "model.json"
+    model.save(path)
+    doc = json.loads(path.read_text())
+
+    tampered = json.loads(json.dumps(doc))
+    tampered["model"]["rho0"] = 0.5
+    (tmp_path / "t.json").write_text(json.dumps(tampered))
+    with pytest.raises(ModelFileError, match="hash mismatch"):
+        load_model(tmp_path / "t.json")
+
+    (tmp_path / "trunc.json").write_text(path.read_text()[:-200])
+    with pytest.raises(ModelFileError, match="not valid JSON"):
+        load_model(tmp_path / "trunc.json")
+
+    with pytest.raises(ModelFileError, match="no such model file"):
+        load_model(tmp_path / "missing.json")
+
+    future = json.loads(json.dumps(doc))
+    future["schema_version"] = 99
+    (tmp_path / "f.json").write_text(json.dumps(future))
+    with pytest.raises(ModelFileError, match="schema_version"):
+        load_model(tmp_path / "f.json")
+
+    # consistent hash but invalid content: validation, not only the hash, protects the model
+    not_spd = json.loads(json.dumps(doc))
+    not_spd["model"]["clf"]["p0"] = [[1.0, 0.0], [0.0, -1.0]]
+    (tmp_path / "spd.json").write_text(json.dumps(_rehash(not_spd)))
+    with pytest.raises(ModelFileError, match="positive definite"):
+        load_model(tmp_path / "spd.json")
+
+    wrong_shape = json.loads(json.dumps(doc))
+    wrong_shape["model"]["gmm"]["means"] = wrong_shape["model"]["gmm"]["means"][:-1]
+    (tmp_path / "shape.json").write_text(json.dumps(_rehash(wrong_shape)))
+    with pytest.raises(ModelFileError, match="shape"):
+        load_model(tmp_path / "shape.json")
+
+    text = path.read_text().replace('"format": "clfgmr-model"', '"format": "other"')
+    (tmp_path / "o.json").write_text(text)
+    with pytest.raises(ModelFileError, match="not a clfgmr model"):
+        load_model(tmp_path / "o.json")
+
+
+def test_model_file_has_no_nan_and_is_plain_json(planted_fit, tmp_path):
+    _, model = planted_fit
+    path = tmp_path / "m.json"
+    model.save(path)
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    doc = json.loads(text)
+    assert doc["schema_version"] == 1 and len(doc["sha256"]) == 64
