@@ -44,11 +44,17 @@ __all__ = ["FitOptions", "FitProgress", "FitResult", "FitError", "fit", "objecti
 FloatArray = NDArray[np.float64]
 logger = logging.getLogger("clfgmr.fit")
 
-HessianMode = Literal["exact", "limited-memory"]
+HessianMode = Literal["gauss-newton", "exact", "limited-memory"]
 
 #: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
 _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
 _MIN_DIAG = 1e-3
+_AUTO_SUBSAMPLE = 300
+#: Bound on the entries of the Cholesky factors R_l of P_l (internal units, where the data span
+#: [-1, 1]): without it the fit can make the asymmetric terms arbitrarily steep off the data,
+#: which leaves stability intact but makes the closed loop stiff (RK4 and on-board integrators
+#: then need tiny steps).
+_MAX_ASYM_CHOL = 3.0
 
 
 class FitError(RuntimeError):
@@ -83,15 +89,21 @@ class FitOptions:
     stall_tol, stall_iter : float, int
         Stop when the best J improved by less than ``stall_tol`` (relative) over the last
         ``stall_iter`` iterations. ``stall_tol=0`` disables the rule.
-    hessian : {"exact", "limited-memory"}
-        Ipopt's Hessian: CasADi's exact Hessian of J or L-BFGS.
+    hessian : {"gauss-newton", "exact", "limited-memory"}
+        Ipopt's Hessian: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt damping
+        (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or L-BFGS.
+    gn_damping : float
+        Relative Levenberg-Marquardt damping of the Gauss-Newton Hessian (> 0).
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
         Replace the GMM's conditional-mean gains by least-squares gains for the same gating
         before the fit (closed form; lowers the warm-start J of GMR alone).
-    subsample : int
-        Solve first on every ``subsample``-th sample, then refine on all data (1 = off).
+    subsample : int or None
+        Solve first on every ``subsample``-th sample of each demo, then refine on all data
+        (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive
+        samples of a demonstration are nearly identical, so the bulk of the iterations runs 10x
+        cheaper and the full-data stage only polishes (see docs/benchmarks.md).
     random_state : int or None
         Seed of the GMM warm start.
     ipopt_options : mapping
@@ -105,10 +117,11 @@ class FitOptions:
     tol: float = 1e-8
     stall_tol: float = 1e-3
     stall_iter: int = 20
-    hessian: HessianMode = "exact"
+    hessian: HessianMode = "gauss-newton"
+    gn_damping: float = 1e-2
     clf_prefit: bool = True
     refit_experts: bool = True
-    subsample: int = 1
+    subsample: int | None = None
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
 
@@ -117,15 +130,18 @@ class FitOptions:
         _check_int("n_asym", self.n_asym, 0)
         _check_int("max_iter", self.max_iter, 1)
         _check_int("stall_iter", self.stall_iter, 1)
-        _check_int("subsample", self.subsample, 1)
+        if self.subsample is not None:
+            _check_int("subsample", self.subsample, 1)
         if not _is_real(self.rho0) or not 0 < self.rho0 < 1:
             raise ValueError(f"rho0 must be a number in (0, 1), got {self.rho0!r}")
         if not _is_real(self.tol) or not self.tol > 0:
             raise ValueError(f"tol must be > 0, got {self.tol!r}")
         if not _is_real(self.stall_tol) or not self.stall_tol >= 0:
             raise ValueError(f"stall_tol must be >= 0, got {self.stall_tol!r}")
-        if self.hessian not in ("exact", "limited-memory"):
-            raise ValueError(f"hessian must be 'exact' or 'limited-memory', got {self.hessian!r}")
+        if self.hessian not in ("gauss-newton", "exact", "limited-memory"):
+            raise ValueError(f"hessian must be 'gauss-newton', 'exact' or 'limited-memory', got {self.hessian!r}")
+        if not _is_real(self.gn_damping) or not self.gn_damping > 0:
+            raise ValueError(f"gn_damping must be > 0, got {self.gn_damping!r}")
         for flag in ("clf_prefit", "refit_experts"):
             if not isinstance(getattr(self, flag), bool):
                 raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")
@@ -219,6 +235,14 @@ def _closed_loop(x: ca.MX, sym: dict[str, Any], rho0: float) -> tuple[ca.MX, ca.
     return v_hat, v_hat + u
 
 
+def residual(layout: Layout, theta: ca.MX, x: FloatArray, v: FloatArray, rho0: float) -> ca.MX:
+    """Stacked closed-loop velocity errors ``vec(v - f(x))`` (d N entries) for MX ``theta``."""
+    xs = ca.DM(np.ascontiguousarray(x.T))
+    vs = ca.DM(np.ascontiguousarray(v.T))
+    _, f = _closed_loop(xs, layout.unpack_sym(theta), rho0)
+    return ca.vec(vs - f)
+
+
 def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float) -> ca.Function:
     """CasADi Function ``theta -> (J_closed_loop, J_gmr_alone)`` on data x, v (n, d), internal units."""
     theta = ca.MX.sym("theta", layout.size)
@@ -229,6 +253,53 @@ def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float
     j_cl = ca.sumsqr(vs - f) / (2 * n)
     j_gmr = ca.sumsqr(vs - v_hat) / (2 * n)
     return ca.Function("clfgmr_objective", [theta], [j_cl, j_gmr], ["theta"], ["J", "J_gmr"])
+
+
+class _GaussNewtonHessian(ca.Callback):
+    """Ipopt ``hess_lag`` for ``J = |r|^2 / (2 N)``: ``sigma (J_r^T J_r / N + damping D)``.
+
+    ``J_r`` comes from CasADi's AD of the residual graph; the product is one BLAS call. The
+    Gauss-Newton matrix is singular along redundant directions of the parametrisation (the
+    mixture's gating has a few), so a Levenberg-Marquardt term ``D = diag(J_r^T J_r / N) +
+    1e-6 mean(diag)`` is added; the constraint (the simplex) is linear and adds no curvature.
+    """
+
+    def __init__(
+        self, jacobian: ca.Function, n_x: int, n_g: int, n_samples: int, damping: float, trace_rows: np.ndarray
+    ) -> None:
+        ca.Callback.__init__(self)
+        self.jacobian, self.n_x, self.n_g = jacobian, n_x, n_g
+        self.scale, self.damping = 1.0 / n_samples, damping
+        self.trace_rows = trace_rows  # entries of R_0: the constraint |R_0|_F^2 = d has Hessian 2 I there
+        self.construct("clfgmr_gauss_newton", {})
+
+    def get_n_in(self) -> int:
+        return 4
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ("x", "p", "lam_f", "lam_g")[i]
+
+    def get_name_out(self, i: int) -> str:
+        return "hess"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return (ca.Sparsity.dense(self.n_x), ca.Sparsity(0, 1), ca.Sparsity.scalar(), ca.Sparsity.dense(self.n_g))[i]
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.upper(self.n_x)
+
+    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+        jac = np.asarray(self.jacobian(arg[0]))
+        h = (jac.T @ jac) * self.scale
+        diag = np.diag(h).copy()
+        h[np.diag_indices_from(h)] += self.damping * (diag + 1e-6 * max(float(diag.mean()), 1e-300))
+        h *= float(arg[2])
+        lam_trace = float(np.asarray(arg[3]).reshape(-1)[-1])
+        h[self.trace_rows, self.trace_rows] += 2.0 * lam_trace
+        return [ca.triu(ca.DM(h))]
 
 
 class _Monitor(ca.Callback):
@@ -304,8 +375,10 @@ class _Monitor(ca.Callback):
 def _solve(
     name: str,
     theta: ca.MX,
-    objective: ca.MX,
-    constraint: ca.MX | None,
+    resid: ca.MX,
+    n_samples: int,
+    constraint: ca.MX,
+    trace_rows: np.ndarray,
     x0: FloatArray,
     lbx: FloatArray,
     ubx: FloatArray,
@@ -314,8 +387,9 @@ def _solve(
     start: float,
     progress: Callable[[FitProgress], None] | None,
 ) -> dict[str, Any]:
-    g = constraint if constraint is not None else ca.MX(0, 1)
+    g = constraint
     n_g = int(g.shape[0])
+    objective = ca.sumsqr(resid) / (2 * n_samples)
     monitor = _Monitor(theta.shape[0], n_g, name, start, options.stall_tol, options.stall_iter, progress)
     opts: dict[str, Any] = {
         "print_time": False,
@@ -324,8 +398,15 @@ def _solve(
         "ipopt.sb": "yes",
         "ipopt.max_iter": max_iter,
         "ipopt.tol": options.tol,
-        "ipopt.hessian_approximation": options.hessian,
     }
+    hessian = None
+    if options.hessian == "gauss-newton":
+        jac = ca.Function(f"clfgmr_residual_jacobian_{name}", [theta], [ca.densify(ca.jacobian(resid, theta))])
+        hessian = _GaussNewtonHessian(jac, theta.shape[0], n_g, n_samples, options.gn_damping, trace_rows)
+        opts["hess_lag"] = hessian
+        opts["ipopt.mu_strategy"] = "adaptive"
+    else:
+        opts["ipopt.hessian_approximation"] = options.hessian
     for key, value in options.ipopt_options.items():
         opts[f"ipopt.{key}"] = value
     solver = ca.nlpsol(f"clfgmr_{name}", "ipopt", {"x": theta, "f": objective, "g": g}, opts)
@@ -356,6 +437,20 @@ def _solve(
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Stalled"}
 _LIMIT = {"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded"}
+
+
+def _scale_constraint(layout: Layout, theta: ca.MX, offset: int) -> ca.MX:
+    """``trace(P_0) - d = |R_0|_F^2 - d`` (= 0): fixes the scale of V.
+
+    ``V`` and ``c V`` certify the same stability, but Sontag's ``rho = rho_0 sqrt(a^2 + |b|^4)``
+    is not scale-invariant: near the target the guaranteed decrease is ``~ rho_0 |grad V|^2``. With
+    a free scale the fit shrinks V to weaken the correction (trading convergence speed for
+    fidelity), which makes ``rho_0`` meaningless and convergence slow. Fixing ``trace(P_0) = d``
+    (internal units) restores ``rho_0`` as the knob the paper describes.
+    """
+    sl = layout.slices()["p0_chol"]
+    r0 = theta[sl.start + offset : sl.stop + offset]
+    return ca.sumsqr(r0) - layout.n_dims
 
 
 def _warm_start(demos: Demonstrations, options: FitOptions) -> tuple[Scaling, FloatArray, FloatArray, GMMParameters]:
@@ -412,6 +507,8 @@ def _bounds(layout: Layout, theta0: FloatArray) -> tuple[FloatArray, FloatArray]
     else:
         lbx[sl["priors"]] = 1e-6
         ubx[sl["priors"]] = 1 - 1e-6
+    lbx[sl["p_chol"]] = -_MAX_ASYM_CHOL
+    ubx[sl["p_chol"]] = _MAX_ASYM_CHOL
     lbx[layout.diagonal_mask()] = _MIN_DIAG
     return lbx, ubx
 
@@ -474,8 +571,9 @@ def fit(
     n_gmr = layout.gmr_size
 
     datasets = [(xs, vs)]
-    if options.subsample > 1:
-        sub = demos.subsample(options.subsample)
+    step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / _AUTO_SUBSAMPLE))
+    if step > 1:
+        sub = demos.subsample(step)
         xsub, vsub = sub.stacked()
         datasets.insert(0, (xsub / scaling.position_scale, vsub / scaling.velocity_scale))
 
@@ -483,18 +581,23 @@ def fit(
         xd, vd = datasets[0]
         clf_theta = ca.MX.sym("clf", layout.size - n_gmr)
         full = ca.vertcat(ca.DM(theta[:n_gmr]), clf_theta)
-        j_clf = objective_function(layout, xd, vd, options.rho0)(full)[0]
-        res = _solve("clf", clf_theta, j_clf, None, theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress)
+        theta_all = ca.MX.sym("theta", layout.size)
+        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, xd, vd, options.rho0)])
+        r0_rows = np.arange(layout.slices()["p0_chol"].start, layout.slices()["p0_chol"].stop) - n_gmr
+        res = _solve("clf", clf_theta, r_fn(full), xd.shape[0], _scale_constraint(layout, clf_theta, -n_gmr), r0_rows,
+                     theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress)
         stages.append(res)
         theta = np.r_[theta[:n_gmr], res["x"]]
         j_prefit = float(objective(theta)[0])
 
     sym = ca.MX.sym("theta", layout.size)
-    simplex = ca.sum1(sym[layout.slices()["priors"]]) - 1
+    constraints = ca.vertcat(ca.sum1(sym[layout.slices()["priors"]]) - 1, _scale_constraint(layout, sym, 0))
+    r0_rows = np.arange(layout.slices()["p0_chol"].start, layout.slices()["p0_chol"].stop)
     for i, (xd, vd) in enumerate(datasets):
         stage = "joint" if i == len(datasets) - 1 else "joint_subsampled"
-        j_sym = objective_function(layout, xd, vd, options.rho0)(sym)[0]
-        res = _solve(stage, sym, j_sym, simplex, theta, lbx, ubx, options, options.max_iter, start, progress)
+        r_sym = residual(layout, sym, xd, vd, options.rho0)
+        res = _solve(stage, sym, r_sym, xd.shape[0], constraints, r0_rows, theta, lbx, ubx, options, options.max_iter,
+                     start, progress)
         stages.append(res)
         theta = res["x"]
 

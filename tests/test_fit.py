@@ -28,6 +28,7 @@ from helpers import quick_options, random_box
         ({"max_iter": 0}, "max_iter"),
         ({"tol": -1.0}, "tol"),
         ({"hessian": "newton"}, "hessian"),
+        ({"gn_damping": 0.0}, "gn_damping"),
         ({"subsample": 0}, "subsample"),
         ({"random_state": "seed"}, "random_state"),
         ({"ipopt_options": {"no_such_option": 1}}, "no_such_option"),

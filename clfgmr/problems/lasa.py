@@ -56,3 +56,31 @@ def load_shape(name: str, demos: Sequence[int] | None = None, step: int = 1) -> 
         times.append(np.asarray(demo.t, dtype=float).reshape(-1))
     full = Demonstrations.from_arrays(positions, times=times, velocities=velocities, labels=[f"{name}[{i}]" for i in chosen])
     return full.subsample(step) if step > 1 else full
+
+
+def load_shape_with_heading(name: str, demos: Sequence[int] | None = None, n_points: int = 3000) -> Demonstrations:
+    """A 3-D benchmark problem: a LASA shape plus a heading-like angle.
+
+    Each demo is resampled to ``n_points`` samples (cubic spline in time) and gets a third
+    coordinate: the direction of travel ``atan2(vy, vx)``, unwrapped, smoothed (Savitzky-Golay,
+    5 % of the demo) and taken relative to its final value, so that the target is the origin of
+    ``(x, y, heading)``. Velocities are the spline's (and the smoothed angle's) derivatives.
+    """
+    from scipy.interpolate import CubicSpline
+    from scipy.signal import savgol_filter
+
+    base = load_shape(name, demos)
+    positions, velocities, times = [], [], []
+    for p, t in zip(base.positions, base.times):
+        tt = np.linspace(t[0], t[-1], n_points)
+        spline = CubicSpline(t, p, axis=0)
+        xy, vxy = spline(tt), spline(tt, 1)
+        heading = np.unwrap(np.arctan2(vxy[:, 1], vxy[:, 0]))
+        window = max(5, (n_points // 20) | 1)
+        heading = savgol_filter(heading, window, 3)
+        heading = heading - heading[-1]
+        rate = np.gradient(heading, tt, edge_order=2)
+        positions.append(np.column_stack([xy, heading]))
+        velocities.append(np.column_stack([vxy, rate]))
+        times.append(tt)
+    return Demonstrations.from_arrays(positions, times=times, velocities=velocities, labels=list(base.labels))

@@ -1,0 +1,118 @@
+#!/usr/bin/env python
+"""Fit-time benchmark: median wall time, Ipopt iterations and final J for the two issue sizes.
+
+Cases
+-----
+2d   LASA 'Angle', demos 0-2 x 1000 points, K=5, L=1, rho0=0.1
+3d   LASA 'Angle' + heading-like angle, demos 0-2 x 3000 points, K=12, L=1, rho0=0.1
+
+The criterion is the time at which J (on all the data, internal units) first comes within 1 % of
+the best J known for the case; that best J comes from a long reference run (``--reference``:
+the same pipeline with the stall rule off and a large iteration limit, run once and printed), or
+from ``--best`` when known. Every run also reports its own final J.
+
+Usage::
+
+    python scripts/bench_fit.py --case 2d --repeat 5
+    python scripts/bench_fit.py --case 2d --reference --max-iter 3000
+    python scripts/bench_fit.py --case 2d --hessian exact --repeat 3      # compare configurations
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import warnings
+
+import numpy as np
+
+from clfgmr import FitOptions, fit
+from clfgmr.fit import FitWarning, objective_function
+from clfgmr.params import Layout
+from clfgmr.problems.lasa import load_shape, load_shape_with_heading
+
+CASES = {
+    "2d": dict(loader=lambda: load_shape("Angle", [0, 1, 2]), n_gaussians=5, n_asym=1),
+    "3d": dict(loader=lambda: load_shape_with_heading("Angle", [0, 1, 2], 3000), n_gaussians=12, n_asym=1),
+}
+
+
+def run(case: str, options: FitOptions) -> dict:
+    spec = CASES[case]
+    demos = spec["loader"]()
+    trace: list[tuple[str, float, float]] = []
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, options, progress=lambda p: trace.append((p.stage, p.elapsed, p.objective)))
+    wall = time.perf_counter() - t0
+    r = model.fit_result
+    return {"wall": wall, "J": r.objective, "iterations": r.iterations, "status": r.status, "trace": trace,
+            "J_gmr": r.objective_gmr, "J_warm": r.objective_warm_start, "J_prefit": r.objective_after_clf_prefit,
+            "stages": [(s["stage"], s["iterations"], round(s["time"], 2), s["status"]) for s in r.stages]}
+
+
+def time_to(trace: list[tuple[str, float, float]], final_stage: str, target: float) -> float | None:
+    """First elapsed time at which a full-data iterate has J <= target (None if never)."""
+    for stage, elapsed, j in trace:
+        if stage == final_stage and j <= target:
+            return elapsed
+    return None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", choices=sorted(CASES), default="2d")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--jobs-note", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--hessian", default="gauss-newton", choices=["gauss-newton", "exact", "limited-memory"])
+    ap.add_argument("--subsample", type=int, default=None, help="FitOptions.subsample (default: the library's)")
+    ap.add_argument("--max-iter", type=int, default=None)
+    ap.add_argument("--stall-tol", type=float, default=None)
+    ap.add_argument("--no-prefit", action="store_true")
+    ap.add_argument("--reference", action="store_true", help="one long run (stall rule off) to get the best J")
+    ap.add_argument("--best", type=float, default=None, help="best known J for the 1 %% criterion")
+    args = ap.parse_args()
+
+    spec = CASES[args.case]
+    kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], rho0=0.1, random_state=0, hessian=args.hessian)
+    if args.subsample is not None:
+        kw["subsample"] = args.subsample
+    if args.max_iter is not None:
+        kw["max_iter"] = args.max_iter
+    if args.stall_tol is not None:
+        kw["stall_tol"] = args.stall_tol
+    if args.no_prefit:
+        kw["clf_prefit"] = False
+    if args.reference:
+        kw["stall_tol"] = 0.0
+        kw.setdefault("max_iter", 3000)
+    options = FitOptions(**kw)
+    import sklearn.mixture  # noqa: F401  - a one-time ~1 s import, kept out of the timings
+
+    print(f"case {args.case}: {kw}  (wall times exclude the one-time scikit-learn import)")
+    runs = [run(args.case, options) for _ in range(1 if args.reference else args.repeat)]
+    best = args.best if args.best is not None else min(r["J"] for r in runs)
+    for i, r in enumerate(runs):
+        t1 = time_to(r["trace"], "joint", 1.01 * best)
+        print(f"run {i}: wall {r['wall']:.2f}s  J {r['J']:.6f}  iterations {r['iterations']}  status {r['status']}  "
+              f"time to J<=1.01*best {'never' if t1 is None else f'{t1:.2f}s'}  stages {r['stages']}")
+    print(f"warm start: J(GMR alone) {runs[0]['J_gmr']:.6f}  J(closed loop, P=I) {runs[0]['J_warm']:.6f}  "
+          f"after CLF pre-fit {runs[0]['J_prefit']:.6f}")
+    walls = [r["wall"] for r in runs]
+    t1s = [time_to(r["trace"], "joint", 1.01 * best) for r in runs]
+    print(f"MEDIAN wall {statistics.median(walls):.2f}s  iterations {statistics.median(r['iterations'] for r in runs)}  "
+          f"final J {statistics.median(r['J'] for r in runs):.6f}  best J used {best:.6f}  "
+          f"time-to-1% {statistics.median([t for t in t1s if t is not None]) if any(t is not None for t in t1s) else 'never'}")
+    if args.reference:
+        tr = runs[0]["trace"]
+        marks = []
+        for q in (0.2, 0.05, 0.01, 0.001):
+            t = time_to(tr, "joint", (1 + q) * best)
+            marks.append(f"{q:.1%}: {'never' if t is None else f'{t:.2f}s'}")
+        print("reference trace, time to within " + ", ".join(marks))
+
+
+if __name__ == "__main__":
+    main()
