@@ -99,6 +99,12 @@ class FitOptions:
     refit_experts : bool
         Replace the GMM's conditional-mean gains by least-squares gains for the same gating
         before the fit (closed form; lowers the warm-start J of GMR alone).
+    rest_at_target : bool
+        Constrain the GMR field to vanish at the target, ``v_gmr(0) = 0`` (d equalities). The
+        demonstrations end at rest there; without it GMR usually keeps a residual velocity at
+        the target that Sontag's term must cancel, which makes the closed loop discontinuous at
+        the target and the final approach slow (``dV/dt ~ -rho_0 |grad V|^2``) and chattering
+        in discrete time. With it the closed loop is continuous at the target.
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo, then refine on all data
         (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive
@@ -121,6 +127,7 @@ class FitOptions:
     gn_damping: float = 1e-2
     clf_prefit: bool = True
     refit_experts: bool = True
+    rest_at_target: bool = False
     subsample: int | None = None
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
@@ -142,7 +149,7 @@ class FitOptions:
             raise ValueError(f"hessian must be 'gauss-newton', 'exact' or 'limited-memory', got {self.hessian!r}")
         if not _is_real(self.gn_damping) or not self.gn_damping > 0:
             raise ValueError(f"gn_damping must be > 0, got {self.gn_damping!r}")
-        for flag in ("clf_prefit", "refit_experts"):
+        for flag in ("clf_prefit", "refit_experts", "rest_at_target"):
             if not isinstance(getattr(self, flag), bool):
                 raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")
         if self.random_state is not None and not isinstance(self.random_state, (int, np.integer)):
@@ -321,7 +328,9 @@ class _Monitor(ca.Callback):
         self.stall_tol, self.stall_iter = stall_tol, stall_iter
         self.progress = progress
         self.history: list[float] = []
-        self.best_f = math.inf
+        self.best_history: list[float] = []
+        self.best_any = math.inf  # lowest J over all iterates (drives the stall rule)
+        self.best_f = math.inf  # lowest J over near-feasible iterates (the one returned)
         self.best_x: FloatArray | None = None
         self.stalled = False
         self.error: BaseException | None = None
@@ -351,8 +360,11 @@ class _Monitor(ca.Callback):
 
     def eval(self, arg: list[ca.DM]) -> list[int]:
         try:
-            f = float(arg[ca.nlpsol_out().index("f")])
-            x = np.array(arg[ca.nlpsol_out().index("x")]).reshape(-1)
+            names = ca.nlpsol_out()
+            f = float(arg[names.index("f")])
+            x = np.array(arg[names.index("x")]).reshape(-1)
+            g = np.array(arg[names.index("g")]).reshape(-1)
+            del g  # every constraint has an exact projection (_project), applied after the stage
             self.history.append(f)
             if math.isfinite(f) and f < self.best_f and np.all(np.isfinite(x)):
                 self.best_f, self.best_x = f, x
@@ -361,9 +373,11 @@ class _Monitor(ca.Callback):
                 self.progress(FitProgress(self.stage, it, f, time.perf_counter() - self.start))
             if logger.isEnabledFor(logging.DEBUG) or it % 25 == 0:
                 logger.info("%s iter %4d  J=%.6g  %.2fs", self.stage, it, f, time.perf_counter() - self.start)
-            if self.stall_tol > 0 and len(self.history) > self.stall_iter:
-                past = min(self.history[: -self.stall_iter])
-                if past - self.best_f <= self.stall_tol * abs(self.best_f):
+            self.best_any = min(self.best_any, f) if math.isfinite(f) else self.best_any
+            self.best_history.append(self.best_any)
+            if self.stall_tol > 0 and len(self.best_history) > 3 * self.stall_iter and math.isfinite(self.best_f):
+                past = self.best_history[-1 - self.stall_iter]
+                if past - self.best_any <= self.stall_tol * abs(self.best_any):
                     self.stalled = True
                     return [1]
         except Exception as err:  # noqa: BLE001 - re-raised after the solver returns
@@ -417,10 +431,10 @@ def _solve(
         raise monitor.error
     x_final = np.array(sol["x"]).reshape(-1)
     f_final = float(sol["f"])
+    final_ok = bool(np.all(np.isfinite(x_final)) and math.isfinite(f_final))
     best_x, best_f = monitor.best_x, monitor.best_f
-    if not (np.all(np.isfinite(x_final)) and math.isfinite(f_final)) or (best_x is not None and best_f < f_final):
-        if best_x is not None:
-            x_final, f_final = best_x, best_f
+    if best_x is not None and (not final_ok or best_f < f_final):
+        x_final, f_final = best_x, best_f
     status = str(stats.get("return_status", "unknown"))
     if monitor.stalled:
         status = "Stalled"
@@ -437,6 +451,40 @@ def _solve(
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Stalled"}
 _LIMIT = {"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded"}
+
+
+def _project(layout: Layout, theta: FloatArray, rest_at_target: bool) -> FloatArray:
+    """Exact projection onto the equality constraints, in closed form.
+
+    Priors are normalised (the gating depends on their ratios only), ``R_0`` is rescaled to
+    ``|R_0|_F^2 = d`` (the GMR does not depend on it), and, with ``rest_at_target``, the offsets
+    get the minimum-norm correction that makes ``sum_k gamma_k(0) c_k = 0`` (linear in ``c`` for
+    the given gating).
+    """
+    out = np.array(theta, dtype=float)
+    sl = layout.slices()
+    out[sl["priors"]] /= out[sl["priors"]].sum()
+    r0 = out[sl["p0_chol"]]
+    out[sl["p0_chol"]] = r0 * np.sqrt(layout.n_dims / float(r0 @ r0))
+    if rest_at_target:
+        p = layout.unpack(out)
+        zero = ca.DM.zeros(layout.n_dims, 1)
+        gamma = np.array(
+            responsibilities(zero, ca.DM(p["priors"]), [ca.DM(m) for m in p["mu_x"]],
+                             [ca.DM(w) for w in p["precision_chol"]])
+        ).reshape(-1)
+        offsets = p["offsets"]
+        residual_at_zero = gamma @ offsets
+        offsets = offsets - np.outer(gamma, residual_at_zero) / float(gamma @ gamma)
+        out[sl["offsets"]] = offsets.reshape(-1)
+    return out
+
+
+def _gmr_at_target(layout: Layout, theta: ca.MX) -> ca.MX:
+    """``v_gmr(0)`` (d entries; = 0 when the field rests at the target)."""
+    sym = layout.unpack_sym(theta)
+    zero = ca.DM.zeros(layout.n_dims, 1)
+    return gmr_field(zero, sym["priors"], sym["mu_x"], sym["precision_chol"], sym["gains"], sym["offsets"])
 
 
 def _scale_constraint(layout: Layout, theta: ca.MX, offset: int) -> ca.MX:
@@ -588,10 +636,17 @@ def fit(
                      theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress)
         stages.append(res)
         theta = np.r_[theta[:n_gmr], res["x"]]
-        j_prefit = float(objective(theta)[0])
+    # Priors and trace(P0) = d are projected before the joint stages; v_gmr(0) = 0 is left to
+    # Ipopt (started from the projected point it crawled: measured, see docs/benchmarks.md) and
+    # projected exactly after each stage.
+    theta = _project(layout, theta, rest_at_target=False)
+    j_prefit = float(objective(theta)[0])
 
     sym = ca.MX.sym("theta", layout.size)
-    constraints = ca.vertcat(ca.sum1(sym[layout.slices()["priors"]]) - 1, _scale_constraint(layout, sym, 0))
+    parts = [ca.sum1(sym[layout.slices()["priors"]]) - 1]
+    if options.rest_at_target:
+        parts.append(_gmr_at_target(layout, sym))
+    constraints = ca.vertcat(*parts, _scale_constraint(layout, sym, 0))
     r0_rows = np.arange(layout.slices()["p0_chol"].start, layout.slices()["p0_chol"].stop)
     for i, (xd, vd) in enumerate(datasets):
         stage = "joint" if i == len(datasets) - 1 else "joint_subsampled"
@@ -599,7 +654,7 @@ def fit(
         res = _solve(stage, sym, r_sym, xd.shape[0], constraints, r0_rows, theta, lbx, ubx, options, options.max_iter,
                      start, progress)
         stages.append(res)
-        theta = res["x"]
+        theta = _project(layout, res["x"], options.rest_at_target)
 
     last = stages[-1]
     j_final = float(objective(theta)[0])
