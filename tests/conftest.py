@@ -31,5 +31,5 @@ def lasa_fits():
         demos = load_shape(name, demos=[0, 1, 2], step=10)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            out[name] = (demos, fit(demos, quick_options()))
+            out[name] = (demos, fit(demos, quick_options(max_iter=300, stall_iter=20)))
     return out
