@@ -25,11 +25,9 @@ import statistics
 import time
 import warnings
 
-import numpy as np
 
 from clfgmr import FitOptions, fit
-from clfgmr.fit import FitWarning, objective_function
-from clfgmr.params import Layout
+from clfgmr.fit import FitWarning
 from clfgmr.problems.lasa import load_shape, load_shape_with_heading
 
 CASES = {
@@ -65,7 +63,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", choices=sorted(CASES), default="2d")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--jobs-note", default="", help=argparse.SUPPRESS)
     ap.add_argument("--hessian", default="gauss-newton", choices=["gauss-newton", "exact", "limited-memory"])
     ap.add_argument("--subsample", type=int, default=None, help="FitOptions.subsample (default: the library's)")
     ap.add_argument("--max-iter", type=int, default=None)
