@@ -1,0 +1,34 @@
+"""The decision vector: symbolic and numeric unpacking agree, packing round-trips."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from clfgmr.gmr import gmr_field
+from clfgmr.params import Layout
+
+
+@pytest.mark.parametrize(("d", "k", "l"), [(1, 3, 1), (2, 5, 1), (3, 12, 2), (3, 4, 0)])
+def test_symbolic_and_numeric_unpacking_agree(d, k, l):
+    lay = Layout(d, k, l)
+    rng = np.random.default_rng(d * 100 + k)
+    theta = rng.normal(size=lay.size)
+    theta[lay.diagonal_mask()] = np.abs(theta[lay.diagonal_mask()]) + 0.5
+    theta[lay.slices()["priors"]] = np.abs(theta[lay.slices()["priors"]]) + 0.1
+    p = lay.unpack(theta)
+    np.testing.assert_array_equal(lay.pack(**p), theta)
+    for w in p["precision_chol"]:
+        assert np.all(np.triu(w, 1) == 0)
+    s = ca.MX.sym("s", lay.size)
+    sym = lay.unpack_sym(s)
+    x = ca.DM(rng.normal(size=(d, 40)))
+    f = ca.Function("f", [s], [gmr_field(x, sym["priors"], sym["mu_x"], sym["precision_chol"], sym["gains"], sym["offsets"])])
+    numeric = gmr_field(x, ca.DM(p["priors"]), [ca.DM(m) for m in p["mu_x"]], [ca.DM(w) for w in p["precision_chol"]],
+                        [ca.DM(a) for a in p["gains"]], [ca.DM(c) for c in p["offsets"]])
+    np.testing.assert_array_equal(np.array(f(theta)), np.array(numeric))
+    r0 = ca.Function("r0", [s], [sym["p0_chol"]])(theta)
+    np.testing.assert_array_equal(np.array(r0), p["p0_chol"])
+    for i in range(l):
+        np.testing.assert_array_equal(np.array(ca.Function("r", [s], [sym["p_chol"][i]])(theta)), p["p_chol"][i])
