@@ -8,12 +8,17 @@ simplex, means, precisions, regression gains) and the Lyapunov function (``P_0``
 Procedure
 ---------
 1. Scale the data (:class:`clfgmr.demos.Scaling`).
-2. Warm start: scikit-learn GMM on ``[x, v]``; ``P_l = I``, ``mu_l = 0`` (the paper's start).
+2. Warm start: scikit-learn GMM on ``[x, v]``, then least-squares experts ``(A_k, c_k)`` for its
+   gating (``refit_experts``); ``P_l = I``, ``mu_l = 0`` (the paper's start).
 3. CLF pre-fit (``clf_prefit=True``, default): Ipopt over the Lyapunov parameters alone with the
    GMR fixed, so that the correction starts where it is needed instead of fighting the demos.
-4. Joint fit: Ipopt over every parameter. The max() terms make ``J`` non-smooth, so Ipopt's own
-   tolerance is rarely met; the fit also stops when the best ``J`` has improved by less than
-   ``stall_tol`` (relative) over the last ``stall_iter`` iterations.
+4. Joint fit: Ipopt over every parameter, first on a subsample (``subsample``), then on all
+   data. Constraints: priors on the simplex, ``trace(P_0) = d`` (fixes the scale of V, see
+   :func:`_scale_constraint`), optionally ``v_gmr(0) = 0`` (``rest_at_target``); after each
+   stage the chosen iterate is projected onto them exactly (:func:`_project`).
+   The max() terms make ``J`` non-smooth, so Ipopt's own tolerance is rarely met; the fit also
+   stops when the lowest ``J`` improved by less than ``stall_tol`` (relative) over the last
+   ``stall_iter`` iterations (checked after a burn-in of ``3 * stall_iter`` iterations).
 
 The whole objective is one CasADi MX graph whose operations act on ``(d, N)`` matrices of all
 samples at once; no Python loop over samples grows the graph.
@@ -83,12 +88,13 @@ class FitOptions:
     rho0 : float
         Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
     max_iter : int
-        Ipopt iteration limit of the joint fit.
+        Ipopt iteration limit of each joint stage (the CLF pre-fit has its own limit of 200).
     tol : float
         Ipopt's convergence tolerance.
     stall_tol, stall_iter : float, int
-        Stop when the best J improved by less than ``stall_tol`` (relative) over the last
-        ``stall_iter`` iterations. ``stall_tol=0`` disables the rule.
+        Stop a stage when the lowest J improved by less than ``stall_tol`` (relative) over the
+        last ``stall_iter`` iterations; checked only after ``3 * stall_iter`` iterations, since
+        the first interior-point iterations seldom lower J. ``stall_tol=0`` disables the rule.
     hessian : {"gauss-newton", "exact", "limited-memory"}
         Ipopt's Hessian: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt damping
         (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or L-BFGS.
@@ -167,7 +173,8 @@ class FitOptions:
 
 @dataclass(frozen=True)
 class FitProgress:
-    """One progress report: stage ('clf' or 'joint'), Ipopt iteration, J, seconds since start."""
+    """One progress report: stage ('clf', 'joint_subsampled' or 'joint'), Ipopt iteration, J (of
+    that stage's data), seconds since the fit started."""
 
     stage: str
     iteration: int
@@ -268,7 +275,9 @@ class _GaussNewtonHessian(ca.Callback):
     ``J_r`` comes from CasADi's AD of the residual graph; the product is one BLAS call. The
     Gauss-Newton matrix is singular along redundant directions of the parametrisation (the
     mixture's gating has a few), so a Levenberg-Marquardt term ``D = diag(J_r^T J_r / N) +
-    1e-6 mean(diag)`` is added; the constraint (the simplex) is linear and adds no curvature.
+    1e-6 mean(diag)`` is added. Constraint curvature: the simplex is linear; the scale constraint
+    ``|R_0|_F^2 = d``, which must be the *last* constraint, adds ``2 lam I`` on the entries of
+    ``R_0`` (``trace_rows``); the curvature of ``v_gmr(0) = 0`` is left out.
     """
 
     def __init__(
@@ -413,7 +422,7 @@ def _solve(
         "ipopt.max_iter": max_iter,
         "ipopt.tol": options.tol,
     }
-    hessian = None
+    hessian = None  # the Callback must stay referenced until the solve returns
     if options.hessian == "gauss-newton":
         jac = ca.Function(f"clfgmr_residual_jacobian_{name}", [theta], [ca.densify(ca.jacobian(resid, theta))])
         hessian = _GaussNewtonHessian(jac, theta.shape[0], n_g, n_samples, options.gn_damping, trace_rows)
@@ -546,7 +555,7 @@ def _initial_theta(layout: Layout, reg: RegressionGMM) -> FloatArray:
     )
 
 
-def _bounds(layout: Layout, theta0: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _bounds(layout: Layout) -> tuple[FloatArray, FloatArray]:
     lbx = np.full(layout.size, -np.inf)
     ubx = np.full(layout.size, np.inf)
     sl = layout.slices()
@@ -602,20 +611,19 @@ def fit(
     start = time.perf_counter()
     scaling, xs, vs, gmm = _warm_start(demos, options)
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym)
+    objective = objective_function(layout, xs, vs, options.rho0)
     warm_reg = gmm.to_regression()
     j_em = None
     if options.refit_experts:
-        j_em = float(objective_function(layout, xs, vs, options.rho0)(_initial_theta(layout, warm_reg))[1])
+        j_em = float(objective(_initial_theta(layout, warm_reg))[1])
         warm_reg = _refit_experts(warm_reg, xs, vs)
     theta0 = _initial_theta(layout, warm_reg)
-    lbx, ubx = _bounds(layout, theta0)
-    objective = objective_function(layout, xs, vs, options.rho0)
+    lbx, ubx = _bounds(layout)
     j_warm, j_gmr = (float(v) for v in objective(theta0))
     logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
 
     stages: list[dict[str, Any]] = []
     theta = theta0
-    j_prefit = j_warm
     n_gmr = layout.gmr_size
 
     datasets = [(xs, vs)]

@@ -48,17 +48,19 @@ def _canonical(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
-def _to_jsonable(value: Any) -> Any:
+def _to_jsonable(value: Any, where: str = "model") -> Any:
+    """Plain JSON types; a NaN or inf anywhere is refused (JSON has no such numbers, and writing
+    ``null`` instead would change the content silently)."""
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        value = value.tolist()
     if isinstance(value, (np.floating, np.integer)):
-        return value.item()
+        value = value.item()
     if isinstance(value, dict) or hasattr(value, "items"):
-        return {str(k): _to_jsonable(v) for k, v in value.items()}
+        return {str(k): _to_jsonable(v, f"{where}.{k}") for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_to_jsonable(v) for v in value]
+        return [_to_jsonable(v, f"{where}[{i}]") for i, v in enumerate(value)]
     if isinstance(value, float) and not math.isfinite(value):
-        return None
+        raise ValueError(f"cannot save {where} = {value!r}: model files hold finite numbers only")
     return value
 
 

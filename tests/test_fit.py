@@ -186,3 +186,23 @@ def test_demonstrations_validation():
         Demonstrations.from_arrays([np.arange(10.0)[:, None]], times=[np.r_[0, 1, 2, 2, 4, 5, 6, 7, 8, 9.0]])
     with pytest.raises(DemonstrationError, match="never changes"):
         Demonstrations.from_arrays([np.ones((10, 2))], dt=0.1)
+
+
+def test_fitted_model_satisfies_the_equality_constraints(planted_fit):
+    """Priors on the simplex and trace(P0) = d (internal units) hold exactly after the fit."""
+    _, model = planted_fit
+    assert model.gmm.priors.sum() == pytest.approx(1.0, abs=1e-14)
+    assert np.trace(model.p0) == pytest.approx(model.n_dims, rel=1e-12)
+    assert np.all(np.abs(model.p_asym) <= 9.0 * model.n_dims)  # |R_l| <= 3 entrywise
+
+
+def test_rest_at_target_makes_the_target_an_equilibrium():
+    demos = toy.planted_demos()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, quick_options(n_gaussians=3, rest_at_target=True))
+    v0 = model.gmr_velocity(np.zeros(2))
+    assert np.abs(v0).max() < 1e-10 * np.abs(model.gmr_velocity(np.vstack(demos.positions))).max()
+    assert np.all(model.velocity(np.zeros(2)) == v0 + model.control(np.zeros(2)))
+    end = model.rollout(np.array([p[0] for p in demos.positions]), 0.04, 1500)[:, -1]
+    assert np.all(np.linalg.norm(end, axis=1) < 1e-6)

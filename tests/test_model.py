@@ -175,3 +175,14 @@ def test_model_file_has_no_nan_and_is_plain_json(planted_fit, tmp_path):
     assert "NaN" not in text and "Infinity" not in text
     doc = json.loads(text)
     assert doc["schema_version"] == 1 and len(doc["sha256"]) == 64
+
+
+def test_save_refuses_non_finite_content_and_writes_nothing(planted_fit, tmp_path):
+    from dataclasses import replace
+
+    _, model = planted_fit
+    bad = replace(model, metadata={"note": float("nan")})
+    path = tmp_path / "bad.json"
+    with pytest.raises(ValueError, match="metadata.note"):
+        bad.save(path)
+    assert not path.exists() and not list(tmp_path.iterdir())
