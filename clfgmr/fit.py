@@ -18,7 +18,9 @@ Procedure
    stage the chosen iterate is projected onto them exactly (:func:`_project`).
    The max() terms make ``J`` non-smooth, so Ipopt's own tolerance is rarely met; the fit also
    stops when the lowest ``J`` improved by less than ``stall_tol`` (relative) over the last
-   ``stall_iter`` iterations (checked after a burn-in of ``3 * stall_iter`` iterations).
+   ``stall_iter`` iterations (checked after a burn-in of ``3 * stall_iter`` iterations; of
+   ``stall_iter`` in the full-data stage that follows a subsampled one). Iterates are compared
+   at their projection onto the equality constraints, so the best one is the one returned.
 
 The whole objective is one CasADi MX graph whose operations act on ``(d, N)`` matrices of all
 samples at once; no Python loop over samples grows the graph.
@@ -55,6 +57,7 @@ HessianMode = Literal["gauss-newton", "exact", "limited-memory"]
 _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
 _MIN_DIAG = 1e-3
 _AUTO_SUBSAMPLE = 300
+_MU_MAX = 1e-3
 #: Bound on the entries of the Cholesky factors R_l of P_l (internal units, where the data span
 #: [-1, 1]): without it the fit can make the asymmetric terms arbitrarily steep off the data,
 #: which leaves stability intact but makes the closed loop stiff (RK4 and on-board integrators
@@ -93,8 +96,11 @@ class FitOptions:
         Ipopt's convergence tolerance.
     stall_tol, stall_iter : float, int
         Stop a stage when the lowest J improved by less than ``stall_tol`` (relative) over the
-        last ``stall_iter`` iterations; checked only after ``3 * stall_iter`` iterations, since
-        the first interior-point iterations seldom lower J. ``stall_tol=0`` disables the rule.
+        last ``stall_iter`` iterations; checked only after ``3 * stall_iter`` iterations in the
+        CLF pre-fit and the first joint stage, since the first interior-point iterations seldom
+        lower J (after ``stall_iter`` in a later stage, which starts from a converged point).
+        J is measured at the iterate projected onto the equality constraints.
+        ``stall_tol=0`` disables the rule.
     hessian : {"gauss-newton", "exact", "limited-memory"}
         Ipopt's Hessian: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt damping
         (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or L-BFGS.
@@ -319,7 +325,13 @@ class _GaussNewtonHessian(ca.Callback):
 
 
 class _Monitor(ca.Callback):
-    """Ipopt iteration callback: records J, keeps the best iterate, applies the stall rule."""
+    """Ipopt iteration callback: records J, keeps the best iterate, applies the stall rule.
+
+    Iterates are compared by ``score(x)``: J at the iterate *projected* onto the equality
+    constraints (:func:`_project`), i.e. at the point the fit would actually return. Ipopt's
+    iterates are infeasible by up to ~0.1 and their raw J can be far below what is left after
+    projection (measured on LASA Sshape: best raw J 0.0179, 0.0348 once projected).
+    """
 
     def __init__(
         self,
@@ -330,16 +342,18 @@ class _Monitor(ca.Callback):
         stall_tol: float,
         stall_iter: int,
         progress: Callable[[FitProgress], None] | None,
+        score: Callable[[FloatArray], tuple[float, FloatArray]],
+        burn_in: int,
     ) -> None:
         ca.Callback.__init__(self)
+        self.score, self.burn_in = score, burn_in
         self.n_x, self.n_g = n_x, n_g
         self.stage, self.start = stage, start
         self.stall_tol, self.stall_iter = stall_tol, stall_iter
         self.progress = progress
         self.history: list[float] = []
         self.best_history: list[float] = []
-        self.best_any = math.inf  # lowest J over all iterates (drives the stall rule)
-        self.best_f = math.inf  # lowest J over near-feasible iterates (the one returned)
+        self.best_f = math.inf  # lowest projected J (the iterate returned; drives the stall rule)
         self.best_x: FloatArray | None = None
         self.stalled = False
         self.error: BaseException | None = None
@@ -375,18 +389,19 @@ class _Monitor(ca.Callback):
             g = np.array(arg[names.index("g")]).reshape(-1)
             del g  # every constraint has an exact projection (_project), applied after the stage
             self.history.append(f)
-            if math.isfinite(f) and f < self.best_f and np.all(np.isfinite(x)):
-                self.best_f, self.best_x = f, x
+            if math.isfinite(f) and np.all(np.isfinite(x)):
+                f_proj, x_proj = self.score(x)
+                if math.isfinite(f_proj) and f_proj < self.best_f:
+                    self.best_f, self.best_x = f_proj, x_proj
             it = len(self.history) - 1
             if self.progress is not None:
                 self.progress(FitProgress(self.stage, it, f, time.perf_counter() - self.start))
             if logger.isEnabledFor(logging.DEBUG) or it % 25 == 0:
                 logger.info("%s iter %4d  J=%.6g  %.2fs", self.stage, it, f, time.perf_counter() - self.start)
-            self.best_any = min(self.best_any, f) if math.isfinite(f) else self.best_any
-            self.best_history.append(self.best_any)
-            if self.stall_tol > 0 and len(self.best_history) > 3 * self.stall_iter and math.isfinite(self.best_f):
+            self.best_history.append(self.best_f)
+            if self.stall_tol > 0 and len(self.best_history) > self.burn_in and math.isfinite(self.best_f):
                 past = self.best_history[-1 - self.stall_iter]
-                if past - self.best_any <= self.stall_tol * abs(self.best_any):
+                if past - self.best_f <= self.stall_tol * abs(self.best_f):
                     self.stalled = True
                     return [1]
         except Exception as err:  # noqa: BLE001 - re-raised after the solver returns
@@ -409,11 +424,19 @@ def _solve(
     max_iter: int,
     start: float,
     progress: Callable[[FitProgress], None] | None,
+    project: Callable[[FloatArray], FloatArray],
+    burn_in: int,
 ) -> dict[str, Any]:
     g = constraint
     n_g = int(g.shape[0])
     objective = ca.sumsqr(resid) / (2 * n_samples)
-    monitor = _Monitor(theta.shape[0], n_g, name, start, options.stall_tol, options.stall_iter, progress)
+    j_fn = ca.Function(f"clfgmr_objective_{name}", [theta], [objective])
+
+    def score(x: FloatArray) -> tuple[float, FloatArray]:
+        xp = project(x)
+        return float(j_fn(xp)), xp
+
+    monitor = _Monitor(theta.shape[0], n_g, name, start, options.stall_tol, options.stall_iter, progress, score, burn_in)
     opts: dict[str, Any] = {
         "print_time": False,
         "iteration_callback": monitor,
@@ -428,6 +451,11 @@ def _solve(
         hessian = _GaussNewtonHessian(jac, theta.shape[0], n_g, n_samples, options.gn_damping, trace_rows)
         opts["hess_lag"] = hessian
         opts["ipopt.mu_strategy"] = "adaptive"
+        # J is O(1e-2) at a warm start; Ipopt's adaptive barrier starts near mu = 1, where the
+        # barrier terms of the hundreds of bounded parameters outweigh J and the first steps
+        # (||d|| ~ 30-3000) wreck the warm start. Capping mu keeps them in proportion
+        # (5 LASA shapes: sum of final J 0.124 -> 0.109; see docs/benchmarks.md).
+        opts["ipopt.mu_max"] = _MU_MAX
     else:
         opts["ipopt.hessian_approximation"] = options.hessian
     for key, value in options.ipopt_options.items():
@@ -439,8 +467,10 @@ def _solve(
     if monitor.error is not None:
         raise monitor.error
     x_final = np.array(sol["x"]).reshape(-1)
-    f_final = float(sol["f"])
-    final_ok = bool(np.all(np.isfinite(x_final)) and math.isfinite(f_final))
+    f_final = math.nan
+    if np.all(np.isfinite(x_final)):
+        f_final, x_final = score(x_final)
+    final_ok = math.isfinite(f_final)
     best_x, best_f = monitor.best_x, monitor.best_f
     if best_x is not None and (not final_ok or best_f < f_final):
         x_final, f_final = best_x, best_f
@@ -640,8 +670,14 @@ def fit(
         theta_all = ca.MX.sym("theta", layout.size)
         r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, xd, vd, options.rho0)])
         r0_rows = np.arange(layout.slices()["p0_chol"].start, layout.slices()["p0_chol"].stop) - n_gmr
+        gmr_part = theta[:n_gmr]
+
+        def project_clf(x: FloatArray) -> FloatArray:
+            return _project(layout, np.r_[gmr_part, x], rest_at_target=False)[n_gmr:]
+
         res = _solve("clf", clf_theta, r_fn(full), xd.shape[0], _scale_constraint(layout, clf_theta, -n_gmr), r0_rows,
-                     theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress)
+                     theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress, project_clf,
+                     3 * options.stall_iter)
         stages.append(res)
         theta = np.r_[theta[:n_gmr], res["x"]]
     # Priors and trace(P0) = d are projected before the joint stages; v_gmr(0) = 0 is left to
@@ -660,7 +696,8 @@ def fit(
         stage = "joint" if i == len(datasets) - 1 else "joint_subsampled"
         r_sym = residual(layout, sym, xd, vd, options.rho0)
         res = _solve(stage, sym, r_sym, xd.shape[0], constraints, r0_rows, theta, lbx, ubx, options, options.max_iter,
-                     start, progress)
+                     start, progress, lambda x: _project(layout, x, options.rest_at_target),
+                     3 * options.stall_iter if i == 0 else options.stall_iter)
         stages.append(res)
         theta = _project(layout, res["x"], options.rest_at_target)
 

@@ -167,7 +167,9 @@ def test_one_dimensional_problem_converges():
     demos = toy.one_d_three_gaussians()
     model = fit(demos, quick_options(n_gaussians=3, n_asym=1))
     assert model.fit_result.objective < model.fit_result.objective_gmr
-    end = model.rollout(np.array([[1.0], [1.3], [-0.5]]), 0.05, 400)[:, -1]
+    # -0.5 lies on the side no demo visits: there only the Lyapunov decrease drives the state
+    # (slowly, V' = -rho), hence the 60 s horizon.
+    end = model.rollout(np.array([[1.0], [1.3], [-0.5]]), 0.05, 1200)[:, -1]
     assert np.all(np.abs(end) < 0.01)
 
 
