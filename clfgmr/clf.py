@@ -31,6 +31,9 @@ from __future__ import annotations
 
 import casadi as ca
 
+from ._sym import maximum, positive_part
+
+
 __all__ = ["energy", "energy_gradient", "sontag_control"]
 
 Sym = ca.MX | ca.SX | ca.DM
@@ -53,7 +56,7 @@ def energy(x: Sym, p0: Sym, p_asym: list[Sym], mu_asym: list[Sym]) -> Sym:
     """
     out = ca.sum1(x * ca.mtimes(p0, x))
     for p, mu in zip(p_asym, mu_asym):
-        out = out + ca.fmax(_sigma(x, p, mu), 0) ** 2
+        out = out + positive_part(_sigma(x, p, mu)) ** 2
     return out
 
 
@@ -63,7 +66,7 @@ def energy_gradient(x: Sym, p0: Sym, p_asym: list[Sym], mu_asym: list[Sym]) -> S
     d = x.shape[0]
     out = 2 * ca.mtimes(p0, x)
     for p, mu in zip(p_asym, mu_asym):
-        active = ca.fmax(_sigma(x, p, mu), 0)
+        active = positive_part(_sigma(x, p, mu))
         out = out + 2 * ca.repmat(active, d, 1) * ca.mtimes(p, 2 * x - ca.repmat(mu, 1, n))
     return out
 
@@ -85,12 +88,12 @@ def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym) -> Sym:
     d = grad.shape[0]
     largest = ca.fabs(grad[0, :])
     for i in range(1, d):
-        largest = ca.fmax(largest, ca.fabs(grad[i, :]))
-    b_scaled = grad / ca.repmat(_nonzero(largest), d, 1)
+        largest = maximum(largest, ca.fabs(grad[i, :]))
+    b_scaled = grad / ca.repmat(_nonzero(largest), d, 1)  # not * (1/largest): that overflows for subnormal largest
     norm2_scaled = ca.sum1(b_scaled * b_scaled)  # in [1, d] when grad != 0, else 0
-    b_unit = b_scaled / ca.repmat(ca.sqrt(_nonzero(norm2_scaled)), d, 1)
+    b_unit = b_scaled * ca.repmat(1 / ca.sqrt(_nonzero(norm2_scaled)), d, 1)
     a_unit = ca.sum1(b_unit * v_hat)
     grad_norm2 = largest * largest * norm2_scaled
     s = a_unit * a_unit + grad_norm2
     rho_unit = rho0 * ca.sqrt(_nonzero(s)) * (s > 0)
-    return -ca.repmat(ca.fmax(a_unit + rho_unit, 0), d, 1) * b_unit
+    return -ca.repmat(positive_part(a_unit + rho_unit), d, 1) * b_unit

@@ -118,9 +118,9 @@ class GuidanceModel:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points)."""
         s = self.scaling
         d, n = x.shape
-        pos = ca.DM(s.position_scale)
+        inv_pos = ca.DM(1 / s.position_scale)
         vel = ca.DM(s.velocity_scale)
-        xi = x / ca.repmat(pos, 1, n)
+        xi = x * ca.repmat(inv_pos, 1, n)
         reg = self.gmm.to_regression()
         v_hat = gmr_field(
             xi,

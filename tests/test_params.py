@@ -27,7 +27,8 @@ def test_symbolic_and_numeric_unpacking_agree(d, k, l):
     f = ca.Function("f", [s], [gmr_field(x, sym["priors"], sym["mu_x"], sym["precision_chol"], sym["gains"], sym["offsets"])])
     numeric = gmr_field(x, ca.DM(p["priors"]), [ca.DM(m) for m in p["mu_x"]], [ca.DM(w) for w in p["precision_chol"]],
                         [ca.DM(a) for a in p["gains"]], [ca.DM(c) for c in p["offsets"]])
-    np.testing.assert_array_equal(np.array(f(theta)), np.array(numeric))
+    # Same parameters, same formula; MX and DM evaluation may round differently in the last bit.
+    np.testing.assert_allclose(np.array(f(theta)), np.array(numeric), rtol=1e-13, atol=1e-15)
     r0 = ca.Function("r0", [s], [sym["p0_chol"]])(theta)
     np.testing.assert_array_equal(np.array(r0), p["p0_chol"])
     for i in range(l):

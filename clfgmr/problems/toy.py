@@ -19,7 +19,7 @@ from ..demos import Demonstrations, Scaling
 from ..gmr import RegressionGMM
 from ..model import GuidanceModel
 
-__all__ = ["one_d_three_gaussians", "linear_spiral", "linear_spiral_model", "planted_model", "planted_demos"]
+__all__ = ["one_d_three_gaussians", "linear_spiral", "linear_spiral_model", "planted_model", "planted_demos", "random_model"]
 
 FloatArray = NDArray[np.float64]
 
@@ -103,3 +103,32 @@ def planted_demos(model: GuidanceModel | None = None, n_samples: int = 150, dt: 
     positions = list(traj)
     velocities = [model.velocity(p) for p in positions]
     return Demonstrations.from_arrays(positions, dt=dt, velocities=velocities)
+
+
+def random_model(n_dims: int = 3, n_gaussians: int = 12, n_asym: int = 1, seed: int = 0, rho0: float = 0.1) -> GuidanceModel:
+    """A model with random (valid) parameters and a non-trivial scaling.
+
+    Not fitted to anything: for tests and benchmarks of evaluation and code generation, whose
+    cost and correctness do not depend on what the parameters were fitted to.
+    """
+    rng = np.random.default_rng(seed)
+    d, k = n_dims, n_gaussians
+    chol = np.tril(rng.normal(0, 0.3, (k, d, d)), -1) + np.eye(d) * rng.uniform(1.5, 4.0, (k, 1, 1))
+    reg = RegressionGMM(
+        priors=rng.dirichlet(np.full(k, 3.0)),
+        mu_x=rng.uniform(-1, 1, (k, d)),
+        precision_chol=chol,
+        gains=rng.normal(0, 0.7, (k, d, d)) - np.eye(d),
+        offsets=rng.normal(0, 0.3, (k, d)),
+        conditional_cov=np.tile(0.05 * np.eye(d), (k, 1, 1)),
+    )
+
+    def spd() -> FloatArray:
+        r = np.tril(rng.normal(0, 0.3, (d, d)), -1) + np.diag(rng.uniform(0.5, 1.5, d))
+        return r @ r.T
+
+    p0 = spd()
+    p0 *= d / np.trace(p0)
+    scaling = Scaling(rng.uniform(5.0, 50.0, d), float(rng.uniform(0.05, 0.5)))
+    return GuidanceModel(reg.to_joint(), p0, np.array([spd() for _ in range(n_asym)]).reshape(n_asym, d, d),
+                         rng.uniform(-0.5, 0.5, (n_asym, d)), scaling, rho0)

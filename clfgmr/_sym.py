@@ -1,0 +1,23 @@
+"""Two symbolic primitives shared by the GMR field and the Lyapunov controller.
+
+Both are written with ``fabs`` instead of ``fmax`` on purpose: C compilers inline ``fabs`` (one
+bit mask) but must call ``fmax`` from libm (its NaN rules forbid the ``maxsd`` instruction), and
+the exported C of a 3-D, K=12 model calls max ~15 times per evaluation.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+Sym = ca.MX | ca.SX | ca.DM
+
+
+def positive_part(y: Sym) -> Sym:
+    """``max(y, 0)``, exactly (``y + |y|`` is ``2y`` or ``0`` with no rounding)."""
+    return 0.5 * (y + ca.fabs(y))
+
+
+def maximum(a: Sym, b: Sym) -> Sym:
+    """``max(a, b)`` to within one rounding (used where any value this close to the max serves,
+    e.g. the shift of a log-sum-exp or a normalising scale)."""
+    return 0.5 * (a + b + ca.fabs(a - b))

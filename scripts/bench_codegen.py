@@ -1,0 +1,147 @@
+"""Benchmark: one call of the exported C ``PREFIX_velocity`` versus Python/CasADi evaluation.
+
+    python scripts/bench_codegen.py [--repeat 101] [--calls 20000] [--fitted]
+
+Prints, per model (2-D K=5 L=1 and 3-D K=12 L=1), the median time of one ``PREFIX_velocity``
+call measured inside a C loop (compiled with the Makefile's ``-O2`` and with ``-O3
+-march=native``), one call of ``model.velocity(x)`` from Python, and the per-point cost of a
+batched ``model.velocity(X)`` (CasADi map over 10^4 points) and of a vectorised numpy
+implementation. The models have random valid parameters (``clfgmr.problems.toy.random_model``)
+unless ``--fitted`` (a 2-D LASA fit and a short 3-D fit): evaluation cost does not depend on the
+values, only on d, K and L.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from clfgmr.codegen import compile_c, export_c
+from clfgmr.problems.toy import random_model
+
+HARNESS = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "PREFIX.h"
+#define NSTATES 1024
+static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
+int main(int argc, char **argv)
+{
+    long calls = atol(argv[1]); int repeat = atoi(argv[2]), r, i, j;
+    static double xs[NSTATES][PREFIX_NX];
+    double v[PREFIX_NX], sink = 0.0;
+    FILE *f = fopen(argv[3], "r");
+    for (i = 0; i < NSTATES; ++i) for (j = 0; j < PREFIX_NX; ++j) if (fscanf(f, "%lf", &xs[i][j]) != 1) return 2;
+    fclose(f);
+    for (r = 0; r < repeat; ++r) {
+        long k; double t0 = now();
+        for (k = 0; k < calls; ++k) { PREFIX_velocity(xs[k & (NSTATES - 1)], v); sink += v[0]; }
+        printf("%.3f\n", 1e9 * (now() - t0) / calls);
+    }
+    fprintf(stderr, "%g\n", sink);
+    return 0;
+}
+"""
+
+
+def time_c(model, tmp: Path, flags: list[str], calls: int, repeat: int, tag: str, states: np.ndarray) -> float:
+    out = tmp / tag
+    export_c(model, out, prefix="bench_model")
+    np.savetxt(out / "states.txt", states, fmt="%.17g")
+    (out / "harness.c").write_text(HARNESS.replace("PREFIX", "bench_model"))
+    exe = compile_c([out / "harness.c", out / "bench_model.c"], out / "harness", flags=flags)
+    proc = subprocess.run([str(exe), str(calls), str(repeat), str(out / "states.txt")], capture_output=True, text=True, check=True)
+    return statistics.median(float(s) for s in proc.stdout.split())
+
+
+
+def numpy_velocity(model, x: np.ndarray) -> np.ndarray:
+    """Vectorised numpy closed-loop field (an independent implementation, as in the tests)."""
+    s = model.scaling
+    xi = x / s.position_scale
+    reg = model.gmm.to_regression()
+    d = model.n_dims
+    logw = []
+    for pk, mu, w in zip(reg.priors, reg.mu_x, reg.precision_chol):
+        z = (xi - mu) @ w.T
+        logw.append(np.log(pk) + np.sum(np.log(np.diag(w))) - 0.5 * np.sum(z * z, axis=1))
+    logw = np.array(logw)
+    g = np.exp(logw - logw.max(axis=0))
+    g /= g.sum(axis=0)
+    vh = sum(g[k][:, None] * (xi @ reg.gains[k].T + reg.offsets[k]) for k in range(len(reg.priors)))
+    grad = 2 * xi @ model.p0
+    for p, mu in zip(model.p_asym, model.mu_asym):
+        sig = np.maximum(np.sum(xi * ((xi - mu) @ p), axis=1), 0)
+        grad = grad + 2 * sig[:, None] * ((2 * xi - mu) @ p)
+    a = np.sum(grad * vh, axis=1)
+    b2 = np.sum(grad * grad, axis=1)
+    rho = model.rho0 * np.sqrt(a * a + b2 * b2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = -np.where(b2 > 0, np.maximum(a + rho, 0) / b2, 0)[:, None] * grad
+    return (vh + u) * s.velocity_scale[None, :d]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=101)
+    parser.add_argument("--calls", type=int, default=20000)
+    parser.add_argument("--fitted", action="store_true", help="use fitted models instead of random ones")
+    args = parser.parse_args()
+    cases = [("2-D K=5 L=1", 2, 5), ("3-D K=12 L=1", 3, 12)]
+    rng = np.random.default_rng(0)
+    print(f"median of {args.repeat} repeats; C: {args.calls} calls per repeat cycling over 1024 states in the data box + 20 %")
+    print(f"{'model':14s} {'C -O2':>9s} {'C -O3 native':>13s} {'Python 1 call':>14s} {'CasADi batch/pt':>16s} {'numpy batch/pt':>15s}")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for label, d, k in cases:
+            if args.fitted:
+                model = fitted_model(d, k)
+            else:
+                model = random_model(d, k, 1, seed=1)
+            scale = model.scaling.position_scale
+            # 1024 states spread over the data region enlarged by 20 % (internal |x_i| <= 1.2)
+            states = rng.uniform(-1.2, 1.2, (1024, d)) * scale
+            o2 = time_c(model, tmp, ["-std=c99", "-O2"], args.calls, args.repeat, f"o2_{d}", states)
+            o3 = time_c(model, tmp, ["-std=c99", "-O3", "-march=native"], args.calls, args.repeat, f"o3_{d}", states)
+            x1 = rng.uniform(-1, 1, d) * scale
+            model.velocity(x1)
+            single = []
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                for _ in range(200):
+                    model.velocity(x1)
+                single.append((time.perf_counter() - t0) / 200)
+            xb = rng.uniform(-1, 1, (10000, d)) * scale
+            model.velocity(xb)
+            batch, nump = [], []
+            for _ in range(max(3, args.repeat // 3)):
+                t0 = time.perf_counter()
+                model.velocity(xb)
+                batch.append((time.perf_counter() - t0) / len(xb))
+                t0 = time.perf_counter()
+                numpy_velocity(model, xb)
+                nump.append((time.perf_counter() - t0) / len(xb))
+            print(f"{label:14s} {o2:7.1f}ns {o3:11.1f}ns {1e6 * statistics.median(single):11.1f}us"
+                  f" {1e9 * statistics.median(batch):14.1f}ns {1e9 * statistics.median(nump):13.1f}ns")
+
+
+def fitted_model(d: int, k: int):
+    from clfgmr import fit
+    from clfgmr.problems.lasa import load_shape, load_shape_with_heading
+
+    if d == 2:
+        return fit(load_shape("Angle", demos=[0, 1, 2]), n_gaussians=k)
+    return fit(load_shape_with_heading("Angle", demos=[0, 1, 2], n_points=1000), n_gaussians=k,
+               hessian="limited-memory", max_iter=200)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,222 @@
+"""The exported C equals the Python/CasADi model (compiled with strict flags, loaded back)."""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import shutil
+import subprocess
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from clfgmr.codegen import ERROR_CODES, STRICT_CFLAGS, ExportError, compile_c, export_c, find_c_compiler
+from clfgmr.problems.toy import planted_model, random_model
+
+pytestmark = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler (cc/gcc/clang) on this machine")
+
+FUNCS = (("velocity", "v"), ("gmr_velocity", "v_gmr"), ("control", "u"), ("energy", "V"))
+DP = ctypes.POINTER(ctypes.c_double)
+
+
+def _states(model, n=10_000, seed=0):
+    """Random states in the data region (internal |x| <= 1.5) and far beyond it (<= 30), plus the
+    target itself and points 1e-12 from it."""
+    rng = np.random.default_rng(seed)
+    d, scale = model.n_dims, model.scaling.position_scale
+    near = rng.uniform(-1.5, 1.5, (n // 2, d)) * scale
+    far = rng.uniform(-30, 30, (n - n // 2 - 1 - 2 * d, d)) * scale
+    tiny = np.vstack([1e-12 * np.eye(d), -1e-12 * np.eye(d)])
+    return np.vstack([np.zeros((1, d)), tiny, near, far])
+
+
+class Library:
+    def __init__(self, path, prefix, n_dims):
+        self.lib = ctypes.CDLL(str(path))
+        self.n_dims = n_dims
+        self.fns = {}
+        for name, _ in FUNCS:
+            fn = getattr(self.lib, f"{prefix}_{name}")
+            fn.argtypes, fn.restype = [DP, DP], ctypes.c_int
+            self.fns[name] = fn
+
+    def call(self, name, x):
+        n_out = 1 if name == "energy" else self.n_dims
+        xi = np.ascontiguousarray(x, dtype=float)
+        out = np.full(n_out, 7.0)
+        code = self.fns[name](xi.ctypes.data_as(DP), out.ctypes.data_as(DP))
+        return code, out
+
+
+def _build(model, tmp_path, prefix="clfgmr_model"):
+    result = export_c(model, tmp_path / "export", prefix=prefix)
+    lib = compile_c([tmp_path / "export" / f"{prefix}.c"], tmp_path / f"lib{prefix}.so", shared=True)
+    return result, Library(lib, prefix, model.n_dims)
+
+
+@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d"])
+def model(request, planted_fit):
+    if request.param == "planted-2d":
+        return planted_model()
+    if request.param == "random-3d-K12":
+        return random_model(3, 12, 1, seed=3)
+    return planted_fit[1]
+
+
+def test_compiled_functions_equal_the_python_model(model, tmp_path):
+    """All four functions on 10^4 states: relative error <= 1e-12 (the C is the same expression
+    graph, compiled without fast-math, so in practice it agrees to the last bit)."""
+    _, lib = _build(model, tmp_path)
+    x = _states(model)
+    ref = model._evaluate(x)
+    for name, key in FUNCS:
+        expected = ref[key].reshape(len(x), -1)
+        got = np.zeros_like(expected)
+        for i, xi in enumerate(x):
+            code, got[i] = lib.call(name, xi)
+            assert code == 0, (name, xi)
+        err = np.abs(got - expected)
+        assert np.all(err <= 1e-12 * np.abs(expected) + 1e-300), f"{name}: max rel err {np.max(err / (np.abs(expected) + 1e-300))}"
+    # the target is a rest point of the closed loop's Lyapunov function
+    assert lib.call("energy", np.zeros(model.n_dims)) == (0, np.zeros(1))
+
+
+def test_error_codes_and_zeroed_outputs(tmp_path):
+    model = random_model(3, 4, 1, seed=1)
+    _, lib = _build(model, tmp_path)
+    for bad in (np.nan, np.inf, -np.inf):
+        x = np.array([0.1, bad, 0.2])
+        for name, _ in FUNCS:
+            code, out = lib.call(name, x)
+            assert code == ERROR_CODES["ERR_NONFINITE_INPUT"]
+            assert np.all(out == 0.0)
+    # so far away that V overflows: the C refuses instead of returning inf
+    huge = np.full(3, 1e200)
+    assert not np.isfinite(model.energy(huge))
+    code, out = lib.call("energy", huge)
+    assert code == ERROR_CODES["ERR_NONFINITE_OUTPUT"] and out[0] == 0.0
+    # NULL pointers
+    out = np.zeros(3)
+    assert lib.fns["velocity"](None, out.ctypes.data_as(DP)) == ERROR_CODES["ERR_NULL"]
+    x = np.zeros(3)
+    assert lib.fns["velocity"](x.ctypes.data_as(DP), None) == ERROR_CODES["ERR_NULL"]
+
+
+def test_input_and_output_may_alias(tmp_path):
+    model = random_model(3, 5, 1, seed=2)
+    _, lib = _build(model, tmp_path)
+    x = np.array([3.0, -2.0, 1.5])
+    _, expected = lib.call("velocity", x)
+    buf = x.copy()
+    assert lib.fns["velocity"](buf.ctypes.data_as(DP), buf.ctypes.data_as(DP)) == 0
+    np.testing.assert_array_equal(buf, expected)
+
+
+def test_header_and_manifest_describe_the_model(tmp_path):
+    model = planted_model()
+    result = export_c(model, tmp_path, prefix="harbour_law")
+    header = (tmp_path / "harbour_law.h").read_text()
+    assert "#define harbour_law_NX 2" in header
+    assert f'#define harbour_law_MODEL_SHA256 "{model.content_hash}"' in header
+    for name, _ in FUNCS:
+        assert f"int harbour_law_{name}(const double *x, double *" in header
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["model_sha256"] == model.content_hash
+    assert manifest["casadi_version"] == ca.__version__
+    assert manifest["state"]["n_dims"] == 2
+    assert set(manifest["files"]) == set(result.files) and "manifest.json" not in manifest["files"]
+    for name, digest in manifest["files"].items():
+        assert hashlib.sha256((tmp_path / name).read_bytes()).hexdigest() == digest
+    # the serialized CasADi Function is the model's
+    f = ca.Function.load(str(tmp_path / "harbour_law_guidance.casadi"))
+    x = np.array([-0.4, 0.3])
+    for got, key in zip(f(x), ("v", "v_gmr", "u", "V")):
+        np.testing.assert_allclose(np.array(got).ravel(), np.ravel(model._evaluate(x)[key]), rtol=1e-14)
+
+
+def test_export_refuses_to_overwrite_and_bad_prefixes(tmp_path):
+    model = planted_model()
+    export_c(model, tmp_path)
+    before = (tmp_path / "clfgmr_model.h").read_bytes()
+    with pytest.raises(ExportError, match="would overwrite"):
+        export_c(random_model(2, 3, 1), tmp_path)
+    assert (tmp_path / "clfgmr_model.h").read_bytes() == before
+    export_c(random_model(2, 3, 1), tmp_path, force=True)
+    assert (tmp_path / "clfgmr_model.h").read_bytes() != before
+    for bad in ("2fast", "my-model", "a b", "", "x" * 60):
+        with pytest.raises(ExportError, match="prefix"):
+            export_c(model, tmp_path / "other", prefix=bad)
+
+
+def test_two_models_link_into_one_program_without_global_state(tmp_path):
+    """Distinct prefixes link together (the generated code is static), and the objects hold no
+    writable data or bss symbols (no global mutable state)."""
+    a, b = planted_model(), random_model(3, 4, 1)
+    export_c(a, tmp_path / "a", prefix="law_a")
+    export_c(b, tmp_path / "b", prefix="law_b")
+    obj = tmp_path / "law_a.o"
+    compile_c([tmp_path / "a" / "law_a.c"], obj, flags=[*STRICT_CFLAGS, "-c"])
+    lib = compile_c([tmp_path / "a" / "law_a.c", tmp_path / "b" / "law_b.c"], tmp_path / "libboth.so", shared=True,
+                    flags=[*STRICT_CFLAGS, f"-I{tmp_path / 'a'}", f"-I{tmp_path / 'b'}"])
+    la, lb = Library(lib, "law_a", 2), Library(lib, "law_b", 3)
+    np.testing.assert_array_equal(la.call("velocity", [0.2, -0.1])[1], a.velocity([0.2, -0.1]))
+    np.testing.assert_array_equal(lb.call("velocity", [0.2, -0.1, 0.3])[1], b.velocity([0.2, -0.1, 0.3]))
+    nm = shutil.which("nm")
+    if nm is None:
+        pytest.skip("nm not available to inspect the object's symbols")
+    symbols = subprocess.run([nm, str(obj)], capture_output=True, text=True, check=True).stdout.split("\n")
+    writable = [s for s in symbols if len(s.split()) == 3 and s.split()[1] in "BbDdCc"]
+    assert writable == []
+    exported = {s.split()[2] for s in symbols if len(s.split()) == 3 and s.split()[1] == "T"}
+    # the four entry points, plus CasADi's small math helpers named after the generated file
+    assert {f"law_a_{name}" for name, _ in FUNCS} <= exported
+    assert all(name.startswith("law_a_") for name in exported), exported
+
+
+def _run(exe, text):
+    return subprocess.run([str(exe)], input=text, capture_output=True, text=True, timeout=60, check=False)
+
+
+def test_example_program_prints_the_model_velocity(tmp_path):
+    model = random_model(3, 6, 1, seed=4)
+    export_c(model, tmp_path)
+    make = shutil.which("make")
+    if make is not None:
+        proc = subprocess.run([make, "-C", str(tmp_path), f"CFLAGS={' '.join(STRICT_CFLAGS)}"], capture_output=True,
+                              text=True, check=False)
+        assert proc.returncode == 0, proc.stderr
+        exe = tmp_path / "clfgmr_model_demo"
+    else:
+        exe = compile_c([tmp_path / "main.c", tmp_path / "clfgmr_model.c"], tmp_path / "clfgmr_model_demo")
+    states = np.array([[1.0, -2.0, 0.5], [0.0, 0.0, 0.0], [12.5, 3.25, -0.75]])
+    text = "# x y heading\n" + "\n".join(" ".join(repr(float(v)) for v in s) for s in states) + "\n\n1,2,3\n"
+    proc = _run(exe, text)
+    assert proc.returncode == 0, proc.stderr
+    rows = np.array([[float(t) for t in line.split()] for line in proc.stdout.strip().split("\n")])
+    expected = np.column_stack([model.velocity(np.vstack([states, [1, 2, 3]])), model.energy(np.vstack([states, [1, 2, 3]]))])
+    np.testing.assert_array_equal(rows, expected)  # %.17g round-trips doubles exactly
+    bad = _run(exe, "1 2\nnan 0 0\n1 2 3 4\n")
+    assert bad.returncode == 1
+    assert "line 1" in bad.stderr and "line 2: error code 2" in bad.stderr and "line 3" in bad.stderr
+
+
+def test_example_program_under_address_and_undefined_behaviour_sanitizers(tmp_path):
+    model = random_model(3, 12, 1, seed=5)
+    export_c(model, tmp_path)
+    flags = [*STRICT_CFLAGS, "-g", "-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+             "-fno-sanitize-recover=all"]
+    try:
+        exe = compile_c([tmp_path / "main.c", tmp_path / "clfgmr_model.c"], tmp_path / "demo_san", flags=flags)
+    except RuntimeError as err:
+        pytest.skip(f"the compiler does not support ASan/UBSan here: {str(err)[:200]}")
+    probe = _run(exe, "0 0 0\n")
+    if probe.returncode != 0 and "AddressSanitizer" in probe.stderr and "runtime error" not in probe.stderr:
+        pytest.skip(f"ASan cannot run here: {probe.stderr[:200]}")
+    states = [_states(model, 200, seed=9)]
+    text = "\n".join(" ".join(repr(float(v)) for v in s) for s in np.vstack(states)) + "\ninf 0 0\nnan nan nan\n1e308 1e308 1e308\n"
+    proc = _run(exe, text)
+    assert "runtime error" not in proc.stderr and "Sanitizer" not in proc.stderr, proc.stderr[:2000]
+    assert proc.returncode == 1  # the three bad lines are reported, nothing crashes
+    assert len(proc.stdout.strip().split("\n")) == 200
