@@ -122,6 +122,13 @@ class FitOptions:
         (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive
         samples of a demonstration are nearly identical, so the bulk of the iterations runs 10x
         cheaper and the full-data stage only polishes (see docs/benchmarks.md).
+    axis_weights : "uniform", "balanced" or sequence of float
+        Weights ``w_i`` of the state components in ``J = 1/(2N) sum_i w_i sum (v_i - f_i)^2``
+        (internal units). ``"uniform"`` (default) is the paper's J. ``"balanced"`` sets
+        ``w_i = 1 / mean(v_i^2)`` (normalised to mean 1), so that every component counts the
+        same: use it when one component's velocity is much larger or noisier than the others in
+        internal units (a vessel's yaw rate next to its slow position change). Loss weights do
+        not touch the field's structure: the convergence guarantee is unaffected.
     random_state : int or None
         Seed of the GMM warm start.
     ipopt_options : mapping
@@ -141,10 +148,22 @@ class FitOptions:
     refit_experts: bool = True
     rest_at_target: bool = False
     subsample: int | None = None
+    axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if isinstance(self.axis_weights, str):
+            if self.axis_weights not in ("uniform", "balanced"):
+                raise ValueError(f"axis_weights must be 'uniform', 'balanced' or a sequence of weights, got {self.axis_weights!r}")
+        else:
+            try:
+                weights = tuple(float(w) for w in self.axis_weights)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"axis_weights must be 'uniform', 'balanced' or numbers, got {self.axis_weights!r}") from err
+            if not weights or not all(math.isfinite(w) and w > 0 for w in weights):
+                raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
+            object.__setattr__(self, "axis_weights", weights)
         _check_int("n_gaussians", self.n_gaussians, 1)
         _check_int("n_asym", self.n_asym, 0)
         _check_int("max_iter", self.max_iter, 1)
@@ -255,24 +274,45 @@ def _closed_loop(x: ca.MX, sym: dict[str, Any], rho0: float) -> tuple[ca.MX, ca.
     return v_hat, v_hat + u
 
 
-def residual(layout: Layout, theta: ca.MX, x: FloatArray, v: FloatArray, rho0: float) -> ca.MX:
-    """Stacked closed-loop velocity errors ``vec(v - f(x))`` (d N entries) for MX ``theta``."""
+def _root_weights(weights: FloatArray | None, n: int) -> ca.DM | float:
+    return 1.0 if weights is None else ca.repmat(ca.DM(np.sqrt(weights)), 1, n)
+
+
+def residual(layout: Layout, theta: ca.MX, x: FloatArray, v: FloatArray, rho0: float,
+             weights: FloatArray | None = None) -> ca.MX:
+    """Stacked closed-loop velocity errors ``vec(sqrt(w) * (v - f(x)))`` (d N entries)."""
     xs = ca.DM(np.ascontiguousarray(x.T))
     vs = ca.DM(np.ascontiguousarray(v.T))
     _, f = _closed_loop(xs, layout.unpack_sym(theta), rho0)
-    return ca.vec(vs - f)
+    return ca.vec(_root_weights(weights, x.shape[0]) * (vs - f))
 
 
-def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float) -> ca.Function:
+def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float,
+                       weights: FloatArray | None = None) -> ca.Function:
     """CasADi Function ``theta -> (J_closed_loop, J_gmr_alone)`` on data x, v (n, d), internal units."""
     theta = ca.MX.sym("theta", layout.size)
     xs = ca.DM(np.ascontiguousarray(x.T))
     vs = ca.DM(np.ascontiguousarray(v.T))
     v_hat, f = _closed_loop(xs, layout.unpack_sym(theta), rho0)
     n = x.shape[0]
-    j_cl = ca.sumsqr(vs - f) / (2 * n)
-    j_gmr = ca.sumsqr(vs - v_hat) / (2 * n)
+    sw = _root_weights(weights, n)
+    j_cl = ca.sumsqr(sw * (vs - f)) / (2 * n)
+    j_gmr = ca.sumsqr(sw * (vs - v_hat)) / (2 * n)
     return ca.Function("clfgmr_objective", [theta], [j_cl, j_gmr], ["theta"], ["J", "J_gmr"])
+
+
+def _axis_weights(options: FitOptions, vs: FloatArray) -> FloatArray | None:
+    """The loss weights per state component (None = uniform)."""
+    d = vs.shape[1]
+    if options.axis_weights == "uniform":
+        return None
+    if options.axis_weights == "balanced":
+        w = 1.0 / np.maximum(np.mean(vs**2, axis=0), 1e-12)
+    else:
+        w = np.asarray(options.axis_weights, dtype=float)
+        if w.size != d:
+            raise ValueError(f"axis_weights has {w.size} entries for {d}-dimensional states")
+    return w / w.mean()
 
 
 class _GaussNewtonHessian(ca.Callback):
@@ -641,7 +681,8 @@ def fit(
     start = time.perf_counter()
     scaling, xs, vs, gmm = _warm_start(demos, options)
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym)
-    objective = objective_function(layout, xs, vs, options.rho0)
+    weights = _axis_weights(options, vs)
+    objective = objective_function(layout, xs, vs, options.rho0, weights)
     warm_reg = gmm.to_regression()
     j_em = None
     if options.refit_experts:
@@ -668,7 +709,7 @@ def fit(
         clf_theta = ca.MX.sym("clf", layout.size - n_gmr)
         full = ca.vertcat(ca.DM(theta[:n_gmr]), clf_theta)
         theta_all = ca.MX.sym("theta", layout.size)
-        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, xd, vd, options.rho0)])
+        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, xd, vd, options.rho0, weights)])
         r0_rows = np.arange(layout.slices()["p0_chol"].start, layout.slices()["p0_chol"].stop) - n_gmr
         gmr_part = theta[:n_gmr]
 
@@ -694,7 +735,7 @@ def fit(
     r0_rows = np.arange(layout.slices()["p0_chol"].start, layout.slices()["p0_chol"].stop)
     for i, (xd, vd) in enumerate(datasets):
         stage = "joint" if i == len(datasets) - 1 else "joint_subsampled"
-        r_sym = residual(layout, sym, xd, vd, options.rho0)
+        r_sym = residual(layout, sym, xd, vd, options.rho0, weights)
         res = _solve(stage, sym, r_sym, xd.shape[0], constraints, r0_rows, theta, lbx, ubx, options, options.max_iter,
                      start, progress, lambda x: _project(layout, x, options.rest_at_target),
                      3 * options.stall_iter if i == 0 else options.stall_iter)

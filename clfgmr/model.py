@@ -96,6 +96,7 @@ class GuidanceModel:
                 "rho0": options.rho0,
                 "random_state": options.random_state,
                 "hessian": options.hessian,
+                "axis_weights": options.axis_weights,
             }
         }
         return cls(fitted.gmm, fitted.p0, fitted.p_asym, fitted.mu_asym, fitted.scaling, fitted.rho0, meta, result)

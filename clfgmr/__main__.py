@@ -1,0 +1,7 @@
+"""``python -m clfgmr`` = the ``clfgmr`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

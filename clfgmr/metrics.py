@@ -1,0 +1,237 @@
+"""How faithful a learned field is, and whether it brings the state home.
+
+* :func:`swept_error_area` -- SEA (Khansari-Zadeh & Billard 2014; the paper's Table 2),
+* :func:`velocity_rms` -- Vrms at the demonstration samples (no rollout),
+* :func:`dtw_distance` -- dynamic time warping between reproduction and demo,
+* :func:`reproduce` / :func:`evaluate_demos` -- per-demo figures, final distances,
+* :func:`convergence_from_random_starts` -- fraction of random starts that reach the target.
+
+Arrays are ``(n_samples, n_dims)``; nothing here prints or plots.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .demos import Demonstrations
+from .model import GuidanceModel
+
+__all__ = [
+    "swept_error_area",
+    "quadrilateral_areas",
+    "velocity_rms",
+    "dtw_distance",
+    "reproduce",
+    "DemoScore",
+    "evaluate_demos",
+    "ConvergenceReport",
+    "convergence_from_random_starts",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _triangle(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
+    return 0.5 * np.abs(_cross(b - a, c - a))
+
+
+def _segment_crossing(p: FloatArray, p2: FloatArray, q: FloatArray, q2: FloatArray) -> tuple[NDArray[np.bool_], FloatArray]:
+    """Whether segments p-p2 and q-q2 cross (strictly inside both), and the crossing point."""
+    r, s = p2 - p, q2 - q
+    denom = _cross(r, s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = _cross(q - p, s) / denom
+        u = _cross(q - p, r) / denom
+    hit = (denom != 0) & (t > 0) & (t < 1) & (u > 0) & (u < 1)
+    t = np.where(hit, t, 0.0)
+    return hit, p + t[..., None] * r
+
+
+def quadrilateral_areas(a0: ArrayLike, a1: ArrayLike, b1: ArrayLike, b0: ArrayLike) -> FloatArray:
+    """Areas of the quadrilaterals ``a0, a1, b1, b0`` (each (n, 2)), self-intersecting ones included.
+
+    A simple quadrilateral (convex or not) gets the shoelace area. A self-intersecting one (a
+    "bow tie": side a0-a1 crosses side b1-b0, or side a1-b1 crosses side b0-a0) encloses two
+    triangles meeting at the crossing point, and its area is the *sum* of their areas (the
+    shoelace formula would give their difference).
+    """
+    a0, a1, b1, b0 = (np.atleast_2d(np.asarray(v, dtype=float)) for v in (a0, a1, b1, b0))
+    shoelace = 0.5 * np.abs(_cross(a0, a1) + _cross(a1, b1) + _cross(b1, b0) + _cross(b0, a0))
+    hit1, p1 = _segment_crossing(a0, a1, b1, b0)  # the two "rails" cross
+    bow1 = _triangle(a0, p1, b0) + _triangle(a1, p1, b1)
+    hit2, p2 = _segment_crossing(a1, b1, b0, a0)  # the two "rungs" cross
+    bow2 = _triangle(a0, a1, p2) + _triangle(b1, b0, p2)
+    return np.where(hit1, bow1, np.where(hit2, bow2, shoelace))
+
+
+def swept_error_area(demo: ArrayLike, reproduction: ArrayLike) -> float:
+    """SEA = sum over t of the area of the quadrilateral x(t), x(t+1), x^(t+1), x^(t).
+
+    ``demo`` and ``reproduction`` are (n, 2) positions with the same number of samples (the
+    reproduction starts at the demo's first point and is integrated with its dt).
+    """
+    x = np.asarray(demo, dtype=float)
+    xh = np.asarray(reproduction, dtype=float)
+    if x.shape != xh.shape or x.ndim != 2 or x.shape[1] != 2:
+        raise ValueError(f"demo and reproduction must both be (n, 2), got {x.shape} and {xh.shape}")
+    if x.shape[0] < 2:
+        return 0.0
+    return float(np.sum(quadrilateral_areas(x[:-1], x[1:], xh[1:], xh[:-1])))
+
+
+def velocity_rms(model: GuidanceModel, demos: Demonstrations) -> float:
+    """``sqrt(mean_t |v_demo(t) - f(x_demo(t))|^2)`` over every sample (physical units)."""
+    x, v = demos.stacked()
+    err = v - model.velocity(x)
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def dtw_distance(a: ArrayLike, b: ArrayLike) -> float:
+    """Dynamic time warping distance (sum of Euclidean point distances along the best alignment).
+
+    O(n m) time, O(m) memory; each row of the recursion is vectorised with the identity
+    ``D[i, j] = S_j + min_{k <= j}(T_k - S_k)`` where ``S`` is the running sum of the row's costs
+    and ``T_k = c[i, k] + min(D[i-1, k], D[i-1, k-1])``.
+    """
+    x = np.asarray(a, dtype=float)
+    y = np.asarray(b, dtype=float)
+    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1] or len(x) == 0 or len(y) == 0:
+        raise ValueError(f"dtw needs two non-empty (n, d) arrays with the same d, got {x.shape} and {y.shape}")
+    prev = np.cumsum(np.linalg.norm(y - x[0], axis=1))
+    for i in range(1, len(x)):
+        c = np.linalg.norm(y - x[i], axis=1)
+        best_prev = prev.copy()
+        best_prev[1:] = np.minimum(prev[1:], prev[:-1])
+        t = c + best_prev
+        s = np.cumsum(c)
+        prev = s + np.minimum.accumulate(t - s)
+    return float(prev[-1])
+
+
+def reproduce(model: GuidanceModel, demos: Demonstrations, *, horizon: float = 1.0, field: str = "closed-loop") -> list[FloatArray]:
+    """Rollouts from each demo's first point with its dt, ``horizon`` x its number of steps.
+
+    Demos need a uniform dt (the first step is used).
+    """
+    out = []
+    for p, t in zip(demos.positions, demos.times):
+        dt = float(t[1] - t[0])
+        n_steps = int(round(horizon * (len(t) - 1)))
+        with np.errstate(all="ignore"):
+            out.append(model.rollout(p[0], dt, n_steps, field=field))
+    return out
+
+
+@dataclass(frozen=True)
+class DemoScore:
+    """Figures for one demonstration (physical units of the model)."""
+
+    label: str
+    n_samples: int
+    sea: float | None  # None if the model has no 2-D position part
+    vrms: float
+    dtw: float
+    dtw_per_point: float
+    final_distance: float  # after the demo's duration
+    final_distance_5x: float  # after 5x the demo's duration
+
+
+def _position_part(model: GuidanceModel) -> slice | None:
+    state = model.metadata.get("state")
+    if state in ("xy", "xyh"):
+        return slice(0, 2)
+    if state is None and model.n_dims in (2, 3):
+        return slice(0, 2)
+    return None
+
+
+def _distance(model: GuidanceModel, x: FloatArray) -> FloatArray:
+    """Distance to the target on the position part (all of x if the model has none)."""
+    part = _position_part(model)
+    if model.metadata.get("state") == "polar":
+        return np.abs(x[..., 0])
+    return np.linalg.norm(x[..., part] if part is not None else x, axis=-1)
+
+
+def evaluate_demos(model: GuidanceModel, demos: Demonstrations) -> list[DemoScore]:
+    """SEA, Vrms, DTW and final distances for every demo (see the module docstring)."""
+    part = _position_part(model)
+    long = reproduce(model, demos, horizon=5.0)
+    scores = []
+    for i, label in enumerate(demos.labels):
+        p = demos.positions[i]
+        n = len(p)
+        rep = long[i][:n]
+        one = demos.select([i])
+        sea = swept_error_area(p[:, part], rep[:, part]) if part is not None else None
+        d = dtw_distance(rep if part is None else rep[:, part], p if part is None else p[:, part])
+        scores.append(DemoScore(
+            label=label,
+            n_samples=n,
+            sea=sea,
+            vrms=velocity_rms(model, one),
+            dtw=d,
+            dtw_per_point=d / n,
+            final_distance=float(_distance(model, rep[-1])),
+            final_distance_5x=float(_distance(model, long[i][-1])),
+        ))
+    return scores
+
+
+@dataclass(frozen=True)
+class ConvergenceReport:
+    n_starts: int
+    fraction: float
+    tolerance: float
+    horizon: float
+    worst_distance: float
+    starts: FloatArray
+    final_distances: FloatArray
+
+
+def convergence_from_random_starts(
+    model: GuidanceModel,
+    demos: Demonstrations,
+    *,
+    n_starts: int = 1000,
+    enlarge: float = 0.2,
+    tolerance_fraction: float = 0.01,
+    horizon_factor: float = 5.0,
+    n_steps: int = 500,
+    seed: int = 0,
+    field: str = "closed-loop",
+) -> ConvergenceReport:
+    """Fraction of uniform random starts in the data's bounding box (enlarged by ``enlarge`` on
+    each side, 20 % by default) that end within ``tolerance_fraction`` of the workspace size
+    (bounding-box diagonal) from the target after ``horizon_factor`` x the longest demo duration
+    (``n_steps`` RK4 steps)."""
+    if n_starts < 1:
+        raise ValueError(f"n_starts must be >= 1, got {n_starts!r}")
+    x, _ = demos.stacked()
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    centre, half = (lo + hi) / 2, (hi - lo) / 2 * (1 + enlarge)
+    half = np.where(half > 0, half, 1.0)
+    rng = np.random.default_rng(seed)
+    starts = centre + rng.uniform(-1, 1, (n_starts, x.shape[1])) * half
+    duration = max(float(t[-1] - t[0]) for t in demos.times)
+    horizon = horizon_factor * duration
+    with np.errstate(all="ignore"):
+        ends = model.rollout(starts, horizon / n_steps, n_steps, field=field)[:, -1]
+    part = _position_part(model)
+    if model.metadata.get("state") == "polar":
+        size = float(np.ptp(x[:, 0]))
+    else:
+        xp = x[:, part] if part is not None else x
+        size = float(np.linalg.norm(xp.max(axis=0) - xp.min(axis=0)))
+    dist = _distance(model, ends)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    tol = tolerance_fraction * size
+    return ConvergenceReport(n_starts, float(np.mean(dist <= tol)), tol, horizon, float(np.max(dist)), starts, dist)
+

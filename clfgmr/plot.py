@@ -1,0 +1,309 @@
+"""Figures: the field over energy levels, control effort, SEA areas, heading, GMR vs GMR + control.
+
+Every function builds a :class:`matplotlib.figure.Figure` directly (no ``pyplot``: nothing opens
+a window, whatever the backend) and returns it; :func:`save_figure` writes PNG/SVG/PDF by the
+file extension. matplotlib is imported only when a figure is made.
+
+For ``xyh`` models the plane pictures are the (east, north) slice at heading = target heading
+(relative heading 0); for ``polar`` models the plane is (distance, heading).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .demos import Demonstrations
+from .metrics import reproduce
+from .model import GuidanceModel
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+__all__ = [
+    "field_figure",
+    "control_effort_figure",
+    "sea_figure",
+    "heading_figure",
+    "comparison_figure",
+    "overview_figure",
+    "figure",
+    "save_figure",
+    "FIGURE_KINDS",
+]
+
+FloatArray = NDArray[np.float64]
+FIGURE_KINDS = ("overview", "field", "effort", "sea", "heading", "compare")
+_DEMO_COLOUR = "#1f3b73"
+_REPRO_COLOUR = "#d62728"
+
+
+def _figure(width: float, height: float) -> Figure:
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width, height), layout="constrained")
+
+
+def _labels(model: GuidanceModel) -> tuple[str, str]:
+    names = list(model.metadata.get("state_names") or [])
+    units = list(model.metadata.get("state_units") or [])
+    if len(names) >= 2 and len(units) >= 2:
+        def lab(i: int) -> str:
+            unit = "deg" if units[i] == "rad" else units[i]
+            return f"{names[i]} [{unit}]"
+        return lab(0), lab(1)
+    return "x1", "x2"
+
+
+def _plane_scale(model: GuidanceModel) -> FloatArray:
+    """Display factor of the two plane axes (radians are shown in degrees)."""
+    units = list(model.metadata.get("state_units") or [])
+    return np.array([np.degrees(1.0) if i < len(units) and units[i] == "rad" else 1.0 for i in range(2)])
+
+
+def _plane_box(model: GuidanceModel, demos: Demonstrations | None, margin: float = 0.25) -> tuple[FloatArray, FloatArray]:
+    if demos is not None:
+        x, _ = demos.stacked()
+        lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
+    else:
+        s = model.scaling.position_scale[:2]
+        lo, hi = -s, s
+    lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
+    span = np.where(hi - lo > 0, hi - lo, 1.0)
+    return lo - margin * span, hi + margin * span
+
+
+def _grid_states(model: GuidanceModel, lo: FloatArray, hi: FloatArray, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    g0 = np.linspace(lo[0], hi[0], n)
+    g1 = np.linspace(lo[1], hi[1], n)
+    a, b = np.meshgrid(g0, g1)
+    states = np.zeros((a.size, model.n_dims))
+    states[:, 0], states[:, 1] = a.ravel(), b.ravel()
+    return a, b, states
+
+
+def _draw_field(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, *, field: str, n_grid: int,
+                reproductions: bool, energy: bool = True) -> None:
+    lo, hi = _plane_box(model, demos)
+    a, b, states = _grid_states(model, lo, hi, n_grid)
+    scale = _plane_scale(model)
+    ev = model._evaluate(states)
+    vel = ev["v"] if field == "closed-loop" else ev["v_gmr"]
+    if energy:
+        levels_v = ev["V"].reshape(a.shape)
+        pos = levels_v[levels_v > 0]
+        if pos.size:
+            levels = np.geomspace(max(pos.min(), pos.max() * 1e-4), pos.max(), 14)
+            cs = ax.contourf(a * scale[0], b * scale[1], np.clip(levels_v, levels[0], levels[-1]), levels=levels,
+                             cmap="Blues_r", alpha=0.55, norm=_log_norm(levels))
+            decades = 10.0 ** np.arange(np.ceil(np.log10(levels[0])), np.floor(np.log10(levels[-1])) + 1)
+            cb = ax.figure.colorbar(cs, ax=ax, label="Lyapunov function V (dimensionless, log scale)", shrink=0.8,
+                                    ticks=decades)
+            cb.ax.set_yticklabels([f"1e{int(np.log10(t))}" for t in decades])
+    u = vel[:, 0].reshape(a.shape) * scale[0]
+    w = vel[:, 1].reshape(a.shape) * scale[1]
+    ax.streamplot(a[0] * scale[0], b[:, 0] * scale[1], u, w, density=1.1, color="0.25", linewidth=0.6, arrowsize=0.7)
+    if demos is not None:
+        for i, p in enumerate(demos.positions):
+            ax.plot(p[:, 0] * scale[0], p[:, 1] * scale[1], color=_DEMO_COLOUR, lw=2.0, label="demonstrations" if i == 0 else None)
+            ax.plot(p[0, 0] * scale[0], p[0, 1] * scale[1], "o", color=_DEMO_COLOUR, ms=5)
+        if reproductions:
+            for i, r in enumerate(reproduce(model, demos, horizon=2.0, field=field)):
+                ok = np.all(np.isfinite(r), axis=1)
+                ax.plot(r[ok, 0] * scale[0], r[ok, 1] * scale[1], "--", color=_REPRO_COLOUR, lw=1.5,
+                        label=("reproductions (2x demo duration)" if i == 0 else None))
+    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=16, ls="none", label="target", zorder=5)
+    ax.set_xlim(lo[0] * scale[0], hi[0] * scale[0])
+    ax.set_ylim(lo[1] * scale[1], hi[1] * scale[1])
+    xl, yl = _labels(model)
+    ax.set_xlabel(xl)
+    ax.set_ylabel(yl)
+    if model.metadata.get("state") in ("xy", "xyh"):
+        ax.set_aspect("equal", adjustable="box")
+
+
+def _log_norm(levels: FloatArray) -> Any:
+    from matplotlib.colors import LogNorm
+
+    return LogNorm(vmin=float(levels[0]), vmax=float(levels[-1]))
+
+
+def _slice_note(model: GuidanceModel) -> str:
+    return " (slice at target heading)" if model.metadata.get("state") == "xyh" else ""
+
+
+def field_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, field: str = "closed-loop",
+                 n_grid: int = 70, reproductions: bool = True) -> Figure:
+    """Streamlines of the field over energy levels, demos, reproductions and the target."""
+    fig = _figure(7.5, 6.5)
+    ax = fig.add_subplot()
+    _draw_field(ax, model, demos, field=field, n_grid=n_grid, reproductions=reproductions)
+    name = "GMR + control" if field == "closed-loop" else "GMR alone"
+    ax.set_title(f"Guidance field ({name}){_slice_note(model)}")
+    ax.legend(loc="best", fontsize=8)
+    return fig
+
+
+def control_effort_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, n_grid: int = 120) -> Figure:
+    """|u| over the plane: where Sontag's correction works hard (paper Fig. 9)."""
+    fig = _figure(7.5, 6.5)
+    ax = fig.add_subplot()
+    _draw_effort(ax, model, demos, n_grid)
+    return fig
+
+
+def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n_grid: int) -> None:
+    lo, hi = _plane_box(model, demos)
+    a, b, states = _grid_states(model, lo, hi, n_grid)
+    scale = _plane_scale(model)
+    u = model.control(states)
+    mag = np.linalg.norm(u[:, :2], axis=1).reshape(a.shape)
+    units = list(model.metadata.get("state_units") or [])
+    unit = f"{units[0]}/s" if units else "units/s"
+    # colour scale capped at the 98th percentile: |u| jumps near the target (where Sontag's term
+    # cancels the GMR's residual velocity) and would otherwise wash out the rest
+    vmax = float(np.nanpercentile(mag, 98)) or None
+    im = ax.pcolormesh(a * scale[0], b * scale[1], mag, cmap="magma", shading="auto", vmin=0, vmax=vmax)
+    ax.figure.colorbar(im, ax=ax, label=f"|u| on the plane [{unit}] (capped at the 98th percentile)", shrink=0.8,
+                       extend="max")
+    if demos is not None:
+        for i, p in enumerate(demos.positions):
+            ax.plot(p[:, 0] * scale[0], p[:, 1] * scale[1], color="w", lw=1.5, label="demonstrations" if i == 0 else None)
+    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=14, ls="none", label="target")
+    xl, yl = _labels(model)
+    ax.set_xlabel(xl)
+    ax.set_ylabel(yl)
+    ax.set_title(f"Control effort |u|{_slice_note(model)}")
+    if model.metadata.get("state") in ("xy", "xyh"):
+        ax.set_aspect("equal", adjustable="box")
+    ax.legend(loc="best", fontsize=8)
+
+
+def sea_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
+    """The swept error areas between each demo and its reproduction (paper Fig. 12)."""
+    fig = _figure(7.5, 6.5)
+    ax = fig.add_subplot()
+    _draw_sea(ax, model, demos)
+    return fig
+
+
+def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
+    from matplotlib.collections import PolyCollection
+
+    from .metrics import swept_error_area
+
+    scale = _plane_scale(model)
+    reps = reproduce(model, demos)
+    units = list(model.metadata.get("state_units") or [])
+    area_unit = f"{units[0]}²" if units and units[0] == units[1] else "units²"
+    for i, (p, r) in enumerate(zip(demos.positions, reps)):
+        x, xh = p[:, :2] * scale, r[:, :2] * scale
+        quads = np.stack([x[:-1], x[1:], xh[1:], xh[:-1]], axis=1)
+        ax.add_collection(PolyCollection(list(quads), facecolor="#f4a582", edgecolor="none", alpha=0.8,
+                                         label="swept error area" if i == 0 else None))
+        sea = swept_error_area(p[:, :2], r[:, :2])
+        ax.plot(x[:, 0], x[:, 1], color=_DEMO_COLOUR, lw=1.6, label="demonstrations" if i == 0 else None)
+        ax.plot(xh[:, 0], xh[:, 1], "--", color=_REPRO_COLOUR, lw=1.3, label="reproductions" if i == 0 else None)
+        ax.annotate(f"{demos.labels[i]}: SEA {sea:.3g} {area_unit}", x[0], fontsize=8, xytext=(4, 4), textcoords="offset points")
+    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=14, ls="none", label="target")
+    ax.autoscale()
+    xl, yl = _labels(model)
+    ax.set_xlabel(xl)
+    ax.set_ylabel(yl)
+    ax.set_title("Swept error area (demo vs reproduction over the demo's duration)")
+    if model.metadata.get("state") in ("xy", "xyh"):
+        ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+
+
+def heading_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
+    """Track and heading against time, demos vs reproductions (``xyh`` models; paper Fig. 10 I)."""
+    if model.n_dims < 3:
+        raise ValueError("the heading figure needs a model with a heading state (xyh)")
+    fig = _figure(12, 5)
+    ax_track, ax_head = fig.subplots(1, 2)
+    reps = reproduce(model, demos, horizon=1.5)
+    for i, (p, r, t) in enumerate(zip(demos.positions, reps, demos.times)):
+        ax_track.plot(p[:, 0], p[:, 1], color=_DEMO_COLOUR, lw=1.8, label="demonstrations" if i == 0 else None)
+        ax_track.plot(r[:, 0], r[:, 1], "--", color=_REPRO_COLOUR, lw=1.4, label="reproductions" if i == 0 else None)
+        tr = (t[1] - t[0]) * np.arange(len(r))
+        ax_head.plot(t, np.degrees(p[:, 2]), color=_DEMO_COLOUR, lw=1.5, label="demonstrations" if i == 0 else None)
+        ax_head.plot(tr, np.degrees(r[:, 2]), "--", color=_REPRO_COLOUR, lw=1.2, label="reproductions" if i == 0 else None)
+    ax_track.plot(0, 0, marker="*", color="gold", mec="k", ms=14, ls="none", label="target")
+    xl, yl = _labels(model)
+    ax_track.set(xlabel=xl, ylabel=yl, title="Track")
+    ax_track.set_aspect("equal", adjustable="datalim")
+    ax_track.legend(fontsize=8)
+    ax_head.axhline(0, color="0.5", lw=0.8)
+    ax_head.set(xlabel="time [s]", ylabel="heading relative to the target [deg]", title="Heading")
+    ax_head.legend(fontsize=8)
+    return fig
+
+
+def comparison_figure(model: GuidanceModel, demos: Demonstrations, *, n_grid: int = 60) -> Figure:
+    """GMR alone versus GMR + control, side by side (paper Fig. 11 I/II)."""
+    fig = _figure(14, 6)
+    ax_gmr, ax_cl = fig.subplots(1, 2)
+    _draw_field(ax_gmr, model, demos, field="gmr", n_grid=n_grid, reproductions=True, energy=False)
+    ax_gmr.set_title(f"GMR alone{_slice_note(model)}")
+    _draw_field(ax_cl, model, demos, field="closed-loop", n_grid=n_grid, reproductions=True, energy=False)
+    ax_cl.set_title(f"GMR + control (provably convergent){_slice_note(model)}")
+    for ax in (ax_gmr, ax_cl):
+        ax.legend(loc="best", fontsize=8)
+    return fig
+
+
+def overview_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, title: str | None = None) -> Figure:
+    """One page: field over energy levels, control effort, SEA areas and GMR alone (2 x 2)."""
+    fig = _figure(15, 12.5)
+    axes = fig.subplots(2, 2)
+    _draw_field(axes[0, 0], model, demos, field="closed-loop", n_grid=60, reproductions=demos is not None)
+    axes[0, 0].set_title(f"Guidance field GMR + control{_slice_note(model)}")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    _draw_effort(axes[0, 1], model, demos, 100)
+    if demos is not None:
+        _draw_sea(axes[1, 0], model, demos)
+    else:
+        axes[1, 0].set_axis_off()
+    _draw_field(axes[1, 1], model, demos, field="gmr", n_grid=60, reproductions=demos is not None, energy=False)
+    axes[1, 1].set_title(f"GMR alone (no convergence guarantee){_slice_note(model)}")
+    axes[1, 1].legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def figure(kind: str, model: GuidanceModel, demos: Demonstrations | None = None) -> Figure:
+    """The figure of one of :data:`FIGURE_KINDS`."""
+    if kind not in FIGURE_KINDS:
+        raise ValueError(f"unknown figure {kind!r}; choose from {', '.join(FIGURE_KINDS)}")
+    needs_demos = kind in ("sea", "heading", "compare")
+    if needs_demos and demos is None:
+        raise ValueError(f"the {kind!r} figure needs demonstrations (--demos)")
+    if kind == "overview":
+        return overview_figure(model, demos)
+    if kind == "field":
+        return field_figure(model, demos)
+    if kind == "effort":
+        return control_effort_figure(model, demos)
+    assert demos is not None
+    if kind == "sea":
+        return sea_figure(model, demos)
+    if kind == "heading":
+        return heading_figure(model, demos)
+    return comparison_figure(model, demos)
+
+
+def save_figure(fig: Figure, path: str | os.PathLike[str], *, dpi: int = 120) -> Path:
+    """Write ``fig`` (format from the extension: .png, .svg, .pdf)."""
+    p = Path(path)
+    if p.suffix.lower() not in (".png", ".svg", ".pdf"):
+        raise ValueError(f"{p}: unsupported figure format {p.suffix!r} (use .png, .svg or .pdf)")
+    fig.savefig(p, dpi=dpi)
+    return p
+

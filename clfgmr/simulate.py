@@ -1,0 +1,168 @@
+"""Closed-loop rollouts with disturbances: currents and an engine-off drift (paper Fig. 8 II-III).
+
+The vessel follows the guidance over ground, and the water moves it: with a current ``c(t)``
+(east, north, m/s) the position part of the state obeys ``dx/dt = f(x) + c(t)`` while the
+guidance is on, and ``dx/dt = c(t)`` (drift; heading held) while it is off. Integrated with
+classical RK4 at a fixed step. A constant current shifts the closed loop's rest point to where
+``f(x) = -c``: the report says how far from the target each run settles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .model import GuidanceModel
+
+__all__ = ["Disturbance", "Rollout", "simulate"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """What pushes the vessel besides its guidance.
+
+    Attributes
+    ----------
+    current : (east, north) m/s
+        Constant part of the current.
+    current_amplitude : float
+        Relative amplitude of a slow sinusoidal variation of the current (0 = constant).
+    current_period : float
+        Period of that variation in seconds.
+    engine_off : (t0, t1) or None
+        Guidance off (drift with the current) for ``t0 <= t < t1`` seconds.
+    """
+
+    current: tuple[float, float] = (0.0, 0.0)
+    current_amplitude: float = 0.0
+    current_period: float = 300.0
+    engine_off: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if len(self.current) != 2 or not all(math.isfinite(c) for c in self.current):
+            raise ValueError(f"current must be two finite numbers (east, north), got {self.current!r}")
+        if not (math.isfinite(self.current_amplitude) and self.current_amplitude >= 0):
+            raise ValueError(f"current_amplitude must be >= 0, got {self.current_amplitude!r}")
+        if not (math.isfinite(self.current_period) and self.current_period > 0):
+            raise ValueError(f"current_period must be > 0, got {self.current_period!r}")
+        if self.engine_off is not None:
+            t0, t1 = self.engine_off
+            if not (math.isfinite(t0) and math.isfinite(t1) and 0 <= t0 < t1):
+                raise ValueError(f"engine_off must be 0 <= t0 < t1, got {self.engine_off!r}")
+
+    def current_at(self, t: float) -> FloatArray:
+        c = np.asarray(self.current, dtype=float)
+        if self.current_amplitude:
+            c = c * (1 + self.current_amplitude * math.sin(2 * math.pi * t / self.current_period))
+        return c
+
+    def guidance_on(self, t: float) -> bool:
+        return self.engine_off is None or not (self.engine_off[0] <= t < self.engine_off[1])
+
+    @property
+    def any(self) -> bool:
+        return bool(np.any(np.asarray(self.current) != 0)) or self.engine_off is not None
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One simulated run. ``states`` (n, d) at times ``t`` (n,), physical units.
+
+    ``distance`` is the distance to the target on the position part; ``settled_at`` the first
+    time after the last disturbance event from which the run stays within ``tolerance`` of the
+    target (None if it never does).
+    """
+
+    label: str
+    t: FloatArray
+    states: FloatArray
+    distance: FloatArray
+    tolerance: float
+    settled_at: float | None
+    guidance_on: NDArray[np.bool_]
+
+    @property
+    def final_distance(self) -> float:
+        return float(self.distance[-1])
+
+    @property
+    def converged(self) -> bool:
+        return self.settled_at is not None
+
+
+def _position_index(model: GuidanceModel) -> slice:
+    state = model.metadata.get("state")
+    if state == "polar":
+        raise ValueError("currents act on east/north positions; a 'polar' model has none (use an xy or xyh model)")
+    return slice(0, 2)
+
+
+def simulate(
+    model: GuidanceModel,
+    x0: ArrayLike,
+    duration: float,
+    dt: float,
+    disturbance: Disturbance | None = None,
+    *,
+    tolerance: float | None = None,
+    label: str = "run",
+) -> Rollout:
+    """RK4 rollout of the closed loop from ``x0`` under ``disturbance``.
+
+    Parameters
+    ----------
+    model : GuidanceModel
+    x0 : (d,) start state, physical units
+    duration, dt : seconds (``dt`` > 0)
+    disturbance : Disturbance, optional
+    tolerance : float, optional
+        Settling radius (default: 1 % of the distance of ``x0`` from the target, at least
+        1e-9).
+    """
+    dist_fn = disturbance or Disturbance()
+    x = np.asarray(x0, dtype=float).reshape(-1)
+    if x.size != model.n_dims or not np.all(np.isfinite(x)):
+        raise ValueError(f"x0 must be {model.n_dims} finite numbers, got {x0!r}")
+    if not (math.isfinite(duration) and duration > 0 and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"duration and dt must be > 0, got {duration!r}, {dt!r}")
+    pos = _position_index(model) if dist_fn.any else None
+    n_steps = int(math.ceil(duration / dt - 1e-9))
+
+    def rhs(t: float, s: FloatArray) -> FloatArray:
+        out = model.velocity(s) if dist_fn.guidance_on(t) else np.zeros_like(s)
+        if pos is not None:
+            out = out.copy()
+            out[pos] += dist_fn.current_at(t)
+        return out
+
+    states = np.zeros((n_steps + 1, model.n_dims))
+    states[0] = x
+    times = dt * np.arange(n_steps + 1)
+    on = np.array([dist_fn.guidance_on(t) for t in times])
+    for k in range(n_steps):
+        t = times[k]
+        s = states[k]
+        k1 = rhs(t, s)
+        k2 = rhs(t + dt / 2, s + dt / 2 * k1)
+        k3 = rhs(t + dt / 2, s + dt / 2 * k2)
+        k4 = rhs(t + dt, s + dt * k3)
+        states[k + 1] = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    if model.metadata.get("state") == "polar":
+        distance = np.abs(states[:, 0])
+    else:
+        distance = np.linalg.norm(states[:, :2] if model.n_dims >= 2 else states, axis=1)
+    tol = tolerance if tolerance is not None else max(1e-9, 0.01 * float(distance[0]))
+    last_event = dist_fn.engine_off[1] if dist_fn.engine_off is not None else 0.0
+    outside = np.nonzero((distance > tol) | (times < last_event))[0]
+    if outside.size == 0:
+        settled: float | None = 0.0
+    elif outside[-1] == len(times) - 1:
+        settled = None
+    else:
+        settled = float(times[outside[-1] + 1])
+    return Rollout(label, times, states, distance, float(tol), settled, on)

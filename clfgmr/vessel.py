@@ -1,0 +1,369 @@
+"""From a recorded vessel log to demonstrations relative to the target (paper section 4).
+
+Steps, per demo (each a pure function of the log and :class:`PrepOptions`):
+
+1. positions to the local metric frame: lat/lon through :class:`clfgmr.geo.LocalFrame` (UTM on
+   ETRS89, or ``crs``), or x/y as given; true heading turned into grid heading (meridian
+   convergence) and unwrapped;
+2. resampled to a uniform ``dt`` (default: the median step of the data) by linear interpolation;
+3. smoothed and differentiated by a Savitzky-Golay filter (``window_s`` seconds, cubic), which
+   gives positions and velocities together;
+4. the target: the mean of the demos' end points (and circular mean of their end headings) unless
+   given; everything is shifted so that the target is the origin;
+5. end-point correction: the demonstrations are "corrected offline to end at the same target":
+   each demo's own end offset ``c`` is removed over its final stretch (``blend_s`` seconds) with
+   the smooth weight ``w(s) = 3 s^2 - 2 s^3`` (C^1, so velocities stay continuous, and get the
+   matching ``w'(t) c`` term). The size of each correction is reported (metres / degrees), with a
+   warning when it is large;
+6. the state: ``xy`` (east, north), ``xyh`` (+ heading relative to the target, radians) or
+   ``polar`` (distance to the target, relative heading; the paper's reduced form).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .demos import Demonstrations
+from .geo import LocalFrame, utm_crs_for
+from .io import InputError, VesselLog
+
+__all__ = ["PrepOptions", "PreparedLog", "prepare_log", "STATE_KINDS"]
+
+FloatArray = NDArray[np.float64]
+StateKind = Literal["xy", "xyh", "polar"]
+STATE_KINDS: tuple[str, ...] = ("xy", "xyh", "polar")
+_STATE_NAMES = {"xy": ["east", "north"], "xyh": ["east", "north", "heading"], "polar": ["distance", "heading"]}
+_STATE_UNITS = {"xy": ["m", "m"], "xyh": ["m", "m", "rad"], "polar": ["m", "rad"]}
+
+
+@dataclass(frozen=True)
+class PrepOptions:
+    """Preprocessing choices (validated on construction).
+
+    Attributes
+    ----------
+    state : {"xy", "xyh", "polar"}
+    dt : float or None
+        Resampling step in seconds (default: median step of the data).
+    window_s : float
+        Savitzky-Golay window in seconds (rounded to an odd number of samples >= 5).
+    target_latlon : (lat, lon) or (lat, lon, heading_deg), optional
+    target_xy : (x, y) or (x, y, heading_deg), optional
+        The target in the log's x/y frame (or, for lat/lon logs, in the projected CRS).
+    crs : str, optional
+        Projected CRS for lat/lon logs (default: UTM zone of the data, ETRS89 where it applies).
+    blend_s : float or None
+        Length of the final stretch over which the end-point correction is blended in (default:
+        a quarter of each demo's duration, at most 60 s).
+    large_correction_m : float
+        Warn when a demo's end-point correction exceeds this many metres.
+    """
+
+    state: StateKind = "xy"
+    dt: float | None = None
+    window_s: float = 8.0
+    target_latlon: tuple[float, ...] | None = None
+    target_xy: tuple[float, ...] | None = None
+    crs: str | None = None
+    blend_s: float | None = None
+    large_correction_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.state not in STATE_KINDS:
+            raise ValueError(f"state must be one of {', '.join(STATE_KINDS)}, got {self.state!r}")
+        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be > 0, got {self.dt!r}")
+        if not (math.isfinite(self.window_s) and self.window_s > 0):
+            raise ValueError(f"window_s must be > 0, got {self.window_s!r}")
+        if self.blend_s is not None and not (math.isfinite(self.blend_s) and self.blend_s > 0):
+            raise ValueError(f"blend_s must be > 0, got {self.blend_s!r}")
+        if self.target_latlon is not None and self.target_xy is not None:
+            raise ValueError("give the target as lat/lon or as x/y, not both")
+        for name, tgt in (("target_latlon", self.target_latlon), ("target_xy", self.target_xy)):
+            if tgt is not None and (len(tgt) not in (2, 3) or not all(math.isfinite(v) for v in tgt)):
+                raise ValueError(f"{name} must be 2 or 3 finite numbers, got {tgt!r}")
+        if self.target_latlon is not None and not (-90 <= self.target_latlon[0] <= 90 and -180 <= self.target_latlon[1] <= 180):
+            raise ValueError(f"target latitude/longitude out of range: {self.target_latlon!r}")
+
+
+@dataclass(frozen=True)
+class PreparedLog:
+    """Demonstrations ready to fit, with the frame and what preprocessing did."""
+
+    demos: Demonstrations
+    state: str
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    frame: LocalFrame | None
+    target_xy: tuple[float, float]
+    target_heading_deg: float | None
+    dt: float
+    window_samples: int
+    corrections_m: dict[str, float]
+    heading_corrections_deg: dict[str, float]
+    raw_points: dict[str, int]
+    warnings: tuple[str, ...] = field(default=())
+
+    def metadata(self, sources: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
+        """What a model fitted on these demos should remember (stored in the model file)."""
+        frame: dict[str, Any]
+        if self.frame is not None:
+            frame = self.frame.to_dict()
+        else:
+            frame = {
+                "crs": None,
+                "target": {"east": self.target_xy[0], "north": self.target_xy[1], "heading_deg": self.target_heading_deg},
+                "heading": "heading, radians, clockwise from the y axis, relative to the target heading",
+            }
+        return {
+            "state": self.state,
+            "state_names": list(self.state_names),
+            "state_units": list(self.state_units),
+            "frame": frame,
+            "preprocessing": {
+                "dt": self.dt,
+                "savgol_window_samples": self.window_samples,
+                "corrections_m": self.corrections_m,
+                "heading_corrections_deg": self.heading_corrections_deg,
+                "raw_points": self.raw_points,
+            },
+            "sources": [{"file": f, "sha256": h} for f, h in sources],
+        }
+
+
+def _odd_window(window_s: float, dt: float, n: int) -> int:
+    w = int(round(window_s / dt))
+    w = max(5, w | 1)
+    if w > n:
+        w = n if n % 2 == 1 else n - 1
+    return w
+
+
+def _smoothstep(t: FloatArray, t_end: float, blend: float) -> tuple[FloatArray, FloatArray]:
+    s = np.clip((t - (t_end - blend)) / blend, 0.0, 1.0)
+    return s * s * (3 - 2 * s), 6 * s * (1 - s) / blend
+
+
+def _circular_mean_deg(angles_deg: FloatArray) -> float:
+    a = np.radians(angles_deg)
+    return float(np.degrees(math.atan2(float(np.mean(np.sin(a))), float(np.mean(np.cos(a))))))
+
+
+def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedLog:
+    """Turn a validated log into :class:`clfgmr.Demonstrations` (see the module docstring).
+
+    Raises
+    ------
+    InputError
+        The state needs a heading the log lacks, a target/CRS does not fit the data, ...
+    """
+    from scipy.signal import savgol_filter
+
+    opts = options or PrepOptions()
+    if opts.state in ("xyh", "polar") and not log.has_heading:
+        raise InputError(f"{log.tracks[0].source}: --state {opts.state} needs a heading column; the log has none")
+    if opts.target_latlon is not None and not log.geodetic:
+        raise InputError(f"{log.tracks[0].source}: --target LAT,LON needs a lat/lon log; use --target-xy for x/y logs")
+    if opts.crs is not None and not log.geodetic:
+        raise InputError(f"{log.tracks[0].source}: --crs applies to lat/lon logs only")
+    use_heading = opts.state in ("xyh", "polar")
+    for tgt in (opts.target_latlon, opts.target_xy):
+        if tgt is not None and len(tgt) == 3 and not use_heading:
+            raise InputError(f"a target heading was given but --state {opts.state} has no heading")
+
+    # 1. local metric frame (absolute projected coordinates first)
+    frame0: LocalFrame | None = None
+    if log.geodetic:
+        lat_all = np.concatenate([tr.lat for tr in log.tracks if tr.lat is not None])
+        lon_all = np.concatenate([tr.lon for tr in log.tracks if tr.lon is not None])
+        crs = opts.crs or utm_crs_for(lat_all, lon_all)
+        from .geo import GeoError
+
+        try:
+            frame0 = LocalFrame.at(crs, float(np.mean(lat_all)), float(np.mean(lon_all)))
+        except GeoError as err:
+            raise InputError(f"--crs {crs}: {err}") from err
+    tracks_abs = []
+    for tr in log.tracks:
+        if frame0 is not None:
+            assert tr.lat is not None and tr.lon is not None
+            e, n = frame0.project(tr.lat, tr.lon)
+            heading = None if tr.heading_deg is None else frame0.grid_heading_deg(tr.heading_deg, tr.lat, tr.lon)
+        else:
+            assert tr.x is not None and tr.y is not None
+            e, n = tr.x, tr.y
+            heading = tr.heading_deg
+        if heading is not None:
+            heading = np.degrees(np.unwrap(np.radians(heading)))
+        tracks_abs.append((tr, np.column_stack([e, n]), heading))
+
+    # 2.-3. resample and smooth
+    steps = np.concatenate([np.diff(tr.t) for tr in log.tracks])
+    dt = float(opts.dt if opts.dt is not None else np.median(steps))
+    smoothed = []
+    windows = []
+    for tr, pos, heading in tracks_abs:
+        t_u = np.arange(tr.t[0], tr.t[-1] + 1e-9 * dt, dt)
+        if t_u.size < 10:
+            raise InputError(f"{tr.source}: demo {tr.label!r}: only {t_u.size} samples at dt={dt:g} s "
+                             f"(it lasts {tr.t[-1] - tr.t[0]:g} s); use a smaller --dt")
+        channels = [np.interp(t_u, tr.t, pos[:, 0]), np.interp(t_u, tr.t, pos[:, 1])]
+        if use_heading:
+            assert heading is not None
+            channels.append(np.interp(t_u, tr.t, heading))
+        raw = np.column_stack(channels)
+        w = _odd_window(opts.window_s, dt, t_u.size)
+        windows.append(w)
+        order = min(3, w - 2)
+        value = savgol_filter(raw, w, order, axis=0, mode="interp")
+        rate = savgol_filter(raw, w, order, deriv=1, delta=dt, axis=0, mode="interp")
+        smoothed.append((tr, t_u, value, rate))
+
+    # 4. target
+    ends = np.array([v[-1, :2] for _, _, v, _ in smoothed])
+    target_heading_true: float | None = None
+    if opts.target_latlon is not None:
+        assert frame0 is not None
+        te, tn = frame0.project([opts.target_latlon[0]], [opts.target_latlon[1]])
+        target_xy = (float(te[0]), float(tn[0]))
+        if len(opts.target_latlon) == 3:
+            target_heading_true = float(opts.target_latlon[2])
+    elif opts.target_xy is not None:
+        target_xy = (float(opts.target_xy[0]), float(opts.target_xy[1]))
+        if len(opts.target_xy) == 3:
+            target_heading_true = float(opts.target_xy[2])
+    else:
+        target_xy = (float(ends[:, 0].mean()), float(ends[:, 1].mean()))
+    frame: LocalFrame | None = None
+    if frame0 is not None:
+        frame = LocalFrame.at_xy(frame0.crs, target_xy[0], target_xy[1])
+    target_grid_heading: float | None = None
+    if use_heading:
+        if target_heading_true is None:
+            end_grid = np.array([v[-1, 2] for _, _, v, _ in smoothed])
+            target_grid_heading = _circular_mean_deg(end_grid)
+            target_heading_true = (float(frame.true_heading_deg(target_grid_heading, frame.origin_lat, frame.origin_lon))
+                                   if frame is not None else target_grid_heading % 360.0)
+        else:
+            target_grid_heading = (float(frame.grid_heading_deg(target_heading_true, frame.origin_lat, frame.origin_lon))
+                                   if frame is not None else target_heading_true)
+        if frame is not None:
+            frame = LocalFrame(frame.crs, frame.origin_east, frame.origin_north, frame.origin_lat, frame.origin_lon,
+                               target_heading_true)
+
+    # 5. shift and end-point correction; 6. state
+    states, velocities, times, labels = [], [], [], []
+    corrections: dict[str, float] = {}
+    heading_corr: dict[str, float] = {}
+    warn: list[str] = []
+    for tr, t_u, value, rate in smoothed:
+        rel = value[:, :2] - np.array(target_xy)
+        vel = rate[:, :2].copy()
+        duration = float(t_u[-1] - t_u[0])
+        blend = min(opts.blend_s or min(60.0, duration / 4), duration)
+        w, dw = _smoothstep(t_u, float(t_u[-1]), blend)
+        offset = -rel[-1]
+        rel = rel + w[:, None] * offset
+        vel = vel + dw[:, None] * offset
+        size = float(np.linalg.norm(offset))
+        corrections[tr.label] = size
+        start_dist = float(np.linalg.norm(rel[0]))
+        if size > opts.large_correction_m:
+            warn.append(f"demo {tr.label!r} ({tr.source}): end point corrected by {size:.1f} m "
+                        f"(more than {opts.large_correction_m:g} m; start is {start_dist:.0f} m from the target)")
+        cols, vcols = [rel[:, 0], rel[:, 1]], [vel[:, 0], vel[:, 1]]
+        if use_heading:
+            assert target_grid_heading is not None
+            h = np.radians(value[:, 2] - target_grid_heading)
+            h = h - 2 * math.pi * round(float(h[-1]) / (2 * math.pi))  # ends within (-pi, pi] of the target
+            hr = np.radians(rate[:, 2])
+            h_off = -float(h[-1])
+            h = h + w * h_off
+            hr = hr + dw * h_off
+            heading_corr[tr.label] = math.degrees(abs(h_off))
+            if math.degrees(abs(h_off)) > 30:
+                warn.append(f"demo {tr.label!r} ({tr.source}): end heading corrected by {math.degrees(abs(h_off)):.0f} deg")
+            if opts.state == "xyh":
+                cols.append(h)
+                vcols.append(hr)
+            else:
+                r = np.hypot(rel[:, 0], rel[:, 1])
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    dr = np.where(r > 0, (rel[:, 0] * vel[:, 0] + rel[:, 1] * vel[:, 1]) / np.where(r > 0, r, 1), 0.0)
+                cols, vcols = [r, h], [dr, hr]
+        states.append(np.column_stack(cols))
+        velocities.append(np.column_stack(vcols))
+        times.append(t_u - t_u[0])
+        labels.append(tr.label)
+    demos = Demonstrations.from_arrays(states, times=times, velocities=velocities, labels=labels)
+    return PreparedLog(
+        demos=demos,
+        state=opts.state,
+        state_names=tuple(_STATE_NAMES[opts.state]),
+        state_units=tuple(_STATE_UNITS[opts.state]),
+        frame=frame,
+        target_xy=target_xy,
+        target_heading_deg=target_heading_true,
+        dt=dt,
+        window_samples=int(np.median(windows)),
+        corrections_m=corrections,
+        heading_corrections_deg=heading_corr,
+        raw_points={tr.label: tr.n_samples for tr in log.tracks},
+        warnings=tuple(warn),
+    )
+
+
+
+def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options: Any = None,
+            progress: Any = None) -> tuple[Any, PreparedLog]:
+    """Prepare ``log`` and fit a model on it; the model's metadata records the frame, the state
+    layout, the preprocessing and the source files (with their sha256).
+
+    ``fit_options`` is a :class:`clfgmr.FitOptions`; for heading states its default
+    ``axis_weights`` should be ``"balanced"`` (the CLI does that).
+    """
+    import dataclasses
+
+    from .fit import FitOptions, fit
+
+    prep = prepare_log(log, prep_options)
+    opts = fit_options if fit_options is not None else FitOptions()
+    model = fit(prep.demos, opts, progress=progress)
+    meta = {**dict(model.metadata), **prep.metadata(log.sources)}
+    return dataclasses.replace(model, metadata=meta), prep
+
+
+def options_for_model(model: Any) -> PrepOptions:
+    """Preprocessing that puts a new log in ``model``'s frame (same state, CRS, target, dt)."""
+    meta = model.metadata
+    state = meta.get("state")
+    if state not in STATE_KINDS:
+        raise InputError("this model was not fitted on a vessel log (no state layout in its metadata); "
+                         "it cannot read CSV logs")
+    frame = meta.get("frame") or {}
+    target = frame.get("target") or {}
+    prep = meta.get("preprocessing") or {}
+    heading = target.get("heading_deg") if state in ("xyh", "polar") else None
+    crs = frame.get("crs")
+    if crs:
+        tgt: tuple[float, ...] = (float(target["lat"]), float(target["lon"]))
+        if heading is not None:
+            tgt = (*tgt, float(heading))
+        return PrepOptions(state=state, dt=prep.get("dt"), target_latlon=tgt, crs=str(crs),
+                           window_s=_window_seconds(prep))
+    tgt = (float(target["east"]), float(target["north"]))
+    if heading is not None:
+        tgt = (*tgt, float(heading))
+    return PrepOptions(state=state, dt=prep.get("dt"), target_xy=tgt, window_s=_window_seconds(prep))
+
+
+def _window_seconds(prep: dict[str, Any]) -> float:
+    w, dt = prep.get("savgol_window_samples"), prep.get("dt")
+    if w and dt:
+        return float(w) * float(dt)
+    return PrepOptions.window_s
