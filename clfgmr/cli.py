@@ -22,6 +22,16 @@ import numpy as np
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
+#: Fit defaults of ``clfgmr fit`` by state (measured on the bundled harbour log, see
+#: docs/usage.md): for east/north states the demos end at rest at the berth, and
+#: ``v_gmr(0) = 0`` with rho0 = 0.3 made every one of 200 random starts converge exactly
+#: (rho0 = 0.1 without it: 66 %, the rest sliding slowly); with a heading the paper's
+#: rho0 = 0.1 without the constraint reproduced the demos far better (SEA, final distance).
+STATE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "position": {"rho0": 0.3, "rest": True, "weights": "uniform"},
+    "heading": {"rho0": 0.1, "rest": False, "weights": "balanced"},
+}
+
 
 class UsageError(Exception):
     """A command-line value that cannot be used (reported with exit code 2)."""
@@ -118,9 +128,13 @@ class _Progress:
 def _fit_options(args: argparse.Namespace, state: str) -> Any:
     from .fit import FitOptions
 
-    weights = args.weights or ("balanced" if state in ("xyh", "polar") else "uniform")
-    kw: dict[str, Any] = {"n_gaussians": args.gaussians, "n_asym": args.asym, "rho0": args.rho0,
-                          "random_state": args.seed, "axis_weights": weights}
+    heading = state in ("xyh", "polar")
+    defaults = STATE_DEFAULTS["heading" if heading else "position"]
+    weights = args.weights or defaults["weights"]
+    rho0 = args.rho0 if args.rho0 is not None else defaults["rho0"]
+    rest = args.rest if args.rest is not None else defaults["rest"]
+    kw: dict[str, Any] = {"n_gaussians": args.gaussians, "n_asym": args.asym, "rho0": rho0,
+                          "random_state": args.seed, "axis_weights": weights, "rest_at_target": rest}
     if args.max_iter is not None:
         kw["max_iter"] = args.max_iter
     try:
@@ -176,6 +190,7 @@ def fit_summary(model: Any, prep: Any, output: str, wall: float, final_distances
         "n_asym": model.n_asym,
         "rho0": model.rho0,
         "axis_weights": model.metadata.get("fit_options", {}).get("axis_weights"),
+        "rest_at_target": model.metadata.get("fit_options", {}).get("rest_at_target"),
         "J_gmr_alone": r.objective_gmr,
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
@@ -200,7 +215,7 @@ def _print_fit_summary(s: dict[str, Any], out: TextIO) -> None:
         out.write(f"  {d['label']:<14s} {d['points']:6d} ({d['raw_points']:6d}) {d['duration_s']:8.1f} s"
                   f"   {d['end_correction_m']:6.2f} m{hc:<10s}   {d['rollout_final_distance_m']:8.2f} m from the target\n")
     out.write(f"K = {s['n_gaussians']} Gaussians, L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
-              f"axis weights {s['axis_weights']}\n")
+              f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     out.write(f"J (internal units): GMR alone {s['J_gmr_alone']:.5g}, warm start {s['J_warm_start']:.5g}, "
               f"final {s['J_final']:.5g}\n")
     out.write(f"Ipopt: {s['ipopt_status']} after {s['ipopt_iterations']} iterations, fit {s['fit_time_s']:.1f} s "
@@ -319,7 +334,8 @@ def cmd_simulate(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     engine_off = _interval(args.engine_off, "--engine-off") if args.engine_off else None
     try:
         dist = Disturbance(current=(current[0], current[1]), current_amplitude=args.current_variation,
-                           current_period=args.current_period, engine_off=engine_off)
+                           current_period=args.current_period, engine_off=engine_off,
+                           compensated=args.compensate_current)
     except ValueError as e:
         raise UsageError(str(e)) from e
     if args.dt <= 0:
@@ -505,7 +521,9 @@ def cmd_demo(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            model, prep = fit_log(log, PrepOptions(state="xy"), FitOptions(n_gaussians=5, n_asym=1, rho0=0.1), progress)
+            d = STATE_DEFAULTS["position"]
+            model, prep = fit_log(log, PrepOptions(state="xy"),
+                                  FitOptions(n_gaussians=5, n_asym=1, rho0=d["rho0"], rest_at_target=d["rest"]), progress)
         finally:
             progress.done()
     distances = _check_rollouts(model, prep.demos)
@@ -544,7 +562,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="xy: east/north; xyh: + heading; polar: distance + heading (default: xy)")
     p.add_argument("--gaussians", type=int, default=5, metavar="K", help="number of Gaussians (default: 5)")
     p.add_argument("--asym", type=int, default=1, metavar="L", help="asymmetric terms of the Lyapunov function (default: 1)")
-    p.add_argument("--rho0", type=float, default=0.1, help="Sontag's rho0 in (0, 1) (default: 0.1)")
+    p.add_argument("--rho0", type=float, default=None,
+                   help="Sontag's rho0 in (0, 1) (default: 0.3 for --state xy, 0.1 with a heading)")
+    p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
+                   help="constrain the learned field to rest at the target, v_gmr(0) = 0 "
+                        "(default: on for --state xy, off with a heading)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the GMM warm start (default: 0)")
     p.add_argument("--max-iter", type=int, default=None, help="Ipopt iteration limit per stage")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -573,6 +595,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--current-variation", type=float, default=0.0, help="relative amplitude of a slow variation of the current")
     p.add_argument("--current-period", type=float, default=300.0, help="period of that variation in s (default: 300)")
     p.add_argument("--engine-off", metavar="T0:T1", help="guidance off (drift) between T0 and T1 seconds")
+    p.add_argument("--compensate-current", action="store_true",
+                   help="the vessel tracks the guidance over ground: the current acts only while the guidance is off")
     p.add_argument("--tolerance", type=float, default=None, help="settling radius in m (default: 1 %% of the start distance)")
     p.add_argument("-o", "--output", required=True, help="trajectory CSV to write")
     p.add_argument("--force", action="store_true")
@@ -625,8 +649,14 @@ def main(argv: Sequence[str] | None = None, *, stdout: TextIO | None = None, std
 
     out = stdout or sys.stdout
     err = stderr or sys.stderr
+    import contextlib
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            args = parser.parse_args(argv)
+    except SystemExit as exit_:  # --help, --version, or a usage error (already printed)
+        return int(exit_.code or 0)
     try:
         return int(args.run(args, out, err))
     except (UsageError, InputError, ModelFileError, DemonstrationError, ExportError, GeoError, FileExistsError) as e:

@@ -97,6 +97,7 @@ class GuidanceModel:
                 "random_state": options.random_state,
                 "hessian": options.hessian,
                 "axis_weights": options.axis_weights,
+                "rest_at_target": options.rest_at_target,
             }
         }
         return cls(fitted.gmm, fitted.p0, fitted.p_asym, fitted.mu_asym, fitted.scaling, fitted.rho0, meta, result)

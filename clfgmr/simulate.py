@@ -4,7 +4,9 @@ The vessel follows the guidance over ground, and the water moves it: with a curr
 (east, north, m/s) the position part of the state obeys ``dx/dt = f(x) + c(t)`` while the
 guidance is on, and ``dx/dt = c(t)`` (drift; heading held) while it is off. Integrated with
 classical RK4 at a fixed step. A constant current shifts the closed loop's rest point to where
-``f(x) = -c``: the report says how far from the target each run settles.
+``f(x) = -c``: the report says how far from the target each run settles. With
+``compensated=True`` the vessel's own speed loop tracks the guidance over ground (the usual
+GNSS-based set-up), so the current only acts during the engine-off interval.
 """
 
 from __future__ import annotations
@@ -35,13 +37,19 @@ class Disturbance:
     current_period : float
         Period of that variation in seconds.
     engine_off : (t0, t1) or None
-        Guidance off (drift with the current) for ``t0 <= t < t1`` seconds.
+        Guidance off (drift with the current) for ``t0 <= t < t1`` seconds (the mode is held
+        over each integration step, from the step's start time).
+    compensated : bool
+        The vessel's speed controller tracks the guidance velocity *over ground* (GNSS-based),
+        so the current only moves the vessel while the guidance is off. Default False: the
+        current adds to the commanded velocity all the time.
     """
 
     current: tuple[float, float] = (0.0, 0.0)
     current_amplitude: float = 0.0
     current_period: float = 300.0
     engine_off: tuple[float, float] | None = None
+    compensated: bool = False
 
     def __post_init__(self) -> None:
         if len(self.current) != 2 or not all(math.isfinite(c) for c in self.current):
@@ -133,9 +141,9 @@ def simulate(
     pos = _position_index(model) if dist_fn.any else None
     n_steps = int(math.ceil(duration / dt - 1e-9))
 
-    def rhs(t: float, s: FloatArray) -> FloatArray:
-        out = model.velocity(s) if dist_fn.guidance_on(t) else np.zeros_like(s)
-        if pos is not None:
+    def rhs(t: float, s: FloatArray, on: bool) -> FloatArray:
+        out = model.velocity(s) if on else np.zeros_like(s)
+        if pos is not None and not (on and dist_fn.compensated):
             out = out.copy()
             out[pos] += dist_fn.current_at(t)
         return out
@@ -147,10 +155,11 @@ def simulate(
     for k in range(n_steps):
         t = times[k]
         s = states[k]
-        k1 = rhs(t, s)
-        k2 = rhs(t + dt / 2, s + dt / 2 * k1)
-        k3 = rhs(t + dt / 2, s + dt / 2 * k2)
-        k4 = rhs(t + dt, s + dt * k3)
+        mode = bool(on[k])
+        k1 = rhs(t, s, mode)
+        k2 = rhs(t + dt / 2, s + dt / 2 * k1, mode)
+        k3 = rhs(t + dt / 2, s + dt / 2 * k2, mode)
+        k4 = rhs(t + dt, s + dt * k3, mode)
         states[k + 1] = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     if model.metadata.get("state") == "polar":
         distance = np.abs(states[:, 0])

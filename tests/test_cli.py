@@ -1,0 +1,153 @@
+"""The command line end to end: fit, simulate, evaluate, plot, export-c and demo."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from clfgmr import load_model
+from clfgmr.cli import main
+from clfgmr.problems.port import example_path
+
+
+def run_cli(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    code = main([str(a) for a in argv], stdout=out, stderr=err)
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory):
+    """The bundled log thinned to 1 Hz (about 380 rows per run): fast fits."""
+    src = example_path("entry").read_text().splitlines()
+    path = tmp_path_factory.mktemp("log") / "small.csv"
+    path.write_text("\n".join([src[0]] + src[1::10]) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def small_model(small_log, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "m.json"
+    code, stdout, err = run_cli("fit", small_log, "-o", out, "--json")
+    assert code == 0, err
+    return out, json.loads(stdout)
+
+
+def test_fit_writes_a_model_and_a_summary(small_model):
+    path, summary = small_model
+    model = load_model(path)
+    assert summary["model_sha256"] == model.content_hash
+    assert summary["frame"]["crs"] == "EPSG:25830"
+    assert [d["label"] for d in summary["demos"]] == ["run1", "run2", "run3"]
+    assert summary["J_final"] <= summary["J_warm_start"]
+    assert all(d["end_correction_m"] < 10 for d in summary["demos"])
+    assert all(d["rollout_final_distance_m"] < 5.0 for d in summary["demos"])
+    assert model.metadata["frame"]["crs"] == "EPSG:25830"
+    assert model.metadata["sources"][0]["sha256"]
+
+
+def test_fit_text_summary(small_log, tmp_path):
+    code, out, err = run_cli("fit", small_log, "-o", tmp_path / "m.json", "--gaussians", "4")
+    assert code == 0, err
+    for needle in ("run1", "end correction", "K = 4 Gaussians", "J (internal units)", "Ipopt:", "model written to"):
+        assert needle in out
+
+
+def test_simulate_from_demos_with_current_and_engine_off(small_model, small_log, tmp_path):
+    path, _ = small_model
+    traj = tmp_path / "traj.csv"
+    code, out, err = run_cli("simulate", path, "--from-demos", small_log, "--current", "0.1,-0.05",
+                             "--engine-off", "60:80", "--compensate-current", "--dt", "1.0", "-o", traj, "--json")
+    assert code == 0, err
+    report = json.loads(out)
+    assert [r["run"] for r in report["runs"]] == ["run1", "run2", "run3"]
+    rows = list(csv.DictReader(traj.open()))
+    assert set(rows[0]) == {"demo", "t", "x", "y", "guidance_on", "lat", "lon"}
+    off = [r for r in rows if r["demo"] == "run1" and r["guidance_on"] == "0"]
+    assert off and 60 <= float(off[0]["t"]) < 61 and float(off[-1]["t"]) < 90
+    lat = np.array([float(r["lat"]) for r in rows])
+    assert np.all(np.abs(lat - 35.89) < 0.02)
+    for r in report["runs"]:
+        assert r["final_distance_m"] < 5.0
+    # from a lat/lon start, and refusing to overwrite
+    code, out, err = run_cli("simulate", path, "--start", "35.897,-5.307", "--duration", "600", "-o", traj)
+    assert code == 2 and "already exists" in err
+    code, out, err = run_cli("simulate", path, "--start", "35.897,-5.307", "--duration", "900", "-o", tmp_path / "t2.csv")
+    assert code == 0, err
+    assert "ends" in out
+
+
+def test_evaluate_json_and_text(small_model, small_log):
+    path, _ = small_model
+    code, out, err = run_cli("evaluate", path, small_log, "--json", "--starts", "100")
+    assert code == 0, err
+    rep = json.loads(out)
+    assert len(rep["demos"]) == 3
+    for d in rep["demos"]:
+        assert d["sea"] > 0 and d["sea_km2"] == pytest.approx(d["sea"] / 1e6)
+        assert d["vrms"] > 0 and d["dtw"] > 0
+    assert 0 <= rep["convergence"]["fraction"] <= 1 and rep["convergence"]["n_starts"] == 100
+    code, out, err = run_cli("evaluate", path, small_log, "--starts", "50")
+    assert code == 0 and "SEA" in out and "random starts" in out
+
+
+def test_plot_and_export_c(small_model, small_log, tmp_path):
+    path, _ = small_model
+    fig = tmp_path / "fig.png"
+    code, out, err = run_cli("plot", path, "--demos", small_log, "-o", fig)
+    assert code == 0, err
+    assert fig.read_bytes()[:4] == b"\x89PNG" and fig.stat().st_size > 20_000
+    code, out, err = run_cli("plot", path, "--kind", "heading", "--demos", small_log, "-o", tmp_path / "h.png")
+    assert code == 2 and "heading" in err
+    code, out, err = run_cli("export-c", path, "-o", tmp_path / "c", "--name", "harbour")
+    assert code == 0, err
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert manifest["model_sha256"] == load_model(path).content_hash
+    header = (tmp_path / "c" / "harbour.h").read_text()
+    assert "EPSG:25830" in header and "#define harbour_NX 2" in header
+    code, out, err = run_cli("export-c", path, "-o", tmp_path / "c", "--name", "harbour")
+    assert code == 2 and "would overwrite" in err
+
+
+def test_bad_model_file(tmp_path, small_log):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    for argv in (("evaluate", bad, small_log), ("export-c", bad, "-o", tmp_path / "x"), ("plot", bad, "-o", tmp_path / "p.png")):
+        code, out, err = run_cli(*argv)
+        assert code == 2 and "not valid JSON" in err and "Traceback" not in err
+
+
+def test_python_dash_m_and_console_script_agree():
+    proc = subprocess.run([sys.executable, "-m", "clfgmr", "--help"], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0
+    for cmd in ("fit", "simulate", "evaluate", "plot", "export-c", "demo"):
+        assert cmd in proc.stdout
+
+
+@pytest.mark.parametrize("state", ["xy", "xyh"])
+def test_full_size_log_rollouts_end_near_the_target(state, tmp_path):
+    """The acceptance case: the bundled log (lat/lon + heading, 3 runs of ~3600-4000 points,
+    GNSS noise, current): rollouts from every demo's start end within a few metres."""
+    code, out, err = run_cli("fit", example_path("entry"), "-o", tmp_path / "m.json", "--state", state, "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    assert all(d["points"] > 3000 for d in summary["demos"])
+    assert all(d["rollout_final_distance_m"] < 3.0 for d in summary["demos"]), summary["demos"]
+
+
+def test_demo_command(tmp_path):
+    folder = tmp_path / "demo"
+    code, out, err = run_cli("demo", "-o", folder)
+    assert code == 0, err
+    assert (folder / "model.json").exists() and (folder / "overview.png").stat().st_size > 50_000
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["evaluation"]["convergence"]["n_starts"] == 300
+    assert "SIMULATED" in out
+    code, out, err = run_cli("demo", "-o", folder)
+    assert code == 2 and "--force" in err

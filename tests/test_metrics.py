@@ -1,0 +1,84 @@
+"""Metrics on hand-computed cases, DTW against a brute-force reference, convergence checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clfgmr.metrics import (
+    convergence_from_random_starts,
+    dtw_distance,
+    evaluate_demos,
+    quadrilateral_areas,
+    swept_error_area,
+    velocity_rms,
+)
+from clfgmr.problems import toy
+
+
+def test_sea_of_two_parallel_lines_is_length_times_offset():
+    t = np.linspace(0, 3.0, 31)
+    demo = np.column_stack([t, np.zeros_like(t)])
+    repro = np.column_stack([t, np.full_like(t, 0.4)])
+    assert swept_error_area(demo, repro) == pytest.approx(3.0 * 0.4, rel=1e-12)
+
+
+def test_sea_of_identical_curves_is_zero():
+    t = np.linspace(0, 1, 50)
+    c = np.column_stack([np.cos(3 * t), np.sin(2 * t)])
+    assert swept_error_area(c, c) == 0.0
+
+
+def test_sea_of_a_crossing_pair_adds_the_two_triangles():
+    """Demo (0,0)->(2,0), reproduction (0,1)->(2,-1): the quadrilateral is a bow tie with two
+    triangles of area 1/2 each (the shoelace formula would give 0)."""
+    demo = np.array([[0.0, 0.0], [2.0, 0.0]])
+    repro = np.array([[0.0, 1.0], [2.0, -1.0]])
+    assert swept_error_area(demo, repro) == pytest.approx(1.0, rel=1e-12)
+    # the other kind of bow tie: the rungs cross (reproduction runs backwards)
+    areas = quadrilateral_areas([[0, 0]], [[2, 0]], [[0, 1]], [[2, 1]])
+    assert areas[0] == pytest.approx(1.0)
+    # a concave (simple) quadrilateral keeps its shoelace area
+    concave = quadrilateral_areas([[0, 0]], [[4, 0]], [[2, 1]], [[2, 3]])
+    assert concave[0] == pytest.approx(0.5 * abs(0 * 0 - 4 * 0 + 4 * 1 - 2 * 0 + 2 * 3 - 2 * 1 + 2 * 0 - 0 * 3))
+
+
+def _dtw_reference(a, b):
+    n, m = len(a), len(b)
+    d = np.full((n + 1, m + 1), np.inf)
+    d[0, 0] = 0.0
+    for i in range(1, n + 1):
+        for j in range(1, m + 1):
+            c = np.linalg.norm(a[i - 1] - b[j - 1])
+            d[i, j] = c + min(d[i - 1, j], d[i, j - 1], d[i - 1, j - 1])
+    return d[n, m]
+
+
+def test_dtw_against_brute_force_and_known_values():
+    rng = np.random.default_rng(0)
+    for n, m in [(1, 1), (5, 9), (17, 12), (30, 30)]:
+        a, b = rng.normal(size=(n, 2)), rng.normal(size=(m, 2))
+        assert dtw_distance(a, b) == pytest.approx(_dtw_reference(a, b), rel=1e-12)
+    line = np.array([[0.0, 0], [1, 0], [2, 0]])
+    stretched = np.array([[0.0, 0], [1, 0], [1, 0], [2, 0]])
+    assert dtw_distance(line, stretched) == 0.0
+    assert dtw_distance(line, line + [0, 0.5]) == pytest.approx(1.5)
+
+
+def test_vrms_is_zero_on_exact_demonstrations_and_evaluate_demos():
+    model = toy.planted_model()
+    demos = toy.planted_demos(model)
+    assert velocity_rms(model, demos) < 1e-12
+    scores = evaluate_demos(model, demos)
+    for s in scores:
+        # the demos are rollouts of the model itself: reproduction = demo
+        assert s.sea < 1e-9 and s.dtw < 1e-6 and s.vrms < 1e-12
+        assert s.final_distance_5x <= s.final_distance
+
+
+def test_random_start_convergence_of_a_known_stable_model():
+    demos, a_mat = toy.linear_spiral()
+    model = toy.linear_spiral_model(a_mat)
+    report = convergence_from_random_starts(model, demos, n_starts=1000, horizon_factor=5.0)
+    assert report.n_starts == 1000 and report.fraction == 1.0
+    assert report.worst_distance <= report.tolerance

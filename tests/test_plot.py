@@ -1,0 +1,59 @@
+"""Figures are produced, non-empty, in the format of the extension, without pyplot."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+from clfgmr.plot import FIGURE_KINDS, figure, save_figure
+from clfgmr.problems import toy
+
+
+@pytest.fixture(scope="module")
+def model_and_demos():
+    model = toy.planted_model()
+    meta = {"state": "xy", "state_names": ["east", "north"], "state_units": ["m", "m"]}
+    return dataclasses.replace(model, metadata=meta), toy.planted_demos(model, n_samples=60)
+
+
+@pytest.mark.parametrize("kind", [k for k in FIGURE_KINDS if k != "heading"])
+def test_every_figure_is_written(model_and_demos, kind, tmp_path):
+    model, demos = model_and_demos
+    path = save_figure(figure(kind, model, demos), tmp_path / f"{kind}.png", dpi=40)
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_heading_figure_for_a_3d_model(tmp_path):
+    model = toy.random_model(3, 3, 1, seed=1)
+    model = dataclasses.replace(model, metadata={"state": "xyh", "state_names": ["east", "north", "heading"],
+                                                 "state_units": ["m", "m", "rad"]})
+    import numpy as np
+
+    from clfgmr import Demonstrations
+
+    starts = np.array([[20.0, 10.0, 0.3], [15.0, -12.0, -0.2]])
+    traj = model.rollout(starts, 0.05, 80)
+    demos = Demonstrations.from_arrays(list(traj), dt=0.05)
+    assert save_figure(figure("heading", model, demos), tmp_path / "h.svg").read_text().lstrip().startswith("<?xml")
+    assert save_figure(figure("overview", model, demos), tmp_path / "o.pdf").read_bytes()[:4] == b"%PDF"
+
+
+def test_bad_requests(model_and_demos, tmp_path):
+    model, demos = model_and_demos
+    with pytest.raises(ValueError, match="needs demonstrations"):
+        figure("sea", model, None)
+    with pytest.raises(ValueError, match="unsupported"):
+        save_figure(figure("field", model, None), tmp_path / "f.jpg")
+    with pytest.raises(ValueError, match="heading"):
+        figure("heading", model, demos)
+
+
+def test_plotting_never_imports_pyplot():
+    code = ("import dataclasses; from clfgmr.problems import toy; from clfgmr.plot import figure; import sys;"
+            "m = toy.planted_model(); figure('field', m, toy.planted_demos(m, n_samples=30));"
+            "sys.exit(1 if 'matplotlib.pyplot' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -1,0 +1,105 @@
+"""Preprocessing of vessel logs against planted answers, and the bundled example's generator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import trapezoid
+
+from clfgmr.io import InputError, LogTrack, VesselLog, read_log
+from clfgmr.vessel import PrepOptions, prepare_log
+
+
+def _xy_log(tracks):
+    return VesselLog(tuple(tracks), (("planted.csv", "0" * 64),))
+
+
+def _track(label, t, x, y, heading=None):
+    n = len(t)
+    return LogTrack(label, "planted.csv", np.arange(2, n + 2), np.asarray(t, float), x=np.asarray(x, float),
+                    y=np.asarray(y, float), heading_deg=None if heading is None else np.asarray(heading, float))
+
+
+def test_quadratic_tracks_give_exact_velocities_and_end_at_the_target():
+    """Savitzky-Golay (cubic) reproduces polynomials of degree <= 3 exactly: for tracks that end
+    at the given target the velocities are exact and no correction is needed."""
+    t = np.arange(0, 60.0, 0.2)
+    tracks = []
+    for k, (a, b) in enumerate([(3.0, -1.0), (2.0, 1.5)]):
+        s = t[-1] - t
+        tracks.append(_track(f"d{k}", t, 100 + a * s + 0.01 * s**2, 50 + b * s, ))
+    prep = prepare_log(_xy_log(tracks), PrepOptions(state="xy", target_xy=(100.0, 50.0), window_s=2.0))
+    for (p, v), (a, b) in zip(zip(prep.demos.positions, prep.demos.velocities), [(3.0, -1.0), (2.0, 1.5)]):
+        s = t[-1] - t
+        np.testing.assert_allclose(p, np.column_stack([a * s + 0.01 * s**2, b * s]), atol=1e-9)
+        np.testing.assert_allclose(v, np.column_stack([-a - 0.02 * s, np.full_like(s, -b)]), atol=1e-9)
+    assert all(c < 1e-9 for c in prep.corrections_m.values())
+    assert prep.target_xy == (100.0, 50.0) and prep.frame is None
+
+
+def test_end_point_correction_is_smooth_reported_and_local():
+    t = np.arange(0, 100.0, 0.5)
+    x = 200.0 * (1 - t / t[-1])
+    tracks = [_track("a", t, x, np.zeros_like(t)), _track("b", t, x, np.full_like(t, 6.0))]
+    prep = prepare_log(_xy_log(tracks), PrepOptions(state="xy", target_xy=(0.0, 0.0), blend_s=20.0))
+    assert prep.corrections_m["a"] == pytest.approx(0.0, abs=1e-9)
+    assert prep.corrections_m["b"] == pytest.approx(6.0, rel=1e-9)
+    pb = prep.demos.positions[1]
+    np.testing.assert_allclose(pb[-1], [0.0, 0.0], atol=1e-12)
+    early = prep.demos.times[1] < 80.0 - 1e-9
+    np.testing.assert_allclose(pb[early, 1], 6.0)  # untouched before the final 20 s
+    # the velocity carries the blend's derivative: it integrates to the correction
+    vb = prep.demos.velocities[1][:, 1]
+    assert trapezoid(vb, prep.demos.times[1]) == pytest.approx(-6.0, rel=1e-3)
+
+
+def test_large_correction_warns_and_mean_end_target():
+    t = np.arange(0, 50.0, 0.5)
+    s = 1 - t / t[-1]
+    tracks = [_track("a", t, 100 * s, 40 * s), _track("b", t, 100 * s + 30, 40 * s)]
+    prep = prepare_log(_xy_log(tracks), PrepOptions(state="xy"))
+    assert prep.target_xy[0] == pytest.approx(15.0, abs=1e-6)
+    assert prep.corrections_m["a"] == pytest.approx(15.0, rel=1e-6)
+    assert any("corrected by 15.0 m" in w for w in prep.warnings)
+
+
+def test_heading_is_unwrapped_relative_and_continuous():
+    t = np.arange(0, 80.0, 0.5)
+    s = 1 - t / t[-1]
+    heading = (350.0 + 40.0 * t / t[-1]) % 360.0  # crosses north: 350 -> 30 degrees
+    tr = _track("a", t, 50 * s, 20 * s, heading)
+    prep = prepare_log(_xy_log([tr]), PrepOptions(state="xyh", target_xy=(0.0, 0.0, 30.0), window_s=2.0))
+    h = prep.demos.positions[0][:, 2]
+    assert np.max(np.abs(np.diff(h))) < 0.01  # no 2 pi jump
+    assert h[0] == pytest.approx(math.radians(-40.0), abs=1e-6) and h[-1] == 0.0
+    np.testing.assert_allclose(prep.demos.velocities[0][:, 2], math.radians(40.0) / t[-1], rtol=1e-6)
+    polar = prepare_log(_xy_log([tr]), PrepOptions(state="polar", target_xy=(0.0, 0.0, 30.0), window_s=2.0))
+    r = polar.demos.positions[0][:, 0]
+    np.testing.assert_allclose(r, np.hypot(50 * s, 20 * s), atol=1e-9)
+
+
+def test_state_needs_heading_and_target_kinds():
+    t = np.arange(0, 50.0, 0.5)
+    log = _xy_log([_track("a", t, 100 - 2 * t, t)])
+    with pytest.raises(InputError, match="needs a heading"):
+        prepare_log(log, PrepOptions(state="xyh"))
+    with pytest.raises(InputError, match="lat/lon log"):
+        prepare_log(log, PrepOptions(target_latlon=(35.0, -5.0)))
+    with pytest.raises(ValueError, match="not both"):
+        PrepOptions(target_latlon=(35.0, -5.0), target_xy=(1.0, 2.0))
+
+
+def test_bundled_example_is_what_the_generator_writes(tmp_path):
+    """The generator is deterministic: regenerating gives the committed files byte for byte."""
+    from clfgmr.problems.port import example_path
+    from clfgmr.problems.port.generator import generate
+
+    files = generate(tmp_path)
+    for name in ("entry", "engine_off", "metadata"):
+        assert files[name].read_bytes() == example_path(name).read_bytes(), name
+    log = read_log([example_path("entry")])
+    assert [t.label for t in log.tracks] == ["run1", "run2", "run3"]
+    assert all(t.n_samples > 3000 for t in log.tracks)
+    assert "SIMULATED" in example_path("metadata").read_text()
