@@ -11,6 +11,7 @@ Arrays are ``(n_samples, n_dims)``; nothing here prints or plots.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,10 +87,13 @@ def swept_error_area(demo: ArrayLike, reproduction: ArrayLike) -> float:
     return float(np.sum(quadrilateral_areas(x[:-1], x[1:], xh[1:], xh[:-1])))
 
 
-def velocity_rms(model: GuidanceModel, demos: Demonstrations) -> float:
-    """``sqrt(mean_t |v_demo(t) - f(x_demo(t))|^2)`` over every sample (physical units)."""
+def velocity_rms(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop") -> float:
+    """``sqrt(mean_t |v_demo(t) - f(x_demo(t))|^2)`` over every sample (physical units);
+    ``field="gmr"`` scores the GMR field alone."""
     x, v = demos.stacked()
-    err = v - model.velocity(x)
+    if field not in ("closed-loop", "gmr"):
+        raise ValueError(f"field must be 'closed-loop' or 'gmr', got {field!r}")
+    err = v - (model.velocity(x) if field == "closed-loop" else model.gmr_velocity(x))
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
@@ -160,10 +164,13 @@ def _distance(model: GuidanceModel, x: FloatArray) -> FloatArray:
     return np.linalg.norm(x[..., part] if part is not None else x, axis=-1)
 
 
-def evaluate_demos(model: GuidanceModel, demos: Demonstrations) -> list[DemoScore]:
-    """SEA, Vrms, DTW and final distances for every demo (see the module docstring)."""
+def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop") -> list[DemoScore]:
+    """SEA, Vrms, DTW and final distances for every demo (see the module docstring).
+
+    ``field="gmr"`` scores the GMR field alone (a reproduction that diverges gives inf/NaN
+    figures)."""
     part = _position_part(model)
-    long = reproduce(model, demos, horizon=5.0)
+    long = reproduce(model, demos, horizon=5.0, field=field)
     scores = []
     for i, label in enumerate(demos.labels):
         p = demos.positions[i]
@@ -176,7 +183,7 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations) -> list[DemoScor
             label=label,
             n_samples=n,
             sea=sea,
-            vrms=velocity_rms(model, one),
+            vrms=velocity_rms(model, one, field=field),
             dtw=d,
             dtw_per_point=d / n,
             final_distance=float(_distance(model, rep[-1])),
@@ -204,14 +211,19 @@ def convergence_from_random_starts(
     enlarge: float = 0.2,
     tolerance_fraction: float = 0.01,
     horizon_factor: float = 5.0,
-    n_steps: int = 500,
+    n_steps: int | None = None,
     seed: int = 0,
     field: str = "closed-loop",
 ) -> ConvergenceReport:
     """Fraction of uniform random starts in the data's bounding box (enlarged by ``enlarge`` on
     each side, 20 % by default) that end within ``tolerance_fraction`` of the workspace size
-    (bounding-box diagonal) from the target after ``horizon_factor`` x the longest demo duration
-    (``n_steps`` RK4 steps)."""
+    (bounding-box diagonal) from the target after ``horizon_factor`` x the longest demo duration.
+
+    ``n_steps`` RK4 steps (default: a step of twice the demos' shortest sample period, at most
+    20000 steps). The step matters: the closed loop is continuous but steep where Sontag's term
+    switches on, and a step 10x the demos' period trapped RK4 in a discrete-time cycle (LASA
+    CShape: 0 % "converged" with 500 steps, 100 % with 2000).
+    """
     if n_starts < 1:
         raise ValueError(f"n_starts must be >= 1, got {n_starts!r}")
     x, _ = demos.stacked()
@@ -222,6 +234,9 @@ def convergence_from_random_starts(
     starts = centre + rng.uniform(-1, 1, (n_starts, x.shape[1])) * half
     duration = max(float(t[-1] - t[0]) for t in demos.times)
     horizon = horizon_factor * duration
+    if n_steps is None:
+        period = min(float(np.min(np.diff(t))) for t in demos.times)
+        n_steps = int(min(20000, max(100, math.ceil(horizon / (2 * period)))))
     with np.errstate(all="ignore"):
         ends = model.rollout(starts, horizon / n_steps, n_steps, field=field)[:, -1]
     part = _position_part(model)

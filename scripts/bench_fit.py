@@ -46,7 +46,10 @@ def run(case: str, options: FitOptions) -> dict:
         model = fit(demos, options, progress=lambda p: trace.append((p.stage, p.elapsed, p.objective)))
     wall = time.perf_counter() - t0
     r = model.fit_result
-    return {"wall": wall, "J": r.objective, "iterations": r.iterations, "status": r.status, "trace": trace,
+    from clfgmr.metrics import velocity_rms
+
+    return {"wall": wall, "J": r.objective, "vrms": velocity_rms(model, demos),
+            "vrms_gmr": velocity_rms(model, demos, field="gmr"), "iterations": r.iterations, "status": r.status, "trace": trace,
             "J_gmr": r.objective_gmr, "J_warm": r.objective_warm_start, "J_prefit": r.objective_after_clf_prefit,
             "stages": [(s["stage"], s["iterations"], round(s["time"], 2), s["status"]) for s in r.stages]}
 
@@ -68,6 +71,8 @@ def main() -> None:
     ap.add_argument("--max-iter", type=int, default=None)
     ap.add_argument("--stall-tol", type=float, default=None)
     ap.add_argument("--no-prefit", action="store_true")
+    ap.add_argument("--axis-weights", choices=["uniform", "balanced"], default="uniform",
+                    help="FitOptions.axis_weights (J of 'balanced' runs is weighted: compare their Vrms)")
     ap.add_argument("--reference", action="store_true", help="one long run (stall rule off) to get the best J")
     ap.add_argument("--best", type=float, default=None, help="best known J for the 1 %% criterion")
     args = ap.parse_args()
@@ -82,6 +87,7 @@ def main() -> None:
         kw["stall_tol"] = args.stall_tol
     if args.no_prefit:
         kw["clf_prefit"] = False
+    kw["axis_weights"] = args.axis_weights
     if args.reference:
         kw["stall_tol"] = 0.0
         kw.setdefault("max_iter", 3000)
@@ -93,7 +99,7 @@ def main() -> None:
     best = args.best if args.best is not None else min(r["J"] for r in runs)
     for i, r in enumerate(runs):
         t1 = time_to(r["trace"], "joint", 1.01 * best)
-        print(f"run {i}: wall {r['wall']:.2f}s  J {r['J']:.6f}  iterations {r['iterations']}  status {r['status']}  "
+        print(f"run {i}: wall {r['wall']:.2f}s  J {r['J']:.6f}  Vrms {r['vrms']:.4g} (its GMR alone {r['vrms_gmr']:.4g})  iterations {r['iterations']}  status {r['status']}  "
               f"time to J<=1.01*best {'never' if t1 is None else f'{t1:.2f}s'}  stages {r['stages']}")
     print(f"warm start: J(GMR alone) {runs[0]['J_gmr']:.6f}  J(closed loop, P=I) {runs[0]['J_warm']:.6f}  "
           f"after CLF pre-fit {runs[0]['J_prefit']:.6f}")
