@@ -18,9 +18,9 @@ Procedure
    stage the chosen iterate is projected onto them exactly (:func:`_project`).
    The max() terms make ``J`` non-smooth, so Ipopt's own tolerance is rarely met; the fit also
    stops when the lowest ``J`` improved by less than ``stall_tol`` (relative) over the last
-   ``stall_iter`` iterations (checked after a burn-in of ``3 * stall_iter`` iterations; of
-   ``stall_iter`` in the full-data stage that follows a subsampled one). Iterates are compared
-   at their projection onto the equality constraints, so the best one is the one returned.
+   ``stall_iter`` iterations (checked after a burn-in of ``3 * stall_iter`` iterations). Iterates
+   are compared at their projection onto the equality constraints, so the best one is the one
+   returned.
 
 The whole objective is one CasADi MX graph whose operations act on ``(d, N)`` matrices of all
 samples at once; no Python loop over samples grows the graph.
@@ -96,10 +96,10 @@ class FitOptions:
         Ipopt's convergence tolerance.
     stall_tol, stall_iter : float, int
         Stop a stage when the lowest J improved by less than ``stall_tol`` (relative) over the
-        last ``stall_iter`` iterations; checked only after ``3 * stall_iter`` iterations in the
-        CLF pre-fit and the first joint stage, since the first interior-point iterations seldom
-        lower J (after ``stall_iter`` in a later stage, which starts from a converged point).
-        J is measured at the iterate projected onto the equality constraints.
+        last ``stall_iter`` iterations; checked only after ``3 * stall_iter`` iterations of each
+        stage, since the first interior-point iterations seldom lower J (a burn-in of only
+        ``stall_iter`` in the full-data stage made the 3-D benchmark stop at J 0.059 instead of
+        0.027). J is measured at the iterate projected onto the equality constraints.
         ``stall_tol=0`` disables the rule.
     hessian : {"gauss-newton", "exact", "limited-memory"}
         Ipopt's Hessian: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt damping
@@ -301,6 +301,32 @@ def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float
     return ca.Function("clfgmr_objective", [theta], [j_cl, j_gmr], ["theta"], ["J", "J_gmr"])
 
 
+def _sample_jacobian(layout: Layout, x: FloatArray, v: FloatArray, rho0: float, weights: FloatArray | None,
+                     fixed_head: FloatArray | None = None) -> ca.Function:
+    """``theta -> J_r`` laid out ``(d, P N)`` (sample-major blocks of ``(d, P)``), for the
+    Gauss-Newton Hessian.
+
+    One SX function of a single sample, differentiated and ``map``-ped over the data: built in
+    0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279), where the Jacobian of the MX
+    graph of all samples took 13.5 s to build and 0.42 s to evaluate. With ``fixed_head`` the
+    first parameters are constants and ``theta`` holds the rest (the CLF pre-fit).
+    """
+    d = layout.n_dims
+    n_free = layout.size - (0 if fixed_head is None else fixed_head.size)
+    ts = ca.SX.sym("theta", n_free)
+    full = ts if fixed_head is None else ca.vertcat(ca.SX(ca.DM(fixed_head)), ts)
+    xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
+    _, f = _closed_loop(xi, layout.unpack_sym(full), rho0)
+    r = vi - f
+    if weights is not None:
+        r = ca.DM(np.sqrt(weights)) * r
+    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
+    many = one.map(x.shape[0], "serial")
+    th = ca.MX.sym("theta", n_free)
+    return ca.Function("clfgmr_residual_jacobian", [th],
+                       [many(th, ca.DM(np.ascontiguousarray(x.T)), ca.DM(np.ascontiguousarray(v.T)))])
+
+
 def _axis_weights(options: FitOptions, vs: FloatArray) -> FloatArray | None:
     """The loss weights per state component (None = uniform)."""
     d = vs.shape[1]
@@ -318,7 +344,8 @@ def _axis_weights(options: FitOptions, vs: FloatArray) -> FloatArray | None:
 class _GaussNewtonHessian(ca.Callback):
     """Ipopt ``hess_lag`` for ``J = |r|^2 / (2 N)``: ``sigma (J_r^T J_r / N + damping D)``.
 
-    ``J_r`` comes from CasADi's AD of the residual graph; the product is one BLAS call. The
+    ``J_r`` comes from :func:`_sample_jacobian` (evaluated straight into numpy memory); the
+    product is one BLAS call. The
     Gauss-Newton matrix is singular along redundant directions of the parametrisation (the
     mixture's gating has a few), so a Levenberg-Marquardt term ``D = diag(J_r^T J_r / N) +
     1e-6 mean(diag)`` is added. Constraint curvature: the simplex is linear; the scale constraint
@@ -333,6 +360,15 @@ class _GaussNewtonHessian(ca.Callback):
         self.jacobian, self.n_x, self.n_g = jacobian, n_x, n_g
         self.scale, self.damping = 1.0 / n_samples, damping
         self.trace_rows = trace_rows  # entries of R_0: the constraint |R_0|_F^2 = d has Hessian 2 I there
+        # Evaluate the Jacobian straight into numpy memory (Function.buffer): converting the
+        # returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s).
+        self._x = np.zeros(n_x)
+        d = int(jacobian.size1_out(0))
+        # (d, n_x * N) column-major = (N, n_x, d) row-major
+        self._jac = np.zeros((int(jacobian.size2_out(0)) // n_x, n_x, d))
+        self._buffer, self._trigger = jacobian.buffer()
+        self._buffer.set_arg(0, memoryview(self._x))
+        self._buffer.set_res(0, memoryview(self._jac))
         self.construct("clfgmr_gauss_newton", {})
 
     def get_n_in(self) -> int:
@@ -354,8 +390,9 @@ class _GaussNewtonHessian(ca.Callback):
         return ca.Sparsity.upper(self.n_x)
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        jac = np.asarray(self.jacobian(arg[0]))
-        h = (jac.T @ jac) * self.scale
+        self._x[:] = np.asarray(arg[0]).reshape(-1)
+        self._trigger()
+        h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
         diag = np.diag(h).copy()
         h[np.diag_indices_from(h)] += self.damping * (diag + 1e-6 * max(float(diag.mean()), 1e-300))
         h *= float(arg[2])
@@ -466,6 +503,7 @@ def _solve(
     progress: Callable[[FitProgress], None] | None,
     project: Callable[[FloatArray], FloatArray],
     burn_in: int,
+    jacobian: Callable[[], ca.Function],
 ) -> dict[str, Any]:
     g = constraint
     n_g = int(g.shape[0])
@@ -487,8 +525,7 @@ def _solve(
     }
     hessian = None  # the Callback must stay referenced until the solve returns
     if options.hessian == "gauss-newton":
-        jac = ca.Function(f"clfgmr_residual_jacobian_{name}", [theta], [ca.densify(ca.jacobian(resid, theta))])
-        hessian = _GaussNewtonHessian(jac, theta.shape[0], n_g, n_samples, options.gn_damping, trace_rows)
+        hessian = _GaussNewtonHessian(jacobian(), theta.shape[0], n_g, n_samples, options.gn_damping, trace_rows)
         opts["hess_lag"] = hessian
         opts["ipopt.mu_strategy"] = "adaptive"
         # J is O(1e-2) at a warm start; Ipopt's adaptive barrier starts near mu = 1, where the
@@ -718,7 +755,8 @@ def fit(
 
         res = _solve("clf", clf_theta, r_fn(full), xd.shape[0], _scale_constraint(layout, clf_theta, -n_gmr), r0_rows,
                      theta[n_gmr:], lbx[n_gmr:], ubx[n_gmr:], options, 200, start, progress, project_clf,
-                     3 * options.stall_iter)
+                     3 * options.stall_iter,
+                     lambda: _sample_jacobian(layout, xd, vd, options.rho0, weights, fixed_head=gmr_part))
         stages.append(res)
         theta = np.r_[theta[:n_gmr], res["x"]]
     # Priors and trace(P0) = d are projected before the joint stages; v_gmr(0) = 0 is left to
@@ -738,7 +776,8 @@ def fit(
         r_sym = residual(layout, sym, xd, vd, options.rho0, weights)
         res = _solve(stage, sym, r_sym, xd.shape[0], constraints, r0_rows, theta, lbx, ubx, options, options.max_iter,
                      start, progress, lambda x: _project(layout, x, options.rest_at_target),
-                     3 * options.stall_iter if i == 0 else options.stall_iter)
+                     3 * options.stall_iter,
+                     lambda xd=xd, vd=vd: _sample_jacobian(layout, xd, vd, options.rho0, weights))
         stages.append(res)
         theta = _project(layout, res["x"], options.rest_at_target)
 

@@ -127,7 +127,7 @@ class Layout:
 
     # -- symbolic -----------------------------------------------------------------------------
     def unpack_sym(self, theta: ca.MX) -> dict[str, list[ca.MX] | ca.MX]:
-        """Symbolic views: lists of (d, d) / (d, 1) MX matrices (row-major like numpy)."""
+        """Symbolic views: lists of (d, d) / (d, 1) matrices of theta's type, MX or SX (row-major like numpy)."""
         d, k, l, t = self.n_dims, self.n_gaussians, self.n_asym, self.n_tri
         sl = self.slices()
         rows, cols = self.tri_indices()
@@ -138,7 +138,7 @@ class Layout:
 
         def tri(name: str, i: int) -> ca.MX:
             v = block(name, i, t)
-            entries = [[ca.MX(0) for _ in range(d)] for _ in range(d)]
+            entries = [[type(theta)(0) for _ in range(d)] for _ in range(d)]
             for j, (r, c) in enumerate(zip(rows, cols)):
                 entries[r][c] = v[j]
             return ca.vertcat(*[ca.horzcat(*row) for row in entries])
