@@ -151,3 +151,17 @@ def test_demo_command(tmp_path):
     assert "SIMULATED" in out
     code, out, err = run_cli("demo", "-o", folder)
     assert code == 2 and "--force" in err
+
+
+def test_solver_failure_exits_3_and_writes_nothing(small_log, tmp_path, monkeypatch):
+    import clfgmr.vessel
+    from clfgmr import FitError
+
+    def failing(*args, **kwargs):
+        raise FitError("Ipopt failed: restoration phase failed", "Restoration_Failed")
+
+    monkeypatch.setattr(clfgmr.vessel, "fit_log", failing)
+    out = tmp_path / "m.json"
+    code, stdout, err = run_cli("fit", small_log, "-o", out, "--quiet")
+    assert code == 3 and "Restoration_Failed" in err and "Traceback" not in err
+    assert not out.exists()
