@@ -150,7 +150,7 @@ def simulate(
 
     states = np.zeros((n_steps + 1, model.n_dims))
     states[0] = x
-    times = dt * np.arange(n_steps + 1)
+    times: FloatArray = dt * np.arange(n_steps + 1, dtype=float)
     on = np.array([dist_fn.guidance_on(t) for t in times])
     for k in range(n_steps):
         t = times[k]

@@ -217,11 +217,11 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
             assert heading is not None
             channels.append(np.interp(t_u, tr.t, heading))
         raw = np.column_stack(channels)
-        w = _odd_window(opts.window_s, dt, t_u.size)
-        windows.append(w)
-        order = min(3, w - 2)
-        value = savgol_filter(raw, w, order, axis=0, mode="interp")
-        rate = savgol_filter(raw, w, order, deriv=1, delta=dt, axis=0, mode="interp")
+        win = _odd_window(opts.window_s, dt, t_u.size)
+        windows.append(win)
+        order = min(3, win - 2)
+        value = savgol_filter(raw, win, order, axis=0, mode="interp")
+        rate = savgol_filter(raw, win, order, deriv=1, delta=dt, axis=0, mode="interp")
         smoothed.append((tr, t_u, value, rate))
 
     # 4. target
