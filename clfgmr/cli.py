@@ -22,13 +22,13 @@ import numpy as np
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
-#: Fit defaults of ``clfgmr fit`` by state (measured on the bundled harbour log, see
-#: docs/usage.md): for east/north states the demos end at rest at the berth, and
-#: ``v_gmr(0) = 0`` with rho0 = 0.3 made every one of 200 random starts converge exactly
-#: (rho0 = 0.1 without it: 66 %, the rest sliding slowly); with a heading the paper's
-#: rho0 = 0.1 without the constraint reproduced the demos far better (SEA, final distance).
+#: Fit defaults of ``clfgmr fit`` by state: the paper's rho0 = 0.1 without the rest constraint
+#: for all; loss weights balanced when the state has a heading (its internal rate is ~50x the
+#: position rates on the bundled log). Measured on that log (xy, 200 random starts, integrated
+#: at twice the data period): rho0 0.1 / no rest: 100 % converge, SEA 3496/2292/4035 m²;
+#: rho0 0.3 / rest: 100 %, SEA 3761/2266/4446 m².
 STATE_DEFAULTS: dict[str, dict[str, Any]] = {
-    "position": {"rho0": 0.3, "rest": True, "weights": "uniform"},
+    "position": {"rho0": 0.1, "rest": False, "weights": "uniform"},
     "heading": {"rho0": 0.1, "rest": False, "weights": "balanced"},
 }
 
@@ -338,6 +338,11 @@ def cmd_simulate(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                            compensated=args.compensate_current)
     except ValueError as e:
         raise UsageError(str(e)) from e
+    if args.dt is None:
+        # RK4 at a step much longer than the data's can get trapped in a discrete-time cycle
+        # where Sontag's term switches on (measured on LASA CShape; see docs/benchmarks.md)
+        period = (model.metadata.get("preprocessing") or {}).get("dt")
+        args.dt = 2.0 * float(period) if period else 0.5
     if args.dt <= 0:
         raise UsageError(f"--dt must be > 0, got {args.dt}")
     try:
@@ -563,10 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gaussians", type=int, default=5, metavar="K", help="number of Gaussians (default: 5)")
     p.add_argument("--asym", type=int, default=1, metavar="L", help="asymmetric terms of the Lyapunov function (default: 1)")
     p.add_argument("--rho0", type=float, default=None,
-                   help="Sontag's rho0 in (0, 1) (default: 0.3 for --state xy, 0.1 with a heading)")
+                   help="Sontag's rho0 in (0, 1) (default: 0.1)")
     p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
-                   help="constrain the learned field to rest at the target, v_gmr(0) = 0 "
-                        "(default: on for --state xy, off with a heading)")
+                   help="constrain the learned field to rest at the target, v_gmr(0) = 0 (default: off)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the GMM warm start (default: 0)")
     p.add_argument("--max-iter", type=int, default=None, help="Ipopt iteration limit per stage")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -590,7 +594,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--start-xy", metavar="X,Y[,HDG]", help="in the log's x/y (or projected) frame")
     g.add_argument("--from-demos", metavar="DEMOS.csv", help="one run per demo, from its first sample")
     p.add_argument("--duration", type=float, default=None, help="seconds (default with --from-demos: 2x each demo)")
-    p.add_argument("--dt", type=float, default=0.5, help="integration step in s (default: 0.5)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="integration step in s (default: twice the model's data period, else 0.5)")
     p.add_argument("--current", metavar="EAST,NORTH", help="current in m/s")
     p.add_argument("--current-variation", type=float, default=0.0, help="relative amplitude of a slow variation of the current")
     p.add_argument("--current-period", type=float, default=300.0, help="period of that variation in s (default: 300)")
