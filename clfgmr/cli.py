@@ -157,16 +157,9 @@ def _prep_options(args: argparse.Namespace) -> Any:
 
 def _check_rollouts(model: Any, demos: Any) -> list[float]:
     """Distance to the target after 2x each demo's duration, from each demo's start."""
-    from .metrics import reproduce
+    from .metrics import distance_to_target, reproduce
 
-    out = []
-    for r in reproduce(model, demos, horizon=2.0):
-        end = r[-1]
-        if model.metadata.get("state") == "polar":
-            out.append(float(abs(end[0])))
-        else:
-            out.append(float(np.linalg.norm(end[:2])))
-    return out
+    return [float(distance_to_target(model, r[-1])) for r in reproduce(model, demos, horizon=2.0)]
 
 
 def fit_summary(model: Any, prep: Any, output: str, wall: float, final_distances: list[float]) -> dict[str, Any]:
@@ -223,15 +216,14 @@ def _print_fit_summary(s: dict[str, Any], out: TextIO) -> None:
     out.write(f"model written to {s['model']} (sha256 {s['model_sha256'][:16]}...)\n")
 
 
-def cmd_fit(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .io import check_writable, read_log
+def _fit_and_save(log: Any, prep_opts: Any, fit_opts: Any, output: Path, force: bool, err: TextIO,
+                  show_progress: bool, quiet: bool) -> tuple[Any, Any, dict[str, Any]]:
+    """Fit ``log``, check rollouts from the demo starts, save the model; returns (model,
+    prepared log, summary). Warnings (e.g. large end-point corrections) go into the summary and,
+    unless ``quiet``, to ``err``: they do not stop the fit."""
     from .vessel import fit_log
 
-    check_writable(args.output, args.force)
-    prep_opts = _prep_options(args)
-    fit_opts = _fit_options(args, prep_opts.state)
-    log = read_log(args.demos, _columns(args))
-    progress = _Progress(err, enabled=not (args.quiet or args.json))
+    progress = _Progress(err, enabled=show_progress)
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -240,12 +232,24 @@ def cmd_fit(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         finally:
             progress.done()
     distances = _check_rollouts(model, prep.demos)
-    model.save(args.output, force=args.force)
-    summary = fit_summary(model, prep, str(args.output), time.perf_counter() - t0, distances)
+    model.save(output, force=force)
+    summary = fit_summary(model, prep, str(output), time.perf_counter() - t0, distances)
     summary["warnings"] += [str(w.message) for w in caught]
-    if not args.quiet:
+    if not quiet:
         for w in summary["warnings"]:
             err.write(f"clfgmr: warning: {w}\n")
+    return model, prep, summary
+
+
+def cmd_fit(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    from .io import check_writable, read_log
+
+    check_writable(args.output, args.force)
+    prep_opts = _prep_options(args)
+    fit_opts = _fit_options(args, prep_opts.state)
+    log = read_log(args.demos, _columns(args))
+    _, _, summary = _fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
+                                  show_progress=not (args.quiet or args.json), quiet=args.quiet)
     if args.json:
         out.write(json.dumps(summary, indent=1) + "\n")
     elif not args.quiet:
@@ -504,7 +508,7 @@ def cmd_demo(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .io import check_writable, read_log
     from .plot import overview_figure, save_figure
     from .problems.port import example_path
-    from .vessel import PrepOptions, fit_log
+    from .vessel import PrepOptions
 
     folder = Path(args.output)
     if folder.exists() and not folder.is_dir():
@@ -520,21 +524,11 @@ def cmd_demo(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if not args.quiet:
         out.write(f"clfgmr demo: fitting the bundled SIMULATED harbour-entry log {source.name} "
                   "(3 pilot runs of a 10 m boat, lat/lon + heading, 10 Hz)\n")
-    progress = _Progress(err, enabled=not args.quiet)
     t0 = time.perf_counter()
-    log = read_log([source])
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            d = STATE_DEFAULTS["position"]
-            model, prep = fit_log(log, PrepOptions(state="xy"),
-                                  FitOptions(n_gaussians=5, n_asym=1, rho0=d["rho0"], rest_at_target=d["rest"]), progress)
-        finally:
-            progress.done()
-    distances = _check_rollouts(model, prep.demos)
-    model.save(files["model"], force=True)
-    summary = fit_summary(model, prep, str(files["model"]), time.perf_counter() - t0, distances)
-    summary["warnings"] += [str(w.message) for w in caught]
+    d = STATE_DEFAULTS["position"]
+    fit_opts = FitOptions(n_gaussians=5, n_asym=1, rho0=d["rho0"], rest_at_target=d["rest"])
+    model, prep, summary = _fit_and_save(read_log([source]), PrepOptions(state="xy"), fit_opts, files["model"], True,
+                                         err, show_progress=not args.quiet, quiet=args.quiet)
     summary["evaluation"] = evaluation(model, prep.demos, 300, True)
     files["summary"].write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
     fig = overview_figure(model, prep.demos, title="clfgmr demo: SIMULATED harbour entry (east/north metres from the berth)")

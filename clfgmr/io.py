@@ -421,8 +421,7 @@ def _check_heading_degrees(path: Path, label: str, column: str, lines: NDArray[n
     speed = np.hypot(de, dn)
     moving = speed > max(0.2, 0.3 * float(np.median(speed)))
     if np.count_nonzero(moving) < 5:
-        if np.ptp(heading) < 2 * math.pi and np.max(np.abs(heading)) <= 2 * math.pi:
-            return
+        return  # too little motion to compare the heading with a course
     course = np.arctan2(de[moving], dn[moving])  # clockwise from north
 
     def mismatch(h: FloatArray) -> float:

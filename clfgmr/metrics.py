@@ -25,6 +25,7 @@ __all__ = [
     "quadrilateral_areas",
     "velocity_rms",
     "dtw_distance",
+    "distance_to_target",
     "reproduce",
     "DemoScore",
     "evaluate_demos",
@@ -156,8 +157,11 @@ def _position_part(model: GuidanceModel) -> slice | None:
     return None
 
 
-def _distance(model: GuidanceModel, x: FloatArray) -> FloatArray:
-    """Distance to the target on the position part (all of x if the model has none)."""
+def distance_to_target(model: GuidanceModel, x: ArrayLike) -> FloatArray:
+    """Distance to the target of states ``x`` (..., d): on the east/north part for ``xy``/``xyh``
+    models (the first two components of 2-D/3-D models without a state layout), ``|distance|``
+    for ``polar`` models, the whole state otherwise."""
+    x = np.asarray(x, dtype=float)
     part = _position_part(model)
     if model.metadata.get("state") == "polar":
         return np.abs(x[..., 0])
@@ -186,8 +190,8 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
             vrms=velocity_rms(model, one, field=field),
             dtw=d,
             dtw_per_point=d / n,
-            final_distance=float(_distance(model, rep[-1])),
-            final_distance_5x=float(_distance(model, long[i][-1])),
+            final_distance=float(distance_to_target(model, rep[-1])),
+            final_distance_5x=float(distance_to_target(model, long[i][-1])),
         ))
     return scores
 
@@ -245,7 +249,7 @@ def convergence_from_random_starts(
     else:
         xp = x[:, part] if part is not None else x
         size = float(np.linalg.norm(xp.max(axis=0) - xp.min(axis=0)))
-    dist = _distance(model, ends)
+    dist = distance_to_target(model, ends)
     dist = np.where(np.isfinite(dist), dist, np.inf)
     tol = tolerance_fraction * size
     return ConvergenceReport(n_starts, float(np.mean(dist <= tol)), tol, horizon, float(np.max(dist)), starts, dist)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .metrics import distance_to_target
 from .model import GuidanceModel
 
 __all__ = ["Disturbance", "Rollout", "simulate"]
@@ -73,7 +74,8 @@ class Disturbance:
         return self.engine_off is None or not (self.engine_off[0] <= t < self.engine_off[1])
 
     @property
-    def any(self) -> bool:
+    def active(self) -> bool:
+        """Whether anything besides the guidance moves the vessel."""
         return bool(np.any(np.asarray(self.current) != 0)) or self.engine_off is not None
 
 
@@ -138,7 +140,7 @@ def simulate(
         raise ValueError(f"x0 must be {model.n_dims} finite numbers, got {x0!r}")
     if not (math.isfinite(duration) and duration > 0 and math.isfinite(dt) and dt > 0):
         raise ValueError(f"duration and dt must be > 0, got {duration!r}, {dt!r}")
-    pos = _position_index(model) if dist_fn.any else None
+    pos = _position_index(model) if dist_fn.active else None
     n_steps = int(math.ceil(duration / dt - 1e-9))
 
     def rhs(t: float, s: FloatArray, on: bool) -> FloatArray:
@@ -161,10 +163,7 @@ def simulate(
         k3 = rhs(t + dt / 2, s + dt / 2 * k2, mode)
         k4 = rhs(t + dt, s + dt * k3, mode)
         states[k + 1] = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    if model.metadata.get("state") == "polar":
-        distance = np.abs(states[:, 0])
-    else:
-        distance = np.linalg.norm(states[:, :2] if model.n_dims >= 2 else states, axis=1)
+    distance = distance_to_target(model, states)
     tol = tolerance if tolerance is not None else max(1e-9, 0.01 * float(distance[0]))
     last_event = dist_fn.engine_off[1] if dist_fn.engine_off is not None else 0.0
     outside = np.nonzero((distance > tol) | (times < last_event))[0]

@@ -120,7 +120,10 @@ def main() -> None:
                     model.velocity(x1)
                 single.append((time.perf_counter() - t0) / 200)
             xb = rng.uniform(-1, 1, (10000, d)) * scale
-            model.velocity(xb)
+            # the numpy timing is only meaningful if it computes the same field
+            err = np.max(np.abs(numpy_velocity(model, xb) - model.velocity(xb))) / np.max(np.abs(model.velocity(xb)))
+            if not err < 1e-9:
+                raise SystemExit(f"{label}: numpy implementation disagrees with the model (relative error {err:.3g})")
             batch, nump = [], []
             for _ in range(max(3, args.repeat // 3)):
                 t0 = time.perf_counter()

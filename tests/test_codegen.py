@@ -80,7 +80,8 @@ def test_compiled_functions_equal_the_python_model(model, tmp_path):
         err = np.abs(got - expected)
         assert np.all(err <= 1e-12 * np.abs(expected) + 1e-300), f"{name}: max rel err {np.max(err / (np.abs(expected) + 1e-300))}"
     # the target is a rest point of the closed loop's Lyapunov function
-    assert lib.call("energy", np.zeros(model.n_dims)) == (0, np.zeros(1))
+    code, v_target = lib.call("energy", np.zeros(model.n_dims))
+    assert code == 0 and v_target[0] == 0.0
 
 
 def test_error_codes_and_zeroed_outputs(tmp_path):

@@ -25,6 +25,15 @@ def _track(n=60, heading=True, label="a", t0=0.0, radians=False, lat0=35.89, lon
     return rows
 
 
+def with_cell(rows, row, column, value):
+    """A copy of ``rows`` with one cell (0-based data row, column index) replaced."""
+    out = list(rows)
+    parts = out[row].split(",")
+    parts[column] = value
+    out[row] = ",".join(parts)
+    return out
+
+
 def write(tmp_path, name, lines, header="demo,t,lat,lon,heading_deg"):
     p = tmp_path / name
     p.write_text("\n".join(([header] if header else []) + lines) + "\n")
@@ -96,46 +105,29 @@ def test_column_flags_rename(tmp_path):
 
 
 def test_non_numeric_cell_names_line_and_column(tmp_path):
-    rows = _track()
-    rows[6] = rows[6].replace(rows[6].split(",")[2], "35.8x")
-    p = write(tmp_path, "text.csv", rows)
+    p = write(tmp_path, "text.csv", with_cell(_track(), 6, 2, "35.8x"))
     assert_bad(tmp_path, p, "text.csv", "line 8", "'lat'", "'35.8x' is not a number")
 
 
 @pytest.mark.parametrize("bad", ["nan", "inf", "-inf"])
 def test_nan_and_inf_cells(tmp_path, bad):
-    rows = _track()
-    parts = rows[3].split(",")
-    parts[4] = bad
-    rows[3] = ",".join(parts)
-    p = write(tmp_path, "nan.csv", rows)
+    p = write(tmp_path, "nan.csv", with_cell(_track(), 3, 4, bad))
     assert_bad(tmp_path, p, "nan.csv", "line 5", "'heading_deg'", "not a finite number")
 
 
 def test_latitude_and_longitude_out_of_range(tmp_path):
-    rows = _track()
-    parts = rows[9].split(",")
-    parts[2] = "95.0"
-    rows[9] = ",".join(parts)
-    assert_bad(tmp_path, write(tmp_path, "lat.csv", rows), "lat.csv", "line 11", "latitude 95.0", "[-90, 90]")
-    rows = _track()
-    parts = rows[2].split(",")
-    parts[3] = "-181.5"
-    rows[2] = ",".join(parts)
-    assert_bad(tmp_path, write(tmp_path, "lon.csv", rows), "lon.csv", "line 4", "longitude -181.5")
+    lat = write(tmp_path, "lat.csv", with_cell(_track(), 9, 2, "95.0"))
+    assert_bad(tmp_path, lat, "lat.csv", "line 11", "latitude 95.0", "[-90, 90]")
+    lon = write(tmp_path, "lon.csv", with_cell(_track(), 2, 3, "-181.5"))
+    assert_bad(tmp_path, lon, "lon.csv", "line 4", "longitude -181.5")
 
 
 def test_duplicate_and_backwards_timestamps(tmp_path):
     rows = _track()
-    parts = rows[12].split(",")
-    parts[1] = rows[11].split(",")[1]
-    rows[12] = ",".join(parts)
-    assert_bad(tmp_path, write(tmp_path, "dup.csv", rows), "dup.csv", "line 14", "'t'", "repeats")
-    rows = _track()
-    parts = rows[20].split(",")
-    parts[1] = "1.0"
-    rows[20] = ",".join(parts)
-    assert_bad(tmp_path, write(tmp_path, "back.csv", rows), "back.csv", "line 22", "goes backwards")
+    dup = write(tmp_path, "dup.csv", with_cell(rows, 12, 1, rows[11].split(",")[1]))
+    assert_bad(tmp_path, dup, "dup.csv", "line 14", "'t'", "repeats")
+    back = write(tmp_path, "back.csv", with_cell(rows, 20, 1, "1.0"))
+    assert_bad(tmp_path, back, "back.csv", "line 22", "goes backwards")
 
 
 def test_too_few_samples_and_no_motion(tmp_path):

@@ -38,9 +38,10 @@ def test_sea_of_a_crossing_pair_adds_the_two_triangles():
     # the other kind of bow tie: the rungs cross (reproduction runs backwards)
     areas = quadrilateral_areas([[0, 0]], [[2, 0]], [[0, 1]], [[2, 1]])
     assert areas[0] == pytest.approx(1.0)
-    # a concave (simple) quadrilateral keeps its shoelace area
+    # a concave (simple) quadrilateral keeps its shoelace area: triangle (0,0),(4,0),(2,3) of
+    # area 6 minus the notch (4,0),(2,1),(2,3) of area 2
     concave = quadrilateral_areas([[0, 0]], [[4, 0]], [[2, 1]], [[2, 3]])
-    assert concave[0] == pytest.approx(0.5 * abs(0 * 0 - 4 * 0 + 4 * 1 - 2 * 0 + 2 * 3 - 2 * 1 + 2 * 0 - 0 * 3))
+    assert concave[0] == pytest.approx(4.0)
 
 
 def _dtw_reference(a, b):
