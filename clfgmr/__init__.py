@@ -4,29 +4,58 @@ GMR velocity field + WSAQF control Lyapunov function + Sontag's universal formul
 jointly with CasADi/Ipopt (Becerra-Mora, Acosta, Rodriguez Castano: *Learning port maneuvers
 from data for automatic guidance of Unmanned Surface Vehicles*).
 
->>> from clfgmr import Demonstrations, fit, load_model          # doctest: +SKIP
->>> model = fit(Demonstrations.from_arrays(positions, dt=0.1))   # doctest: +SKIP
+>>> from clfgmr import Demonstrations, fit, save_model, load_model   # doctest: +SKIP
+>>> model = fit(Demonstrations.from_arrays(positions, dt=0.1))        # doctest: +SKIP
+>>> save_model(model, "model.json")                                   # doctest: +SKIP
+
+Vessel logs, geodesy and preprocessing: :mod:`clfgmr.vessel`; metrics, rollouts with
+disturbances, figures and the C export: :mod:`clfgmr.metrics`, :mod:`clfgmr.simulate`,
+:mod:`clfgmr.plot`, :mod:`clfgmr.codegen`; the command line: :mod:`clfgmr.cli`.
 """
 
-from .demos import DemonstrationError, Demonstrations, Scaling
-from .fit import FitError, FitOptions, FitProgress, FitResult, FitWarning, fit
-from .io import ModelFileError
-from .model import GuidanceModel, load_model
-
-__version__ = "0.1.0"
+from ._version import __version__
+from .demos import Demonstrations, Scaling
+from .errors import (
+    ClfgmrError,
+    DemonstrationError,
+    ExportError,
+    FitError,
+    FitWarning,
+    GeoError,
+    InputFileError,
+    ModelFileError,
+    OutputExistsError,
+    UsageError,
+)
+from .fit import FitOptions, FitProgress, fit
+from .model import FitResult, GuidanceModel, StageResult
+from .modelfile import load_model, model_hash, save_model
+from .state import Frame, StateSpace, Target
 
 __all__ = [
     "Demonstrations",
-    "DemonstrationError",
     "Scaling",
     "fit",
     "FitOptions",
     "FitProgress",
     "FitResult",
+    "StageResult",
+    "GuidanceModel",
+    "StateSpace",
+    "Frame",
+    "Target",
+    "save_model",
+    "load_model",
+    "model_hash",
+    "ClfgmrError",
+    "UsageError",
+    "OutputExistsError",
+    "InputFileError",
+    "DemonstrationError",
+    "GeoError",
+    "ModelFileError",
+    "ExportError",
     "FitError",
     "FitWarning",
-    "GuidanceModel",
-    "load_model",
-    "ModelFileError",
     "__version__",
 ]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import casadi as ca
 
 Sym = ca.MX | ca.SX | ca.DM
+"""A CasADi matrix: symbolic (MX, SX) or numeric (DM)."""
 
 
 def positive_part(y: Sym) -> Sym:

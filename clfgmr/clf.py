@@ -31,12 +31,9 @@ from __future__ import annotations
 
 import casadi as ca
 
-from ._sym import maximum, positive_part
-
+from ._sym import Sym, maximum, positive_part
 
 __all__ = ["energy", "energy_gradient", "sontag_control"]
-
-Sym = ca.MX | ca.SX | ca.DM
 
 
 def _sigma(x: Sym, p: Sym, mu: Sym) -> Sym:

@@ -44,11 +44,14 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import casadi as ca
 
+from ._files import jsonable
+from ._version import __version__
+from .errors import ExportError, OutputExistsError
 from .model import GuidanceModel
+from .modelfile import model_hash
 
 __all__ = [
     "ExportError",
@@ -74,10 +77,6 @@ _FUNCTIONS = (
 _IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 
 
-class ExportError(ValueError):
-    """The export cannot be written (bad prefix, existing files without ``force``, ...)."""
-
-
 @dataclass(frozen=True)
 class ExportResult:
     """What :func:`export_c` wrote. ``files`` maps file name -> sha256 (manifest excluded)."""
@@ -89,13 +88,10 @@ class ExportResult:
 
 
 def _state_layout(model: GuidanceModel) -> tuple[list[str], list[str]]:
-    meta = model.metadata
-    d = model.n_dims
-    names = list(meta.get("state_names") or [f"x{i}" for i in range(d)])
-    units = list(meta.get("state_units") or ["units of the demonstrations"] * d)
-    if len(names) != d or len(units) != d:
-        names, units = [f"x{i}" for i in range(d)], ["units of the demonstrations"] * d
-    return [str(n) for n in names], [str(u) for u in units]
+    state = model.state
+    names = [state.name(i) for i in range(model.n_dims)]
+    units = [state.unit(i) or "units of the demonstrations" for i in range(model.n_dims)]
+    return names, units
 
 
 def _c_comment(text: str) -> str:
@@ -103,29 +99,24 @@ def _c_comment(text: str) -> str:
 
 
 def _frame_lines(model: GuidanceModel) -> list[str]:
-    meta = model.metadata
     names, units = _state_layout(model)
     lines = ["State x[i] (relative to the target, which is the origin):"]
     lines += [f"  x[{i}] = {n} [{u}]" for i, (n, u) in enumerate(zip(names, units))]
     lines.append("Velocities are the same units per second.")
-    frame = meta.get("frame")
-    if isinstance(frame, Mapping):
-        crs = frame.get("crs")
-        if crs:
-            lines.append(f"Local frame: projected CRS {crs} (east, north in metres), origin at the target.")
-        target = frame.get("target")
-        if isinstance(target, Mapping):
-            parts = ", ".join(f"{k} = {v!r}" for k, v in target.items())
-            lines.append(f"Target: {parts}")
-        heading = frame.get("heading")
-        if heading:
-            lines.append(f"Heading: {heading}")
+    frame = model.state.frame
+    if frame is not None:
+        if frame.crs:
+            lines.append(f"Local frame: projected CRS {frame.crs} (east, north in metres), origin at the target.")
+        parts = ", ".join(f"{k} = {v!r}" for k, v in frame.target.to_dict().items())
+        lines.append(f"Target: {parts}")
+        if frame.heading:
+            lines.append(f"Heading: {frame.heading}")
     else:
         lines.append("Frame: the frame of the demonstrations (no geodetic frame recorded).")
     return [_c_comment(s) for s in lines]
 
 
-def _header(model: GuidanceModel, prefix: str, model_hash: str, version: str) -> str:
+def _header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:
     guard = f"{prefix.upper()}_H"
     up = prefix.upper()
     frame = "\n".join(f" *   {s}" for s in _frame_lines(model))
@@ -140,7 +131,7 @@ def _header(model: GuidanceModel, prefix: str, model_hash: str, version: str) ->
     codes = "\n".join(f"#define {prefix}_{k} {v}" for k, v in ERROR_CODES.items())
     return f"""/* {prefix}.h -- learned guidance law exported by clfgmr {version}.
  *
- * Model sha256: {model_hash}
+ * Model sha256: {digest}
  * Gaussians K = {model.n_gaussians}, asymmetric terms L = {model.n_asym}, rho0 = {model.rho0!r}
  *
 {frame}
@@ -162,7 +153,7 @@ extern "C" {{
 
 #define {prefix}_NX {model.n_dims}
 #define {up}_NX {prefix}_NX
-#define {prefix}_MODEL_SHA256 "{model_hash}"
+#define {prefix}_MODEL_SHA256 "{digest}"
 
 {codes}
 
@@ -367,8 +358,6 @@ def export_c(
     ExportError
         Invalid prefix, or files would be overwritten without ``force``.
     """
-    from . import __version__
-
     if not isinstance(prefix, str) or not _IDENTIFIER.match(prefix):
         raise ExportError(f"prefix must be a C identifier of at most 41 characters, got {prefix!r}")
     out = Path(directory)
@@ -377,9 +366,9 @@ def export_c(
     names = [f"{prefix}.h", f"{prefix}.c", f"{prefix}_casadi.c", f"{prefix}_guidance.casadi", "main.c", "Makefile"]
     existing = [n for n in names + ["manifest.json"] if (out / n).exists()]
     if existing and not force:
-        raise ExportError(f"{out}: would overwrite {', '.join(existing)} (use --force / force=True)")
+        raise OutputExistsError(f"{out}: would overwrite {', '.join(existing)}", [str(out / n) for n in existing])
 
-    model_hash = model.content_hash
+    digest = model_hash(model)
     functions = _functions(model, prefix)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out, prefix=".export-") as tmp_name:
@@ -388,7 +377,7 @@ def export_c(
         for fn in functions:
             gen.add(fn)
         gen.generate(str(tmp) + os.sep)
-        (tmp / f"{prefix}.h").write_text(_header(model, prefix, model_hash, __version__), encoding="utf-8")
+        (tmp / f"{prefix}.h").write_text(_header(model, prefix, digest, __version__), encoding="utf-8")
         (tmp / f"{prefix}.c").write_text(_source(prefix, functions), encoding="utf-8")
         (tmp / "main.c").write_text(_main_c(prefix), encoding="utf-8")
         (tmp / "Makefile").write_text(_makefile(prefix), encoding="utf-8")
@@ -397,13 +386,13 @@ def export_c(
         state_names, state_units = _state_layout(model)
         manifest = {
             "format": "clfgmr-c-export",
-            "model_sha256": model_hash,
+            "model_sha256": digest,
             "clfgmr_version": __version__,
             "casadi_version": ca.__version__,
             "prefix": prefix,
             "state": {"n_dims": model.n_dims, "names": state_names, "units": state_units,
                       "relative_to_target": True},
-            "frame": _jsonable(model.metadata.get("frame")),
+            "frame": jsonable(model.state.frame.to_dict()) if model.state.frame is not None else None,
             "model": {"n_gaussians": model.n_gaussians, "n_asym": model.n_asym, "rho0": model.rho0},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}
@@ -416,12 +405,6 @@ def export_c(
         for n in names + ["manifest.json"]:
             os.replace(tmp / n, out / n)
     return ExportResult(out, prefix, digests, out / "manifest.json")
-
-
-def _jsonable(value: Any) -> Any:
-    if value is None:
-        return None
-    return json.loads(json.dumps(value, default=str))
 
 
 def find_c_compiler() -> str | None:

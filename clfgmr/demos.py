@@ -13,18 +13,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-__all__ = ["Demonstrations", "Scaling", "DemonstrationError"]
+from ._typing import FloatArray
+from .errors import DemonstrationError
 
-FloatArray = NDArray[np.float64]
+__all__ = ["Demonstrations", "Scaling", "DemonstrationError", "MIN_SAMPLES"]
 
-#: Fewest samples a demonstration may have (velocity estimates need a few neighbours).
+#: Fewest samples a demonstration may have (second-order velocity estimates need 3).
 MIN_SAMPLES = 3
-
-
-class DemonstrationError(ValueError):
-    """Raised for demonstrations that cannot be used (bad shapes, non-finite values, ...)."""
 
 
 @dataclass(frozen=True)
@@ -163,8 +160,7 @@ class Demonstrations:
             if p.shape[0] < MIN_SAMPLES:
                 raise DemonstrationError(f"{who}: {p.shape[0]} samples, at least {MIN_SAMPLES} needed")
             if times is None:
-                assert dt is not None
-                t = dt * np.arange(p.shape[0], dtype=float)
+                t = float(dt) * np.arange(p.shape[0], dtype=float)  # type: ignore[arg-type]
             else:
                 t = np.asarray(times[i], dtype=float).reshape(-1)
                 if t.shape[0] != p.shape[0]:

@@ -27,18 +27,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
-
 import numpy as np
-from numpy.typing import NDArray
 
-from ._sym import maximum
+from ._checks import check_spd
+from ._sym import Sym, maximum
+from ._typing import FloatArray
 
 _EXP_FLOOR = -500.0
 
-__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights"]
-
-FloatArray = NDArray[np.float64]
-Sym = ca.MX | ca.SX | ca.DM
+__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -75,10 +72,7 @@ class GMMParameters:
         if np.any(priors <= 0) or abs(priors.sum() - 1.0) > 1e-9:
             raise ValueError(f"priors must be > 0 and sum to 1, got {priors!r}")
         for i, c in enumerate(covs):
-            if not np.allclose(c, c.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(c).max())):
-                raise ValueError(f"covariance {i} is not symmetric")
-            if np.linalg.eigvalsh(0.5 * (c + c.T)).min() <= 0:
-                raise ValueError(f"covariance {i} is not positive definite")
+            check_spd(f"covariance {i}", c)
         object.__setattr__(self, "priors", priors)
         object.__setattr__(self, "means", means)
         object.__setattr__(self, "covariances", covs)
@@ -157,7 +151,7 @@ def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int |
     x, v : ndarray, shape (n_samples, d)
         Positions and velocities, internal units.
     """
-    from sklearn.mixture import GaussianMixture
+    from sklearn.mixture import GaussianMixture  # deferred: scikit-learn takes ~1 s to import
 
     data = np.hstack([x, v])
     if data.shape[0] < n_components:

@@ -15,8 +15,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from ._typing import BoolArray, FloatArray
 from .demos import Demonstrations
 from .model import GuidanceModel
 
@@ -33,7 +34,6 @@ __all__ = [
     "convergence_from_random_starts",
 ]
 
-FloatArray = NDArray[np.float64]
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -44,7 +44,7 @@ def _triangle(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
     return 0.5 * np.abs(_cross(b - a, c - a))
 
 
-def _segment_crossing(p: FloatArray, p2: FloatArray, q: FloatArray, q2: FloatArray) -> tuple[NDArray[np.bool_], FloatArray]:
+def _segment_crossing(p: FloatArray, p2: FloatArray, q: FloatArray, q2: FloatArray) -> tuple[BoolArray, FloatArray]:
     """Whether segments p-p2 and q-q2 cross (strictly inside both), and the crossing point."""
     r, s = p2 - p, q2 - q
     denom = _cross(r, s)
@@ -148,24 +148,23 @@ class DemoScore:
     final_distance_5x: float  # after 5x the demo's duration
 
 
-def _position_part(model: GuidanceModel) -> slice | None:
-    state = model.metadata.get("state")
-    if state in ("xy", "xyh"):
-        return slice(0, 2)
-    if state is None and model.n_dims in (2, 3):
-        return slice(0, 2)
-    return None
+def _position_part(model: GuidanceModel) -> list[int] | None:
+    plane = model.state.plane
+    return list(plane) if plane is not None else None
 
 
 def distance_to_target(model: GuidanceModel, x: ArrayLike) -> FloatArray:
-    """Distance to the target of states ``x`` (..., d): on the east/north part for ``xy``/``xyh``
-    models (the first two components of 2-D/3-D models without a state layout), ``|distance|``
-    for ``polar`` models, the whole state otherwise."""
+    """Distance to the target of states ``x`` (..., d): on the east/north plane of the state
+    (the first two components of 2-D/3-D models without a state description), ``|distance|``
+    for a state that has a distance component (``polar``), the whole state otherwise."""
     x = np.asarray(x, dtype=float)
+    radial = model.state.radial
+    if radial is not None:
+        out: FloatArray = np.abs(x[..., radial])
+        return out
     part = _position_part(model)
-    if model.metadata.get("state") == "polar":
-        return np.abs(x[..., 0])
-    return np.linalg.norm(x[..., part] if part is not None else x, axis=-1)
+    norm: FloatArray = np.linalg.norm(x[..., part] if part is not None else x, axis=-1)
+    return norm
 
 
 def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop") -> list[DemoScore]:
@@ -244,8 +243,8 @@ def convergence_from_random_starts(
     with np.errstate(all="ignore"):
         ends = model.rollout(starts, horizon / n_steps, n_steps, field=field)[:, -1]
     part = _position_part(model)
-    if model.metadata.get("state") == "polar":
-        size = float(np.ptp(x[:, 0]))
+    if model.state.radial is not None:
+        size = float(np.ptp(x[:, model.state.radial]))
     else:
         xp = x[:, part] if part is not None else x
         size = float(np.linalg.norm(xp.max(axis=0) - xp.min(axis=0)))

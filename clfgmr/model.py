@@ -1,9 +1,9 @@
-"""The fitted guidance model: parameters, scaling, provenance, and named CasADi Functions.
+"""The fitted guidance model: parameters, scaling, state description, fit record, CasADi Functions.
 
 Every public method takes and returns *physical* units (the units of the demonstrations); the
 internal scaling (:class:`clfgmr.demos.Scaling`) is applied inside the CasADi expressions, so
 that the Function returned by :meth:`GuidanceModel.casadi_function` (and the C generated from
-it) is in physical units too.
+it) is in physical units too. Model files: :mod:`clfgmr.modelfile`.
 """
 
 from __future__ import annotations
@@ -12,25 +12,66 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import casadi as ca
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-from .clf import energy, energy_gradient, sontag_control
+from ._checks import Interval, check_spd, is_integer, validate
+from ._typing import FloatArray
 from .demos import Scaling
-from .gmr import GMMParameters, gmr_field
+from .field import FieldParameters, closed_loop, energy_of
+from .gmr import GMMParameters
+from .integrate import rk4_function, rollout
+from .state import StateSpace
 
-if TYPE_CHECKING:
-    from .fit import FitOptions, FitResult, _Fitted
-
-__all__ = ["GuidanceModel", "load_model"]
-
-FloatArray = NDArray[np.float64]
+__all__ = ["GuidanceModel", "FitResult", "StageResult", "FIELDS", "STATE_KEYS"]
 
 FUNCTION_NAME = "clfgmr_guidance"
 OUTPUT_NAMES = ("v", "v_gmr", "u", "V")
+#: The fields a model can integrate: the closed loop ``f = v_gmr + u`` or the GMR alone.
+FIELDS = ("closed-loop", "gmr")
+#: Metadata keys that model files use for the state description (give it as ``state=``).
+STATE_KEYS = ("state", "state_names", "state_units", "frame")
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What one solver stage did (``stage`` is 'clf', 'joint_subsampled' or 'joint').
+
+    ``objective`` is J (internal units, that stage's data) at the returned iterate, projected
+    onto the equality constraints; ``history`` J at every Ipopt iteration (not saved in model
+    files); ``time`` seconds.
+    """
+
+    stage: str
+    objective: float
+    status: str
+    iterations: int
+    time: float
+    history: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What the fit did (kept with the model and in its file).
+
+    ``objective_*`` values are J in internal (scaled) units: of GMR alone at the warm start, of
+    the closed loop at the warm start, after the CLF pre-fit, and final. ``status`` is the last
+    stage's (an Ipopt return status, or ``Stalled`` for the stall rule).
+    """
+
+    success: bool
+    status: str
+    message: str
+    iterations: int
+    objective_gmr: float
+    objective_warm_start: float
+    objective_after_clf_prefit: float
+    objective: float
+    wall_time: float
+    stages: tuple[StageResult, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,9 +88,11 @@ class GuidanceModel:
         Physical <-> internal units.
     rho0 : float
     metadata : mapping
-        Free-form provenance (state names, units, frame, CRS, target, fit options).
+        Free-form provenance (fit options, preprocessing, source files).
     fit_result : FitResult or None
         The fit record (kept in memory and in model files).
+    state : StateSpace
+        What each state component is (default: :meth:`StateSpace.generic`).
     """
 
     gmm: GMMParameters
@@ -60,6 +103,7 @@ class GuidanceModel:
     rho0: float
     metadata: Mapping[str, Any] = field(default_factory=dict)
     fit_result: FitResult | None = None
+    state: StateSpace = field(default=None, kw_only=True)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -72,35 +116,22 @@ class GuidanceModel:
             raise ValueError(f"{p_asym.shape[0]} matrices P_l but {mu_asym.shape[0]} centres mu_l")
         if self.scaling.n_dims != d:
             raise ValueError(f"scaling has {self.scaling.n_dims} dimensions, the GMM {d}")
-        for name, arr in (("p0", p0), ("p_asym", p_asym), ("mu_asym", mu_asym)):
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name} contains NaN or inf")
-        for name, mat in [("p0", p0)] + [(f"p_asym[{i}]", m) for i, m in enumerate(p_asym)]:
-            if not np.allclose(mat, mat.T, rtol=1e-10, atol=1e-14):
-                raise ValueError(f"{name} is not symmetric")
-            if np.linalg.eigvalsh(mat).min() <= 0:
-                raise ValueError(f"{name} is not positive definite")
-        if not (isinstance(self.rho0, (int, float)) and 0 < self.rho0 < 1):
-            raise ValueError(f"rho0 must be in (0, 1), got {self.rho0!r}")
-        object.__setattr__(self, "p0", 0.5 * (p0 + p0.T))
-        object.__setattr__(self, "p_asym", 0.5 * (p_asym + np.transpose(p_asym, (0, 2, 1))))
+        if not np.all(np.isfinite(mu_asym)):
+            raise ValueError("mu_asym contains NaN or inf")
+        p0 = check_spd("p0", p0)
+        p_asym = np.array([check_spd(f"p_asym[{i}]", m) for i, m in enumerate(p_asym)]).reshape(-1, d, d)
+        validate("rho0", self.rho0, Interval(float, 0, 1, closed="neither"))
+        clash = [k for k in STATE_KEYS if k in self.metadata]
+        if clash:
+            raise ValueError(f"metadata key {clash[0]!r} is reserved for the state description: pass state=StateSpace(...)")
+        state = self.state if self.state is not None else StateSpace.generic(d)
+        if state.n_dims != d:
+            raise ValueError(f"the state description has {state.n_dims} dimensions, the model {d}")
+        object.__setattr__(self, "p0", p0)
+        object.__setattr__(self, "p_asym", p_asym)
         object.__setattr__(self, "mu_asym", mu_asym)
+        object.__setattr__(self, "state", state)
         object.__setattr__(self, "metadata", MappingProxyType(dict(self.metadata)))
-
-    @classmethod
-    def _from_fit(cls, fitted: _Fitted, result: FitResult, options: FitOptions) -> GuidanceModel:
-        meta = {
-            "fit_options": {
-                "n_gaussians": options.n_gaussians,
-                "n_asym": options.n_asym,
-                "rho0": options.rho0,
-                "random_state": options.random_state,
-                "hessian": options.hessian,
-                "axis_weights": options.axis_weights,
-                "rest_at_target": options.rest_at_target,
-            }
-        }
-        return cls(fitted.gmm, fitted.p0, fitted.p_asym, fitted.mu_asym, fitted.scaling, fitted.rho0, meta, result)
 
     # -- sizes --------------------------------------------------------------------------------
     @property
@@ -116,33 +147,33 @@ class GuidanceModel:
         return int(self.p_asym.shape[0])
 
     # -- symbolic -----------------------------------------------------------------------------
-    def expressions(self, x: ca.SX | ca.MX) -> dict[str, ca.SX | ca.MX]:
-        """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points)."""
-        s = self.scaling
-        d, n = x.shape
-        inv_pos = ca.DM(1 / s.position_scale)
-        vel = ca.DM(s.velocity_scale)
-        xi = x * ca.repmat(inv_pos, 1, n)
+    def field_parameters(self) -> FieldParameters:
+        """The parameters as CasADi numbers, internal units (for :func:`clfgmr.field.closed_loop`)."""
         reg = self.gmm.to_regression()
-        v_hat = gmr_field(
-            xi,
+        return FieldParameters(
             ca.DM(reg.priors),
             [ca.DM(m) for m in reg.mu_x],
             [ca.DM(w) for w in reg.precision_chol],
             [ca.DM(a) for a in reg.gains],
             [ca.DM(c) for c in reg.offsets],
+            ca.DM(self.p0),
+            [ca.DM(p) for p in self.p_asym],
+            [ca.DM(m) for m in self.mu_asym],
         )
-        p0 = ca.DM(self.p0)
-        ps = [ca.DM(p) for p in self.p_asym]
-        mus = [ca.DM(m) for m in self.mu_asym]
-        grad = energy_gradient(xi, p0, ps, mus)
-        u = sontag_control(v_hat, grad, self.rho0)
-        scale = ca.repmat(vel, 1, n)
+
+    def expressions(self, x: ca.SX | ca.MX) -> dict[str, ca.SX | ca.MX]:
+        """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points)."""
+        s = self.scaling
+        n = x.shape[1]
+        xi = x * ca.repmat(ca.DM(1 / s.position_scale), 1, n)
+        params = self.field_parameters()
+        loop = closed_loop(xi, params, self.rho0)
+        scale = ca.repmat(ca.DM(s.velocity_scale), 1, n)
         return {
-            "v": (v_hat + u) * scale,
-            "v_gmr": v_hat * scale,
-            "u": u * scale,
-            "V": energy(xi, p0, ps, mus),
+            "v": loop.f * scale,
+            "v_gmr": loop.v_gmr * scale,
+            "u": loop.u * scale,
+            "V": energy_of(xi, params),
         }
 
     @cached_property
@@ -161,7 +192,9 @@ class GuidanceModel:
         return self._function
 
     # -- numeric ------------------------------------------------------------------------------
-    def _evaluate(self, states: ArrayLike) -> dict[str, FloatArray]:
+    def evaluate(self, states: ArrayLike) -> dict[str, FloatArray]:
+        """All four outputs at once: ``{"v", "v_gmr", "u": (n, d), "V": (n,)}`` for states
+        (n, d) (or one state (d,), giving (d,) and a scalar)."""
         x = np.asarray(states, dtype=float)
         single = x.ndim == 1
         x2 = x.reshape(1, -1) if single else x
@@ -180,19 +213,19 @@ class GuidanceModel:
 
     def velocity(self, states: ArrayLike) -> FloatArray:
         """Closed-loop guidance ``f = v_gmr + u``. states (n, d) -> (n, d), physical units."""
-        return self._evaluate(states)["v"]
+        return self.evaluate(states)["v"]
 
     def gmr_velocity(self, states: ArrayLike) -> FloatArray:
         """The learned GMR field alone, (n, d) -> (n, d)."""
-        return self._evaluate(states)["v_gmr"]
+        return self.evaluate(states)["v_gmr"]
 
     def control(self, states: ArrayLike) -> FloatArray:
         """Sontag's correction ``u``, (n, d) -> (n, d)."""
-        return self._evaluate(states)["u"]
+        return self.evaluate(states)["u"]
 
     def energy(self, states: ArrayLike) -> FloatArray:
         """Lyapunov function ``V`` (dimensionless), (n, d) -> (n,)."""
-        return self._evaluate(states)["V"]
+        return self.evaluate(states)["V"]
 
     def gmm_parameters(self) -> GMMParameters:
         """The joint GMM over ``[x, v]`` in *physical* units (e.g. for the ``gmr`` package)."""
@@ -200,14 +233,14 @@ class GuidanceModel:
 
     @cached_property
     def _rk4(self) -> ca.Function:
-        x = ca.SX.sym("x", self.n_dims)
-        h = ca.SX.sym("h")
         f = self._function
-        k1 = f(x)[0]
-        k2 = f(x + h / 2 * k1)[0]
-        k3 = f(x + h / 2 * k2)[0]
-        k4 = f(x + h * k3)[0]
-        return ca.Function("clfgmr_rk4", [x, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "h"], ["x_next"])
+        return rk4_function(lambda x: f(x)[0], self.n_dims, "clfgmr_rk4")
+
+    @cached_property
+    def _rk4_gmr(self) -> ca.Function:
+        x = ca.SX.sym("x", self.n_dims)
+        g = ca.Function("g", [x], [self.expressions(x)["v_gmr"]])
+        return rk4_function(g, self.n_dims, "clfgmr_rk4_gmr")
 
     def rollout(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop") -> FloatArray:
         """Integrate the guidance field with classical RK4.
@@ -228,57 +261,15 @@ class GuidanceModel:
         """
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be > 0, got {dt!r}")
-        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
+        if not is_integer(n_steps) or n_steps < 0:
             raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
         x = np.asarray(x0, dtype=float)
         single = x.ndim == 1
         starts = x.reshape(1, -1) if single else x
         if starts.ndim != 2 or starts.shape[1] != self.n_dims or not np.all(np.isfinite(starts)):
             raise ValueError(f"x0 must be finite with shape ({self.n_dims},) or (m, {self.n_dims}), got {x.shape}")
-        if field == "closed-loop":
-            step = self._rk4
-        elif field == "gmr":
-            step = self._rk4_gmr
-        else:
+        if field not in FIELDS:
             raise ValueError(f"field must be 'closed-loop' or 'gmr', got {field!r}")
-        m = starts.shape[0]
-        out = np.zeros((m, n_steps + 1, self.n_dims))
-        out[:, 0] = starts
-        if n_steps:
-            many = step.mapaccum(n_steps).map(m)
-            traj = np.array(many(ca.DM(np.ascontiguousarray(starts.T)), ca.DM.ones(1, n_steps * m) * dt))
-            out[:, 1:] = traj.T.reshape(m, n_steps, self.n_dims)
+        step = self._rk4 if field == "closed-loop" else self._rk4_gmr
+        out = rollout(step, starts, dt, int(n_steps))
         return out[0] if single else out
-
-    @cached_property
-    def _rk4_gmr(self) -> ca.Function:
-        x = ca.SX.sym("x", self.n_dims)
-        h = ca.SX.sym("h")
-        g = ca.Function("g", [x], [self.expressions(x)["v_gmr"]])
-        k1 = g(x)
-        k2 = g(x + h / 2 * k1)
-        k3 = g(x + h / 2 * k2)
-        k4 = g(x + h * k3)
-        return ca.Function("clfgmr_rk4_gmr", [x, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "h"], ["x_next"])
-
-    # -- persistence --------------------------------------------------------------------------
-    def save(self, path: str, *, force: bool = False) -> None:
-        """Write the model as JSON (schema-versioned, content-hashed). Refuses to overwrite
-        an existing file unless ``force=True``."""
-        from .io import save_model
-
-        save_model(self, path, force=force)
-
-    @property
-    def content_hash(self) -> str:
-        """sha256 of the model's canonical content (the hash stored in model files)."""
-        from .io import model_hash
-
-        return model_hash(self)
-
-
-def load_model(path: str) -> GuidanceModel:
-    """Read a model file written by :meth:`GuidanceModel.save` (validated; see :mod:`clfgmr.io`)."""
-    from .io import load_model as _load
-
-    return _load(path)

@@ -10,15 +10,17 @@ For ``xyh`` models the plane pictures are the (east, north) slice at heading = t
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ._files import atomic_write
+from ._typing import FloatArray
 from .demos import Demonstrations
-from .metrics import reproduce
+from .metrics import reproduce, swept_error_area
 from .model import GuidanceModel
 
 if TYPE_CHECKING:
@@ -35,35 +37,54 @@ __all__ = [
     "figure",
     "save_figure",
     "FIGURE_KINDS",
+    "NEEDS_DEMOS",
 ]
 
-FloatArray = NDArray[np.float64]
 FIGURE_KINDS = ("overview", "field", "effort", "sea", "heading", "compare")
+#: The figures that draw demonstrations and so need them.
+NEEDS_DEMOS = ("sea", "heading", "compare")
 _DEMO_COLOUR = "#1f3b73"
 _REPRO_COLOUR = "#d62728"
 
 
 def _figure(width: float, height: float) -> Figure:
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # deferred: matplotlib is imported only when a figure is made
 
     return Figure(figsize=(width, height), layout="constrained")
 
 
 def _labels(model: GuidanceModel) -> tuple[str, str]:
-    names = list(model.metadata.get("state_names") or [])
-    units = list(model.metadata.get("state_units") or [])
-    if len(names) >= 2 and len(units) >= 2:
+    state = model.state
+    if state.names is not None and state.units is not None:
         def lab(i: int) -> str:
-            unit = "deg" if units[i] == "rad" else units[i]
-            return f"{names[i]} [{unit}]"
+            unit = "deg" if i in state.angles else state.unit(i)
+            return f"{state.name(i)} [{unit}]"
         return lab(0), lab(1)
     return "x1", "x2"
 
 
 def _plane_scale(model: GuidanceModel) -> FloatArray:
-    """Display factor of the two plane axes (radians are shown in degrees)."""
-    units = list(model.metadata.get("state_units") or [])
-    return np.array([np.degrees(1.0) if i < len(units) and units[i] == "rad" else 1.0 for i in range(2)])
+    """Display factor of the two plane axes (angles are shown in degrees)."""
+    return np.array([np.degrees(1.0) if i in model.state.angles else 1.0 for i in range(2)])
+
+
+def _same_units(model: GuidanceModel) -> bool:
+    """Whether the two plane axes are lengths in one known unit (then drawn to scale)."""
+    state = model.state
+    return state.units is not None and state.unit(0) == state.unit(1) and not {0, 1} & set(state.angles)
+
+
+def _finish_plane(ax: Axes, model: GuidanceModel, title: str | None = None, *, adjustable: str = "box") -> None:
+    """The target, axis labels, aspect, title and legend every plane picture shares."""
+    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=15, ls="none", label="target", zorder=5)
+    xl, yl = _labels(model)
+    ax.set_xlabel(xl)
+    ax.set_ylabel(yl)
+    if _same_units(model):
+        ax.set_aspect("equal", adjustable=adjustable)
+    if title is not None:
+        ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
 
 
 def _plane_box(model: GuidanceModel, demos: Demonstrations | None, margin: float = 0.25) -> tuple[FloatArray, FloatArray]:
@@ -92,7 +113,7 @@ def _draw_field(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, *,
     lo, hi = _plane_box(model, demos)
     a, b, states = _grid_states(model, lo, hi, n_grid)
     scale = _plane_scale(model)
-    ev = model._evaluate(states)
+    ev = model.evaluate(states)
     vel = ev["v"] if field == "closed-loop" else ev["v_gmr"]
     if energy:
         levels_v = ev["V"].reshape(a.shape)
@@ -117,24 +138,24 @@ def _draw_field(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, *,
                 ok = np.all(np.isfinite(r), axis=1)
                 ax.plot(r[ok, 0] * scale[0], r[ok, 1] * scale[1], "--", color=_REPRO_COLOUR, lw=1.5,
                         label=("reproductions (2x demo duration)" if i == 0 else None))
-    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=16, ls="none", label="target", zorder=5)
     ax.set_xlim(lo[0] * scale[0], hi[0] * scale[0])
     ax.set_ylim(lo[1] * scale[1], hi[1] * scale[1])
-    xl, yl = _labels(model)
-    ax.set_xlabel(xl)
-    ax.set_ylabel(yl)
-    if model.metadata.get("state") in ("xy", "xyh"):
-        ax.set_aspect("equal", adjustable="box")
+    name = "GMR + control" if field == "closed-loop" else "GMR alone"
+    _finish_plane(ax, model, f"Guidance field ({name}){_slice_note(model)}")
 
 
 def _log_norm(levels: FloatArray) -> Any:
-    from matplotlib.colors import LogNorm
+    from matplotlib.colors import LogNorm  # deferred with the rest of matplotlib
 
     return LogNorm(vmin=float(levels[0]), vmax=float(levels[-1]))
 
 
 def _slice_note(model: GuidanceModel) -> str:
-    return " (slice at target heading)" if model.metadata.get("state") == "xyh" else ""
+    """For states beyond the plane: which slice the plane picture shows (the target's)."""
+    state = model.state
+    if state.names is None or model.n_dims <= 2:
+        return ""
+    return f" (slice at target {', '.join(state.names[2:])})"
 
 
 def field_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, field: str = "closed-loop",
@@ -143,9 +164,6 @@ def field_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, f
     fig = _figure(7.5, 6.5)
     ax = fig.add_subplot()
     _draw_field(ax, model, demos, field=field, n_grid=n_grid, reproductions=reproductions)
-    name = "GMR + control" if field == "closed-loop" else "GMR alone"
-    ax.set_title(f"Guidance field ({name}){_slice_note(model)}")
-    ax.legend(loc="best", fontsize=8)
     return fig
 
 
@@ -163,8 +181,7 @@ def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n
     scale = _plane_scale(model)
     u = model.control(states)
     mag = np.linalg.norm(u[:, :2], axis=1).reshape(a.shape)
-    units = list(model.metadata.get("state_units") or [])
-    unit = f"{units[0]}/s" if units else "units/s"
+    unit = f"{model.state.unit(0)}/s" if model.state.units is not None else "units/s"
     # colour scale capped at the 98th percentile: |u| jumps near the target (where Sontag's term
     # cancels the GMR's residual velocity) and would otherwise wash out the rest
     vmax = float(np.nanpercentile(mag, 98)) or None
@@ -174,14 +191,7 @@ def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n
     if demos is not None:
         for i, p in enumerate(demos.positions):
             ax.plot(p[:, 0] * scale[0], p[:, 1] * scale[1], color="w", lw=1.5, label="demonstrations" if i == 0 else None)
-    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=14, ls="none", label="target")
-    xl, yl = _labels(model)
-    ax.set_xlabel(xl)
-    ax.set_ylabel(yl)
-    ax.set_title(f"Control effort |u|{_slice_note(model)}")
-    if model.metadata.get("state") in ("xy", "xyh"):
-        ax.set_aspect("equal", adjustable="box")
-    ax.legend(loc="best", fontsize=8)
+    _finish_plane(ax, model, f"Control effort |u|{_slice_note(model)}")
 
 
 def sea_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
@@ -193,14 +203,11 @@ def sea_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
 
 
 def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
-    from matplotlib.collections import PolyCollection
-
-    from .metrics import swept_error_area
+    from matplotlib.collections import PolyCollection  # deferred with the rest of matplotlib
 
     scale = _plane_scale(model)
     reps = reproduce(model, demos)
-    units = list(model.metadata.get("state_units") or [])
-    area_unit = f"{units[0]}²" if units and units[0] == units[1] else "units²"
+    area_unit = f"{model.state.unit(0)}²" if _same_units(model) else "units²"
     for i, (p, r) in enumerate(zip(demos.positions, reps)):
         x, xh = p[:, :2] * scale, r[:, :2] * scale
         quads = np.stack([x[:-1], x[1:], xh[1:], xh[:-1]], axis=1)
@@ -210,15 +217,8 @@ def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
         ax.plot(x[:, 0], x[:, 1], color=_DEMO_COLOUR, lw=1.6, label="demonstrations" if i == 0 else None)
         ax.plot(xh[:, 0], xh[:, 1], "--", color=_REPRO_COLOUR, lw=1.3, label="reproductions" if i == 0 else None)
         ax.annotate(f"{demos.labels[i]}: SEA {sea:.3g} {area_unit}", x[0], fontsize=8, xytext=(4, 4), textcoords="offset points")
-    ax.plot(0, 0, marker="*", color="gold", mec="k", ms=14, ls="none", label="target")
     ax.autoscale()
-    xl, yl = _labels(model)
-    ax.set_xlabel(xl)
-    ax.set_ylabel(yl)
-    ax.set_title("Swept error area (demo vs reproduction over the demo's duration)")
-    if model.metadata.get("state") in ("xy", "xyh"):
-        ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best", fontsize=8)
+    _finish_plane(ax, model, "Swept error area (demo vs reproduction over the demo's duration)", adjustable="datalim")
 
 
 def heading_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
@@ -253,8 +253,6 @@ def comparison_figure(model: GuidanceModel, demos: Demonstrations, *, n_grid: in
     ax_gmr.set_title(f"GMR alone{_slice_note(model)}")
     _draw_field(ax_cl, model, demos, field="closed-loop", n_grid=n_grid, reproductions=True, energy=False)
     ax_cl.set_title(f"GMR + control (provably convergent){_slice_note(model)}")
-    for ax in (ax_gmr, ax_cl):
-        ax.legend(loc="best", fontsize=8)
     return fig
 
 
@@ -264,7 +262,6 @@ def overview_figure(model: GuidanceModel, demos: Demonstrations | None = None, *
     axes = fig.subplots(2, 2)
     _draw_field(axes[0, 0], model, demos, field="closed-loop", n_grid=60, reproductions=demos is not None)
     axes[0, 0].set_title(f"Guidance field GMR + control{_slice_note(model)}")
-    axes[0, 0].legend(loc="best", fontsize=8)
     _draw_effort(axes[0, 1], model, demos, 100)
     if demos is not None:
         _draw_sea(axes[1, 0], model, demos)
@@ -272,7 +269,6 @@ def overview_figure(model: GuidanceModel, demos: Demonstrations | None = None, *
         axes[1, 0].set_axis_off()
     _draw_field(axes[1, 1], model, demos, field="gmr", n_grid=60, reproductions=demos is not None, energy=False)
     axes[1, 1].set_title(f"GMR alone (no convergence guarantee){_slice_note(model)}")
-    axes[1, 1].legend(loc="best", fontsize=8)
     if title:
         fig.suptitle(title)
     return fig
@@ -282,16 +278,16 @@ def figure(kind: str, model: GuidanceModel, demos: Demonstrations | None = None)
     """The figure of one of :data:`FIGURE_KINDS`."""
     if kind not in FIGURE_KINDS:
         raise ValueError(f"unknown figure {kind!r}; choose from {', '.join(FIGURE_KINDS)}")
-    needs_demos = kind in ("sea", "heading", "compare")
-    if needs_demos and demos is None:
-        raise ValueError(f"the {kind!r} figure needs demonstrations (--demos)")
+    if kind in NEEDS_DEMOS and demos is None:
+        raise ValueError(f"the {kind!r} figure needs demonstrations")
     if kind == "overview":
         return overview_figure(model, demos)
     if kind == "field":
         return field_figure(model, demos)
     if kind == "effort":
         return control_effort_figure(model, demos)
-    assert demos is not None
+    if demos is None:  # unreachable: checked above (keeps the type checker informed)
+        raise ValueError(f"the {kind!r} figure needs demonstrations")
     if kind == "sea":
         return sea_figure(model, demos)
     if kind == "heading":
@@ -299,11 +295,13 @@ def figure(kind: str, model: GuidanceModel, demos: Demonstrations | None = None)
     return comparison_figure(model, demos)
 
 
-def save_figure(fig: Figure, path: str | os.PathLike[str], *, dpi: int = 120) -> Path:
-    """Write ``fig`` (format from the extension: .png, .svg, .pdf)."""
+def save_figure(fig: Figure, path: str | os.PathLike[str], *, dpi: int = 120, force: bool = False) -> Path:
+    """Write ``fig`` (format from the extension: .png, .svg, .pdf) atomically; refuse to
+    overwrite an existing file unless ``force``."""
     p = Path(path)
     if p.suffix.lower() not in (".png", ".svg", ".pdf"):
         raise ValueError(f"{p}: unsupported figure format {p.suffix!r} (use .png, .svg or .pdf)")
-    fig.savefig(p, dpi=dpi)
-    return p
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format=p.suffix.lower()[1:], dpi=dpi)
+    return atomic_write(p, buffer.getvalue(), force=force)
 

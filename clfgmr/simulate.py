@@ -15,14 +15,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from ._typing import BoolArray, FloatArray
+from .integrate import rk4_step
 from .metrics import distance_to_target
 from .model import GuidanceModel
 
 __all__ = ["Disturbance", "Rollout", "simulate"]
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ class Rollout:
     distance: FloatArray
     tolerance: float
     settled_at: float | None
-    guidance_on: NDArray[np.bool_]
+    guidance_on: BoolArray
 
     @property
     def final_distance(self) -> float:
@@ -105,11 +105,12 @@ class Rollout:
         return self.settled_at is not None
 
 
-def _position_index(model: GuidanceModel) -> slice:
-    state = model.metadata.get("state")
-    if state == "polar":
-        raise ValueError("currents act on east/north positions; a 'polar' model has none (use an xy or xyh model)")
-    return slice(0, 2)
+def _position_index(model: GuidanceModel) -> list[int]:
+    plane = model.state.plane
+    if plane is None:
+        kind = f"a {model.state.kind!r}" if model.state.kind else "this"
+        raise ValueError(f"currents act on east/north positions; {kind} model has none (use an xy or xyh model)")
+    return list(plane)
 
 
 def simulate(
@@ -155,14 +156,8 @@ def simulate(
     times: FloatArray = dt * np.arange(n_steps + 1, dtype=float)
     on = np.array([dist_fn.guidance_on(t) for t in times])
     for k in range(n_steps):
-        t = times[k]
-        s = states[k]
         mode = bool(on[k])
-        k1 = rhs(t, s, mode)
-        k2 = rhs(t + dt / 2, s + dt / 2 * k1, mode)
-        k3 = rhs(t + dt / 2, s + dt / 2 * k2, mode)
-        k4 = rhs(t + dt, s + dt * k3, mode)
-        states[k + 1] = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        states[k + 1] = rk4_step(lambda t, s, on=mode: rhs(t, s, on), states[k], dt, times[k])
     distance = distance_to_target(model, states)
     tol = tolerance if tolerance is not None else max(1e-9, 0.01 * float(distance[0]))
     last_event = dist_fn.engine_off[1] if dist_fn.engine_off is not None else 0.0

@@ -6,12 +6,17 @@ Prints, per model (2-D K=5 L=1 and 3-D K=12 L=1), the median time of one ``PREFI
 call measured inside a C loop (compiled with the Makefile's ``-O2`` and with ``-O3
 -march=native``), one call of ``model.velocity(x)`` from Python, and the per-point cost of a
 batched ``model.velocity(X)`` (CasADi map over 10^4 points) and of a vectorised numpy
-implementation. The models have random valid parameters (``clfgmr.problems.toy.random_model``)
+implementation. The models have random valid parameters (``problems.toy.random_model``)
 unless ``--fitted`` (a 2-D LASA fit and a short 3-D fit): evaluation cost does not depend on the
 values, only on d, K and L.
 """
 
 from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives at the repository root
 
 import argparse
 import statistics
@@ -23,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from clfgmr.codegen import compile_c, export_c
-from clfgmr.problems.toy import random_model
+from problems.toy import random_model
 
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -138,7 +143,7 @@ def main() -> None:
 
 def fitted_model(d: int, k: int):
     from clfgmr import fit
-    from clfgmr.problems.lasa import load_shape, load_shape_with_heading
+    from problems.lasa import load_shape, load_shape_with_heading
 
     if d == 2:
         return fit(load_shape("Angle", demos=[0, 1, 2]), n_gaussians=k)

@@ -20,15 +20,18 @@ Usage::
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives at the repository root
+
 import argparse
 import statistics
 import time
 import warnings
 
-
-from clfgmr import FitOptions, fit
-from clfgmr.fit import FitWarning
-from clfgmr.problems.lasa import load_shape, load_shape_with_heading
+from clfgmr import FitOptions, FitWarning, fit
+from problems.lasa import load_shape, load_shape_with_heading
 
 CASES = {
     "2d": dict(loader=lambda: load_shape("Angle", [0, 1, 2]), n_gaussians=5, n_asym=1),
@@ -51,7 +54,7 @@ def run(case: str, options: FitOptions) -> dict:
     return {"wall": wall, "J": r.objective, "vrms": velocity_rms(model, demos),
             "vrms_gmr": velocity_rms(model, demos, field="gmr"), "iterations": r.iterations, "status": r.status, "trace": trace,
             "J_gmr": r.objective_gmr, "J_warm": r.objective_warm_start, "J_prefit": r.objective_after_clf_prefit,
-            "stages": [(s["stage"], s["iterations"], round(s["time"], 2), s["status"]) for s in r.stages]}
+            "stages": [(s.stage, s.iterations, round(s.time, 2), s.status) for s in r.stages]}
 
 
 def time_to(trace: list[tuple[str, float, float]], final_stage: str, target: float) -> float | None:
@@ -99,7 +102,8 @@ def main() -> None:
     best = args.best if args.best is not None else min(r["J"] for r in runs)
     for i, r in enumerate(runs):
         t1 = time_to(r["trace"], "joint", 1.01 * best)
-        print(f"run {i}: wall {r['wall']:.2f}s  J {r['J']:.6f}  Vrms {r['vrms']:.4g} (its GMR alone {r['vrms_gmr']:.4g})  iterations {r['iterations']}  status {r['status']}  "
+        print(f"run {i}: wall {r['wall']:.2f}s  J {r['J']:.6f}  Vrms {r['vrms']:.4g} (its GMR alone {r['vrms_gmr']:.4g})  "
+              f"iterations {r['iterations']}  status {r['status']}  "
               f"time to J<=1.01*best {'never' if t1 is None else f'{t1:.2f}s'}  stages {r['stages']}")
     print(f"warm start: J(GMR alone) {runs[0]['J_gmr']:.6f}  J(closed loop, P=I) {runs[0]['J_warm']:.6f}  "
           f"after CLF pre-fit {runs[0]['J_prefit']:.6f}")

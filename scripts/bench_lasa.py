@@ -20,6 +20,11 @@ Protocol (stated in docs/benchmarks.md, generated from here):
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives at the repository root
+
 import argparse
 import csv
 import math
@@ -58,7 +63,10 @@ def score(model, evaluation, field):
         scores = evaluate_demos(model, evaluation, field=field)
         conv = convergence_from_random_starts(model, evaluation, n_starts=1000, field=field)
     finite = [s for s in scores if math.isfinite(s.sea) and math.isfinite(s.dtw)]
-    mean = (lambda xs: float(np.mean(xs)) if xs else math.inf)
+
+    def mean(xs: list[float]) -> float:
+        return float(np.mean(xs)) if xs else math.inf
+
     return {
         "sea": mean([s.sea for s in finite]),
         "vrms": mean([s.vrms for s in scores]),
@@ -70,7 +78,7 @@ def score(model, evaluation, field):
 
 def run(shapes):
     from clfgmr import fit
-    from clfgmr.problems.lasa import load_shape
+    from problems.lasa import load_shape
 
     rows = []
     for name in shapes:
@@ -132,7 +140,7 @@ def table(rows):
 
 
 def main() -> None:
-    from clfgmr.problems.lasa import SHAPES
+    from problems.lasa import SHAPES
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="+", choices=SHAPES, default=None)

@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from clfgmr import load_model
+from clfgmr import load_model, model_hash
 from clfgmr.cli import main
-from clfgmr.problems.port import example_path
+from clfgmr.data import example_path
 
 
 def run_cli(*argv):
@@ -42,13 +42,13 @@ def small_model(small_log, tmp_path_factory):
 def test_fit_writes_a_model_and_a_summary(small_model):
     path, summary = small_model
     model = load_model(path)
-    assert summary["model_sha256"] == model.content_hash
+    assert summary["model_sha256"] == model_hash(model)
     assert summary["frame"]["crs"] == "EPSG:25830"
     assert [d["label"] for d in summary["demos"]] == ["run1", "run2", "run3"]
     assert summary["J_final"] <= summary["J_warm_start"]
     assert all(d["end_correction_m"] < 10 for d in summary["demos"])
     assert all(d["rollout_final_distance_m"] < 5.0 for d in summary["demos"])
-    assert model.metadata["frame"]["crs"] == "EPSG:25830"
+    assert model.state.frame.crs == "EPSG:25830"
     assert model.metadata["sources"][0]["sha256"]
 
 
@@ -108,7 +108,7 @@ def test_plot_and_export_c(small_model, small_log, tmp_path):
     code, out, err = run_cli("export-c", path, "-o", tmp_path / "c", "--name", "harbour")
     assert code == 0, err
     manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
-    assert manifest["model_sha256"] == load_model(path).content_hash
+    assert manifest["model_sha256"] == model_hash(load_model(path))
     header = (tmp_path / "c" / "harbour.h").read_text()
     assert "EPSG:25830" in header and "#define harbour_NX 2" in header
     code, out, err = run_cli("export-c", path, "-o", tmp_path / "c", "--name", "harbour")

@@ -12,8 +12,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from clfgmr import OutputExistsError, model_hash
 from clfgmr.codegen import ERROR_CODES, STRICT_CFLAGS, ExportError, compile_c, export_c, find_c_compiler
-from clfgmr.problems.toy import planted_model, random_model
+from problems.toy import planted_model, random_model
 
 pytestmark = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler (cc/gcc/clang) on this machine")
 
@@ -70,7 +71,7 @@ def test_compiled_functions_equal_the_python_model(model, tmp_path):
     graph, compiled without fast-math, so in practice it agrees to the last bit)."""
     _, lib = _build(model, tmp_path)
     x = _states(model)
-    ref = model._evaluate(x)
+    ref = model.evaluate(x)
     for name, key in FUNCS:
         expected = ref[key].reshape(len(x), -1)
         got = np.zeros_like(expected)
@@ -120,11 +121,11 @@ def test_header_and_manifest_describe_the_model(tmp_path):
     result = export_c(model, tmp_path, prefix="harbour_law")
     header = (tmp_path / "harbour_law.h").read_text()
     assert "#define harbour_law_NX 2" in header
-    assert f'#define harbour_law_MODEL_SHA256 "{model.content_hash}"' in header
+    assert f'#define harbour_law_MODEL_SHA256 "{model_hash(model)}"' in header
     for name, _ in FUNCS:
         assert f"int harbour_law_{name}(const double *x, double *" in header
     manifest = json.loads((tmp_path / "manifest.json").read_text())
-    assert manifest["model_sha256"] == model.content_hash
+    assert manifest["model_sha256"] == model_hash(model)
     assert manifest["casadi_version"] == ca.__version__
     assert manifest["state"]["n_dims"] == 2
     assert set(manifest["files"]) == set(result.files) and "manifest.json" not in manifest["files"]
@@ -134,14 +135,14 @@ def test_header_and_manifest_describe_the_model(tmp_path):
     f = ca.Function.load(str(tmp_path / "harbour_law_guidance.casadi"))
     x = np.array([-0.4, 0.3])
     for got, key in zip(f(x), ("v", "v_gmr", "u", "V")):
-        np.testing.assert_allclose(np.array(got).ravel(), np.ravel(model._evaluate(x)[key]), rtol=1e-14)
+        np.testing.assert_allclose(np.array(got).ravel(), np.ravel(model.evaluate(x)[key]), rtol=1e-14)
 
 
 def test_export_refuses_to_overwrite_and_bad_prefixes(tmp_path):
     model = planted_model()
     export_c(model, tmp_path)
     before = (tmp_path / "clfgmr_model.h").read_bytes()
-    with pytest.raises(ExportError, match="would overwrite"):
+    with pytest.raises(OutputExistsError, match="would overwrite"):
         export_c(random_model(2, 3, 1), tmp_path)
     assert (tmp_path / "clfgmr_model.h").read_bytes() == before
     export_c(random_model(2, 3, 1), tmp_path, force=True)

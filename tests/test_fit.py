@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from clfgmr import Demonstrations, FitError, FitOptions, FitWarning, fit
-from clfgmr.problems import toy
+from problems import toy
 
 from helpers import quick_options, random_box
 
@@ -107,10 +107,10 @@ def test_lasa_fit_lowers_objective(lasa_fits, shape):
 def test_lasa_rollouts_reach_the_target_where_gmr_alone_does_not(lasa_fits):
     """From every demo start (all 7 demos of each shape, 4 of them unseen in training), the
     closed loop ends within 1 % of the workspace of the target; GMR alone misses in some case."""
-    from clfgmr.problems.lasa import load_shape
+    from problems.lasa import load_shape
 
     gmr_missed = []
-    for shape, (train, model) in lasa_fits.items():
+    for shape, (_train, model) in lasa_fits.items():
         every = load_shape(shape)
         tol = 0.01 * every.extent()
         duration = max(t[-1] for t in every.times)

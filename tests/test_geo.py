@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clfgmr.geo import GeoError, LocalFrame, utm_crs_for
+from clfgmr.vessel.geo import GeoError, LocalFrame, utm_crs_for
 
 
 @pytest.mark.parametrize("lat, lon, crs", [
@@ -30,7 +30,7 @@ def test_local_frame_round_trip_and_origin():
     np.testing.assert_allclose(frame.to_local([35.8918], [-5.3142]), [[0.0, 0.0]], atol=1e-6)
     # 0.01 deg of latitude is about 1109 m north
     assert abs(frame.to_local([35.9018], [-5.3142])[0, 1] - 1109.2) < 1.0
-    again = LocalFrame.from_dict(frame.to_dict())
+    again = LocalFrame.from_frame(frame.to_frame())
     assert again == frame
 
 

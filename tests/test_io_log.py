@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from clfgmr import InputFileError
 from clfgmr.cli import main
-from clfgmr.io import InputError, LogColumns, read_log
+from clfgmr.vessel import LogColumns, read_log
 
 
 def _track(n=60, heading=True, label="a", t0=0.0, radians=False, lat0=35.89, lon0=-5.31):
@@ -155,7 +156,7 @@ def test_existing_output_is_not_overwritten_without_force(tmp_path):
 def test_mixed_position_kinds_and_bad_flags(tmp_path):
     p = write(tmp_path, "ok.csv", _track())
     q = write(tmp_path, "xy.csv", [f"b,{i:.1f},{i * 1.0:.1f},{i * 0.5:.1f}" for i in range(30)], header="demo,t,x,y")
-    with pytest.raises(InputError, match="x/y positions but"):
+    with pytest.raises(InputFileError, match="x/y positions but"):
         read_log([p, q])
     assert_bad(tmp_path, p, "--target", extra=("--target", "35.8,abc"))
     assert_bad(tmp_path, p, "heading", extra=("--state", "xyh", "--col-heading", "nothere"))

@@ -13,7 +13,7 @@ from clfgmr.metrics import (
     swept_error_area,
     velocity_rms,
 )
-from clfgmr.problems import toy
+from problems import toy
 
 
 def test_sea_of_two_parallel_lines_is_length_times_offset():

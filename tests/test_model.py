@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from clfgmr import ModelFileError, load_model
-from clfgmr.problems import toy
+from clfgmr import ModelFileError, load_model, model_hash, save_model
+from problems import toy
 
 
 def test_linear_model_closed_form():
@@ -95,12 +95,12 @@ def test_lasa_model_gmr_in_physical_units(lasa_fits):
 def test_save_load_identical_predictions(planted_fit, tmp_path):
     demos, model = planted_fit
     path = tmp_path / "model.json"
-    model.save(path)
+    save_model(model, path)
     back = load_model(path)
     x = np.vstack([np.vstack(demos.positions), np.random.default_rng(3).normal(size=(200, 2)) * 3])
     for method in ("velocity", "gmr_velocity", "control", "energy"):
         np.testing.assert_array_equal(getattr(back, method)(x), getattr(model, method)(x))
-    assert back.content_hash == model.content_hash
+    assert model_hash(back) == model_hash(model)
     assert back.fit_result.objective == model.fit_result.objective
 
 
@@ -109,9 +109,9 @@ def test_save_refuses_to_overwrite(planted_fit, tmp_path):
     path = tmp_path / "model.json"
     path.write_text("precious")
     with pytest.raises(FileExistsError, match="force"):
-        model.save(path)
+        save_model(model, path)
     assert path.read_text() == "precious"
-    model.save(path, force=True)
+    save_model(model, path, force=True)
     assert load_model(path).n_gaussians == model.n_gaussians
 
 
@@ -126,7 +126,7 @@ def _rehash(doc):
 def test_tampered_and_corrupt_files_are_rejected(planted_fit, tmp_path):
     _, model = planted_fit
     path = tmp_path / "model.json"
-    model.save(path)
+    save_model(model, path)
     doc = json.loads(path.read_text())
 
     tampered = json.loads(json.dumps(doc))
@@ -170,7 +170,7 @@ def test_tampered_and_corrupt_files_are_rejected(planted_fit, tmp_path):
 def test_model_file_has_no_nan_and_is_plain_json(planted_fit, tmp_path):
     _, model = planted_fit
     path = tmp_path / "m.json"
-    model.save(path)
+    save_model(model, path)
     text = path.read_text()
     assert "NaN" not in text and "Infinity" not in text
     doc = json.loads(text)
@@ -184,5 +184,5 @@ def test_save_refuses_non_finite_content_and_writes_nothing(planted_fit, tmp_pat
     bad = replace(model, metadata={"note": float("nan")})
     path = tmp_path / "bad.json"
     with pytest.raises(ValueError, match="metadata.note"):
-        bad.save(path)
+        save_model(bad, path)
     assert not path.exists() and not list(tmp_path.iterdir())

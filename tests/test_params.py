@@ -6,8 +6,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from clfgmr.fit import Layout
 from clfgmr.gmr import gmr_field
-from clfgmr.params import Layout
 
 
 @pytest.mark.parametrize(("d", "k", "l"), [(1, 3, 1), (2, 5, 1), (3, 12, 2), (3, 4, 0)])

@@ -8,15 +8,15 @@ import sys
 
 import pytest
 
+from clfgmr import StateSpace
 from clfgmr.plot import FIGURE_KINDS, figure, save_figure
-from clfgmr.problems import toy
+from problems import toy
 
 
 @pytest.fixture(scope="module")
 def model_and_demos():
     model = toy.planted_model()
-    meta = {"state": "xy", "state_names": ["east", "north"], "state_units": ["m", "m"]}
-    return dataclasses.replace(model, metadata=meta), toy.planted_demos(model, n_samples=60)
+    return dataclasses.replace(model, state=StateSpace.of_kind("xy")), toy.planted_demos(model, n_samples=60)
 
 
 @pytest.mark.parametrize("kind", [k for k in FIGURE_KINDS if k != "heading"])
@@ -29,8 +29,7 @@ def test_every_figure_is_written(model_and_demos, kind, tmp_path):
 
 def test_heading_figure_for_a_3d_model(tmp_path):
     model = toy.random_model(3, 3, 1, seed=1)
-    model = dataclasses.replace(model, metadata={"state": "xyh", "state_names": ["east", "north", "heading"],
-                                                 "state_units": ["m", "m", "rad"]})
+    model = dataclasses.replace(model, state=StateSpace.of_kind("xyh"))
     import numpy as np
 
     from clfgmr import Demonstrations
@@ -53,7 +52,7 @@ def test_bad_requests(model_and_demos, tmp_path):
 
 
 def test_plotting_never_imports_pyplot():
-    code = ("import dataclasses; from clfgmr.problems import toy; from clfgmr.plot import figure; import sys;"
+    code = ("import dataclasses; from problems import toy; from clfgmr.plot import figure; import sys;"
             "m = toy.planted_model(); figure('field', m, toy.planted_demos(m, n_samples=30));"
             "sys.exit(1 if 'matplotlib.pyplot' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

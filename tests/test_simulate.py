@@ -7,12 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from clfgmr.problems import toy
+from clfgmr import StateSpace
 from clfgmr.simulate import Disturbance, simulate
+from problems import toy
 
 
 def _vessel_like(model):
-    return dataclasses.replace(model, metadata={"state": "xy", "state_names": ["east", "north"], "state_units": ["m", "m"]})
+    return dataclasses.replace(model, state=StateSpace.of_kind("xy"))
 
 
 def test_no_disturbance_equals_the_model_rollout():
@@ -56,6 +57,6 @@ def test_slowly_varying_current_and_validation():
     np.testing.assert_allclose(d.current_at(25.0), [0.15, 0.0])
     with pytest.raises(ValueError):
         Disturbance(engine_off=(5.0, 2.0))
-    polar = dataclasses.replace(toy.planted_model(), metadata={"state": "polar"})
+    polar = dataclasses.replace(toy.planted_model(), state=StateSpace.of_kind("polar"))
     with pytest.raises(ValueError, match="polar"):
         simulate(polar, [0.5, 0.1], 1.0, 0.1, Disturbance(current=(0.1, 0.0)))

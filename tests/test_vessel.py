@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import trapezoid
 
-from clfgmr.io import InputError, LogTrack, VesselLog, read_log
-from clfgmr.vessel import PrepOptions, prepare_log
+from clfgmr import InputFileError
+from clfgmr.vessel import LogTrack, PrepOptions, VesselLog, prepare_log, read_log
 
 
 def _xy_log(tracks):
@@ -36,7 +36,7 @@ def test_quadratic_tracks_give_exact_velocities_and_end_at_the_target():
         np.testing.assert_allclose(p, np.column_stack([a * s + 0.01 * s**2, b * s]), atol=1e-9)
         np.testing.assert_allclose(v, np.column_stack([-a - 0.02 * s, np.full_like(s, -b)]), atol=1e-9)
     assert all(c < 1e-9 for c in prep.corrections_m.values())
-    assert prep.target_xy == (100.0, 50.0) and prep.frame is None
+    assert prep.target_xy == (100.0, 50.0) and prep.local_frame is None
 
 
 def test_end_point_correction_is_smooth_reported_and_local():
@@ -83,9 +83,9 @@ def test_heading_is_unwrapped_relative_and_continuous():
 def test_state_needs_heading_and_target_kinds():
     t = np.arange(0, 50.0, 0.5)
     log = _xy_log([_track("a", t, 100 - 2 * t, t)])
-    with pytest.raises(InputError, match="needs a heading"):
+    with pytest.raises(InputFileError, match="needs a heading"):
         prepare_log(log, PrepOptions(state="xyh"))
-    with pytest.raises(InputError, match="lat/lon log"):
+    with pytest.raises(InputFileError, match="lat/lon log"):
         prepare_log(log, PrepOptions(target_latlon=(35.0, -5.0)))
     with pytest.raises(ValueError, match="not both"):
         PrepOptions(target_latlon=(35.0, -5.0), target_xy=(1.0, 2.0))
@@ -93,8 +93,8 @@ def test_state_needs_heading_and_target_kinds():
 
 def test_bundled_example_is_what_the_generator_writes(tmp_path):
     """The generator is deterministic: regenerating gives the committed files byte for byte."""
-    from clfgmr.problems.port import example_path
-    from clfgmr.problems.port.generator import generate
+    from clfgmr.data import example_path
+    from problems.port.generator import generate
 
     files = generate(tmp_path)
     for name in ("entry", "engine_off", "metadata"):

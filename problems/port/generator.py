@@ -2,7 +2,8 @@
 
 No real port-maneuver logs are public, so clfgmr ships simulated ones with the features of real
 ones: a vessel with inertia and drift, a human-like pilot, a current, GNSS and compass noise.
-Regenerate the bundled files with ``python -m clfgmr.problems.port.generator`` (deterministic:
+Regenerate the bundled files with ``python -m problems.port.generator`` from the repository root
+(deterministic:
 seeded, and the output is rounded, so the same files come out).
 
 Vessel: Fossen's 3-DOF maneuvering model (T. I. Fossen, *Handbook of Marine Craft
@@ -44,11 +45,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from clfgmr._typing import FloatArray
+from clfgmr.vessel.geo import LocalFrame
 
-DATA_DIR = Path(__file__).resolve().parent / "data"
+#: The package's data folder: what ``clfgmr demo`` reads (shipped in the wheel).
+DATA_DIR = Path(__file__).resolve().parents[2] / "clfgmr" / "data"
 SEED = 20261215
 #: Where the scene is placed (a berth in Ceuta's harbour; ETRS89 / UTM zone 30N).
 BERTH_LAT, BERTH_LON = 35.8918, -5.3142
@@ -185,8 +187,6 @@ def simulate_run(start: tuple[float, float, float], rng: np.random.Generator, *,
 
 
 def _to_rows(label: str, run: dict[str, FloatArray]) -> list[str]:
-    from clfgmr.geo import LocalFrame
-
     frame = LocalFrame.at(CRS, BERTH_LAT, BERTH_LON)
     lat, lon = frame.to_geodetic(run["en"])
     true_heading = frame.true_heading_deg(run["heading_grid_deg"], lat, lon)
@@ -206,8 +206,8 @@ def generate(directory: Path = DATA_DIR) -> dict[str, Path]:
     meta = {
         "simulated": True,
         "description": "SIMULATED pilot logs of a 10 m boat entering a harbour (not real data); "
-        "see clfgmr/problems/port/generator.py for the vessel, pilot and sensor models",
-        "generator": "python -m clfgmr.problems.port.generator",
+        "see problems/port/generator.py for the vessel, pilot and sensor models",
+        "generator": "python -m problems.port.generator",
         "seed": SEED,
         "place": {"berth_lat": BERTH_LAT, "berth_lon": BERTH_LON, "crs": CRS,
                   "note": "placed at Ceuta harbour for realism of the geodesy only"},

@@ -14,16 +14,21 @@ symmetric positive definite by construction.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from .._typing import BoolArray, FloatArray, IntArray
+from ..field import FieldParameters
+
+__all__ = ["Layout"]
 
 
 @dataclass(frozen=True)
 class Layout:
+    """Sizes of the model (d, K, L) and where each parameter block sits in the decision vector."""
+
     n_dims: int
     n_gaussians: int
     n_asym: int
@@ -58,12 +63,19 @@ class Layout:
 
     @property
     def gmr_size(self) -> int:
+        """Number of GMR parameters (the head of the vector; the CLF parameters follow)."""
         return self.slices()["p0_chol"].start
 
-    def tri_indices(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.tril_indices(self.n_dims)
+    def block(self, name: str) -> IntArray:
+        """Indices of one parameter block (e.g. ``"p0_chol"``)."""
+        sl = self.slices()[name]
+        return np.arange(sl.start, sl.stop)
 
-    def diagonal_mask(self) -> np.ndarray:
+    def tri_indices(self) -> tuple[IntArray, IntArray]:
+        rows, cols = np.tril_indices(self.n_dims)
+        return rows.astype(np.int64), cols.astype(np.int64)
+
+    def diagonal_mask(self) -> BoolArray:
         """Boolean mask of the entries that are diagonals of a triangular factor."""
         rows, cols = self.tri_indices()
         diag = rows == cols
@@ -126,7 +138,22 @@ class Layout:
         }
 
     # -- symbolic -----------------------------------------------------------------------------
-    def unpack_sym(self, theta: ca.MX) -> dict[str, list[ca.MX] | ca.MX]:
+    def field_parameters(self, theta: ca.MX | ca.SX) -> FieldParameters:
+        """The closed loop's parameters as symbolic views of ``theta`` (``P_l = R_l R_l^T``)."""
+        sym = self.unpack_sym(theta)
+        r0 = sym["p0_chol"]
+        return FieldParameters(
+            priors=sym["priors"],
+            mu_x=sym["mu_x"],
+            precision_chol=sym["precision_chol"],
+            gains=sym["gains"],
+            offsets=sym["offsets"],
+            p0=ca.mtimes(r0, r0.T),
+            p_asym=[ca.mtimes(r, r.T) for r in sym["p_chol"]],
+            mu_asym=sym["mu_asym"],
+        )
+
+    def unpack_sym(self, theta: ca.MX | ca.SX) -> dict[str, Any]:
         """Symbolic views: lists of (d, d) / (d, 1) matrices of theta's type, MX or SX (row-major like numpy)."""
         d, k, l, t = self.n_dims, self.n_gaussians, self.n_asym, self.n_tri
         sl = self.slices()

@@ -12,28 +12,25 @@
 
 from __future__ import annotations
 
-import numpy as np
-from numpy.typing import NDArray
+from collections.abc import Callable
 
-from ..demos import Demonstrations, Scaling
-from ..gmr import RegressionGMM
-from ..model import GuidanceModel
+import numpy as np
+
+from clfgmr import Demonstrations, GuidanceModel, Scaling
+from clfgmr._typing import FloatArray
+from clfgmr.gmr import RegressionGMM
+from clfgmr.integrate import rk4_step
 
 __all__ = ["one_d_three_gaussians", "linear_spiral", "linear_spiral_model", "planted_model", "planted_demos", "random_model"]
 
-FloatArray = NDArray[np.float64]
 
 
-def _rk4(f, x0: FloatArray, dt: float, n: int) -> FloatArray:  # type: ignore[no-untyped-def]
+def _rk4(f: Callable[[FloatArray], FloatArray], x0: FloatArray, dt: float, n: int) -> FloatArray:
     out = np.zeros((n + 1, x0.size))
     out[0] = x0
     x = x0.astype(float)
     for i in range(n):
-        k1 = f(x)
-        k2 = f(x + dt / 2 * k1)
-        k3 = f(x + dt / 2 * k2)
-        k4 = f(x + dt * k3)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = rk4_step(lambda _t, s: f(s), x, dt)
         out[i + 1] = x
     return out
 

@@ -20,15 +20,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-__all__ = ["LocalFrame", "utm_crs_for", "GeoError"]
+from .._typing import FloatArray
+from ..errors import GeoError
+from ..state import Frame, Target
 
-FloatArray = NDArray[np.float64]
+__all__ = ["LocalFrame", "utm_crs_for", "GeoError", "GRID_HEADING"]
 
-
-class GeoError(ValueError):
-    """Coordinates or a CRS that cannot be used."""
+#: What the heading component of a model fitted on a lat/lon log means.
+GRID_HEADING = "grid heading, radians, clockwise from grid north, relative to the target heading"
 
 
 def _utm_zone(lon: float) -> int:
@@ -112,7 +113,7 @@ class LocalFrame:
     # -- headings -----------------------------------------------------------------------------
     def convergence_deg(self, lat: ArrayLike, lon: ArrayLike) -> FloatArray:
         """PROJ's meridian convergence (degrees) at each point; ``grid = true - convergence``."""
-        from pyproj import Proj
+        from pyproj import Proj  # deferred: pyproj's import is slow and only lat/lon logs need it
 
         factors = Proj(self.crs).get_factors(np.asarray(lon, dtype=float), np.asarray(lat, dtype=float))
         return np.asarray(factors.meridian_convergence, dtype=float)
@@ -131,29 +132,19 @@ class LocalFrame:
             return None
         return float(self.grid_heading_deg(self.heading_deg, self.origin_lat, self.origin_lon))
 
-    # -- persistence --------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "crs": self.crs,
-            "target": {
-                "lat": self.origin_lat,
-                "lon": self.origin_lon,
-                "east": self.origin_east,
-                "north": self.origin_north,
-                "heading_deg": self.heading_deg,
-            },
-            "heading": "grid heading, radians, clockwise from grid north, relative to the target heading",
-        }
+    # -- the model's frame description ---------------------------------------------------------
+    def to_frame(self) -> Frame:
+        """The plain description a model stores (:class:`clfgmr.state.Frame`)."""
+        target = Target(self.origin_east, self.origin_north, self.origin_lat, self.origin_lon, self.heading_deg)
+        return Frame(self.crs, target, GRID_HEADING)
 
     @classmethod
-    def from_dict(cls, doc: Any) -> LocalFrame:
-        try:
-            t = doc["target"]
-            heading = t.get("heading_deg")
-            return cls(str(doc["crs"]), float(t["east"]), float(t["north"]), float(t["lat"]), float(t["lon"]),
-                       None if heading is None else float(heading))
-        except (KeyError, TypeError, ValueError) as err:
-            raise GeoError(f"invalid frame description: {err}") from err
+    def from_frame(cls, frame: Frame) -> LocalFrame:
+        """The projection of a model's frame (it needs a CRS and the target's lat/lon)."""
+        t = frame.target
+        if not frame.crs or t.lat is None or t.lon is None:
+            raise GeoError("the model's frame has no projected CRS and geodetic target (it was fitted on an x/y log)")
+        return cls(frame.crs, t.east, t.north, t.lat, t.lon, t.heading_deg)
 
 
 def _transformer(crs: str, inverse: bool) -> Any:

@@ -23,22 +23,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from .demos import Demonstrations
+from .._checks import Interval, Options, validate
+from .._typing import FloatArray
+from ..demos import Demonstrations
+from ..errors import GeoError, InputFileError
+from ..model import GuidanceModel
+from ..state import STATE_KINDS, Frame, StateSpace, Target
 from .geo import LocalFrame, utm_crs_for
-from .io import InputError, VesselLog
+from .log import MIN_LOG_SAMPLES, VesselLog
 
-__all__ = ["PrepOptions", "PreparedLog", "prepare_log", "STATE_KINDS"]
+__all__ = ["PrepOptions", "PreparedLog", "prepare_log", "options_for_model", "data_period", "STATE_KINDS"]
 
-FloatArray = NDArray[np.float64]
-StateKind = Literal["xy", "xyh", "polar"]
-STATE_KINDS: tuple[str, ...] = ("xy", "xyh", "polar")
-_STATE_NAMES = {"xy": ["east", "north"], "xyh": ["east", "north", "heading"], "polar": ["distance", "heading"]}
-_STATE_UNITS = {"xy": ["m", "m"], "xyh": ["m", "m", "rad"], "polar": ["m", "rad"]}
+#: What the heading component of a model fitted on an x/y log means.
+XY_HEADING = "heading, radians, clockwise from the y axis, relative to the target heading"
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,7 @@ class PrepOptions:
         Warn when a demo's end-point correction exceeds this many metres.
     """
 
-    state: StateKind = "xy"
+    state: str = "xy"
     dt: float | None = None
     window_s: float = 8.0
     target_latlon: tuple[float, ...] | None = None
@@ -74,14 +75,11 @@ class PrepOptions:
     large_correction_m: float = 10.0
 
     def __post_init__(self) -> None:
-        if self.state not in STATE_KINDS:
-            raise ValueError(f"state must be one of {', '.join(STATE_KINDS)}, got {self.state!r}")
-        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be > 0, got {self.dt!r}")
-        if not (math.isfinite(self.window_s) and self.window_s > 0):
-            raise ValueError(f"window_s must be > 0, got {self.window_s!r}")
-        if self.blend_s is not None and not (math.isfinite(self.blend_s) and self.blend_s > 0):
-            raise ValueError(f"blend_s must be > 0, got {self.blend_s!r}")
+        positive = Interval(float, 0, None, closed="neither")
+        validate("state", self.state, Options(STATE_KINDS))
+        validate("dt", self.dt, positive, None)
+        validate("window_s", self.window_s, positive)
+        validate("blend_s", self.blend_s, positive, None)
         if self.target_latlon is not None and self.target_xy is not None:
             raise ValueError("give the target as lat/lon or as x/y, not both")
         for name, tgt in (("target_latlon", self.target_latlon), ("target_xy", self.target_xy)):
@@ -93,13 +91,11 @@ class PrepOptions:
 
 @dataclass(frozen=True)
 class PreparedLog:
-    """Demonstrations ready to fit, with the frame and what preprocessing did."""
+    """Demonstrations ready to fit, with their state description and what preprocessing did."""
 
     demos: Demonstrations
-    state: str
-    state_names: tuple[str, ...]
-    state_units: tuple[str, ...]
-    frame: LocalFrame | None
+    state: StateSpace
+    local_frame: LocalFrame | None
     target_xy: tuple[float, float]
     target_heading_deg: float | None
     dt: float
@@ -109,22 +105,9 @@ class PreparedLog:
     raw_points: dict[str, int]
     warnings: tuple[str, ...] = field(default=())
 
-    def metadata(self, sources: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
-        """What a model fitted on these demos should remember (stored in the model file)."""
-        frame: dict[str, Any]
-        if self.frame is not None:
-            frame = self.frame.to_dict()
-        else:
-            frame = {
-                "crs": None,
-                "target": {"east": self.target_xy[0], "north": self.target_xy[1], "heading_deg": self.target_heading_deg},
-                "heading": "heading, radians, clockwise from the y axis, relative to the target heading",
-            }
+    def provenance(self, sources: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
+        """What a model fitted on these demos should remember besides its state (its metadata)."""
         return {
-            "state": self.state,
-            "state_names": list(self.state_names),
-            "state_units": list(self.state_units),
-            "frame": frame,
             "preprocessing": {
                 "dt": self.dt,
                 "savgol_window_samples": self.window_samples,
@@ -159,22 +142,24 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
 
     Raises
     ------
-    InputError
+    InputFileError
         The state needs a heading the log lacks, a target/CRS does not fit the data, ...
     """
-    from scipy.signal import savgol_filter
+    from scipy.signal import savgol_filter  # deferred: scipy.signal is slow to import
 
     opts = options or PrepOptions()
-    if opts.state in ("xyh", "polar") and not log.has_heading:
-        raise InputError(f"{log.tracks[0].source}: --state {opts.state} needs a heading column; the log has none")
+    layout = StateSpace.of_kind(opts.state)
+    use_heading = layout.heading is not None
+    if use_heading and not log.has_heading:
+        raise InputFileError(f"{log.tracks[0].source}: state {opts.state!r} needs a heading column; the log has none")
     if opts.target_latlon is not None and not log.geodetic:
-        raise InputError(f"{log.tracks[0].source}: --target LAT,LON needs a lat/lon log; use --target-xy for x/y logs")
+        raise InputFileError(f"{log.tracks[0].source}: a lat/lon target needs a lat/lon log; give the target in x/y "
+                             "for x/y logs")
     if opts.crs is not None and not log.geodetic:
-        raise InputError(f"{log.tracks[0].source}: --crs applies to lat/lon logs only")
-    use_heading = opts.state in ("xyh", "polar")
+        raise InputFileError(f"{log.tracks[0].source}: a CRS applies to lat/lon logs only")
     for tgt in (opts.target_latlon, opts.target_xy):
         if tgt is not None and len(tgt) == 3 and not use_heading:
-            raise InputError(f"a target heading was given but --state {opts.state} has no heading")
+            raise InputFileError(f"a target heading was given but state {opts.state!r} has no heading")
 
     # 1. local metric frame (absolute projected coordinates first)
     frame0: LocalFrame | None = None
@@ -182,22 +167,20 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
         lat_all = np.concatenate([tr.lat for tr in log.tracks if tr.lat is not None])
         lon_all = np.concatenate([tr.lon for tr in log.tracks if tr.lon is not None])
         crs = opts.crs or utm_crs_for(lat_all, lon_all)
-        from .geo import GeoError
-
         try:
             frame0 = LocalFrame.at(crs, float(np.mean(lat_all)), float(np.mean(lon_all)))
         except GeoError as err:
-            raise InputError(f"--crs {crs}: {err}") from err
+            raise InputFileError(f"CRS {crs}: {err}") from err
     tracks_abs = []
     for tr in log.tracks:
-        if frame0 is not None:
-            assert tr.lat is not None and tr.lon is not None
+        if frame0 is not None and tr.lat is not None and tr.lon is not None:
             e, n = frame0.project(tr.lat, tr.lon)
             heading = None if tr.heading_deg is None else frame0.grid_heading_deg(tr.heading_deg, tr.lat, tr.lon)
-        else:
-            assert tr.x is not None and tr.y is not None
+        elif tr.x is not None and tr.y is not None:
             e, n = tr.x, tr.y
             heading = tr.heading_deg
+        else:  # read_log guarantees one pair per log
+            raise InputFileError(f"{tr.source}: demo {tr.label!r} has no positions")
         if heading is not None:
             heading = np.degrees(np.unwrap(np.radians(heading)))
         tracks_abs.append((tr, np.column_stack([e, n]), heading))
@@ -209,12 +192,12 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
     windows = []
     for tr, pos, heading in tracks_abs:
         t_u = np.arange(tr.t[0], tr.t[-1] + 1e-9 * dt, dt)
-        if t_u.size < 10:
-            raise InputError(f"{tr.source}: demo {tr.label!r}: only {t_u.size} samples at dt={dt:g} s "
-                             f"(it lasts {tr.t[-1] - tr.t[0]:g} s); use a smaller --dt")
+        if t_u.size < MIN_LOG_SAMPLES:
+            raise InputFileError(f"{tr.source}: demo {tr.label!r}: only {t_u.size} samples at dt={dt:g} s "
+                                 f"(it lasts {tr.t[-1] - tr.t[0]:g} s, at least {MIN_LOG_SAMPLES} samples are "
+                                 "needed); use a smaller dt")
         channels = [np.interp(t_u, tr.t, pos[:, 0]), np.interp(t_u, tr.t, pos[:, 1])]
-        if use_heading:
-            assert heading is not None
+        if use_heading and heading is not None:
             channels.append(np.interp(t_u, tr.t, heading))
         raw = np.column_stack(channels)
         win = _odd_window(opts.window_s, dt, t_u.size)
@@ -227,8 +210,7 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
     # 4. target
     ends = np.array([v[-1, :2] for _, _, v, _ in smoothed])
     target_heading_true: float | None = None
-    if opts.target_latlon is not None:
-        assert frame0 is not None
+    if opts.target_latlon is not None and frame0 is not None:
         te, tn = frame0.project([opts.target_latlon[0]], [opts.target_latlon[1]])
         target_xy = (float(te[0]), float(tn[0]))
         if len(opts.target_latlon) == 3:
@@ -277,8 +259,7 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
             warn.append(f"demo {tr.label!r} ({tr.source}): end point corrected by {size:.1f} m "
                         f"(more than {opts.large_correction_m:g} m; start is {start_dist:.0f} m from the target)")
         cols, vcols = [rel[:, 0], rel[:, 1]], [vel[:, 0], vel[:, 1]]
-        if use_heading:
-            assert target_grid_heading is not None
+        if use_heading and target_grid_heading is not None:
             h = np.radians(value[:, 2] - target_grid_heading)
             h = h - 2 * math.pi * round(float(h[-1]) / (2 * math.pi))  # ends within (-pi, pi] of the target
             hr = np.radians(rate[:, 2])
@@ -288,10 +269,10 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
             heading_corr[tr.label] = math.degrees(abs(h_off))
             if math.degrees(abs(h_off)) > 30:
                 warn.append(f"demo {tr.label!r} ({tr.source}): end heading corrected by {math.degrees(abs(h_off)):.0f} deg")
-            if opts.state == "xyh":
+            if layout.radial is None:  # xyh: east, north, heading
                 cols.append(h)
                 vcols.append(hr)
-            else:
+            else:  # polar: distance, heading
                 r = np.hypot(rel[:, 0], rel[:, 1])
                 with np.errstate(invalid="ignore", divide="ignore"):
                     dr = np.where(r > 0, (rel[:, 0] * vel[:, 0] + rel[:, 1] * vel[:, 1]) / np.where(r > 0, r, 1), 0.0)
@@ -301,12 +282,12 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
         times.append(t_u - t_u[0])
         labels.append(tr.label)
     demos = Demonstrations.from_arrays(states, times=times, velocities=velocities, labels=labels)
+    model_frame = (frame.to_frame() if frame is not None
+                   else Frame(None, Target(target_xy[0], target_xy[1], heading_deg=target_heading_true), XY_HEADING))
     return PreparedLog(
         demos=demos,
-        state=opts.state,
-        state_names=tuple(_STATE_NAMES[opts.state]),
-        state_units=tuple(_STATE_UNITS[opts.state]),
-        frame=frame,
+        state=StateSpace.of_kind(opts.state, model_frame),
+        local_frame=frame,
         target_xy=target_xy,
         target_heading_deg=target_heading_true,
         dt=dt,
@@ -319,47 +300,33 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
 
 
 
-def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options: Any = None,
-            progress: Any = None) -> tuple[Any, PreparedLog]:
-    """Prepare ``log`` and fit a model on it; the model's metadata records the frame, the state
-    layout, the preprocessing and the source files (with their sha256).
-
-    ``fit_options`` is a :class:`clfgmr.FitOptions`; for heading states its default
-    ``axis_weights`` should be ``"balanced"`` (the CLI does that).
-    """
-    import dataclasses
-
-    from .fit import FitOptions, fit
-
-    prep = prepare_log(log, prep_options)
-    opts = fit_options if fit_options is not None else FitOptions()
-    model = fit(prep.demos, opts, progress=progress)
-    meta = {**dict(model.metadata), **prep.metadata(log.sources)}
-    return dataclasses.replace(model, metadata=meta), prep
+def _preprocessing(model: GuidanceModel) -> dict[str, Any]:
+    """The preprocessing record that :func:`clfgmr.vessel.fit_log` stored in the model."""
+    prep = model.metadata.get("preprocessing")
+    return dict(prep) if isinstance(prep, dict) else {}
 
 
-def options_for_model(model: Any) -> PrepOptions:
+def data_period(model: GuidanceModel) -> float | None:
+    """The sample period (s) of the log the model was fitted on, if it was fitted on one."""
+    dt = _preprocessing(model).get("dt")
+    return float(dt) if dt else None
+
+
+def options_for_model(model: GuidanceModel) -> PrepOptions:
     """Preprocessing that puts a new log in ``model``'s frame (same state, CRS, target, dt)."""
-    meta = model.metadata
-    state = meta.get("state")
-    if state not in STATE_KINDS:
-        raise InputError("this model was not fitted on a vessel log (no state layout in its metadata); "
-                         "it cannot read CSV logs")
-    frame = meta.get("frame") or {}
-    target = frame.get("target") or {}
-    prep = meta.get("preprocessing") or {}
-    heading = target.get("heading_deg") if state in ("xyh", "polar") else None
-    crs = frame.get("crs")
-    if crs:
-        tgt: tuple[float, ...] = (float(target["lat"]), float(target["lon"]))
-        if heading is not None:
-            tgt = (*tgt, float(heading))
-        return PrepOptions(state=state, dt=prep.get("dt"), target_latlon=tgt, crs=str(crs),
-                           window_s=_window_seconds(prep))
-    tgt = (float(target["east"]), float(target["north"]))
-    if heading is not None:
-        tgt = (*tgt, float(heading))
-    return PrepOptions(state=state, dt=prep.get("dt"), target_xy=tgt, window_s=_window_seconds(prep))
+    state = model.state
+    if state.kind not in STATE_KINDS or state.frame is None:
+        raise InputFileError("this model was not fitted on a vessel log (no vessel state layout in it); "
+                             "it cannot read CSV logs")
+    target = state.frame.target
+    prep = _preprocessing(model)
+    heading = target.heading_deg if state.heading is not None else None
+    extra: tuple[float, ...] = () if heading is None else (float(heading),)
+    if state.frame.crs and target.lat is not None and target.lon is not None:
+        return PrepOptions(state=state.kind, dt=prep.get("dt"), target_latlon=(target.lat, target.lon, *extra),
+                           crs=state.frame.crs, window_s=_window_seconds(prep))
+    return PrepOptions(state=state.kind, dt=prep.get("dt"), target_xy=(target.east, target.north, *extra),
+                       window_s=_window_seconds(prep))
 
 
 def _window_seconds(prep: dict[str, Any]) -> float:

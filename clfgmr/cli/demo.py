@@ -1,0 +1,61 @@
+"""``clfgmr demo``: fit the bundled example and write model, summary and figure."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from .._files import check_writable, write_json
+from ..data import example_path
+from ..errors import OutputExistsError, UsageError
+from ..plot import overview_figure, save_figure
+from ..vessel import PrepOptions, fit_options_for, read_log
+from ._common import EXIT_OK, parents
+from .evaluate import evaluation
+from .fit import fit_and_save, print_summary
+
+__all__ = ["add", "run"]
+
+#: Random starts of the demo's convergence check.
+DEMO_STARTS = 300
+
+
+def add(sub: Any) -> None:
+    p = sub.add_parser("demo", help="fit the bundled example and write model, summary and figure",
+                       parents=[parents["force"], parents["quiet"]])
+    p.add_argument("-o", "--output", default="clfgmr-demo", help="folder (default: ./clfgmr-demo)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    folder = Path(args.output)
+    if folder.exists() and not folder.is_dir():
+        raise UsageError(f"{folder}: exists and is not a directory")
+    files = {"model": folder / "model.json", "summary": folder / "summary.json", "figure": folder / "overview.png"}
+    existing = [str(p) for p in files.values() if p.exists()]
+    if existing and not args.force:
+        raise OutputExistsError(f"{existing[0]}: already exists", existing)
+    folder.mkdir(parents=True, exist_ok=True)
+    for p in files.values():
+        check_writable(p, True)
+    source = example_path("entry")
+    if not args.quiet:
+        out.write(f"clfgmr demo: fitting the bundled SIMULATED harbour-entry log {source.name} "
+                  "(3 pilot runs of a 10 m boat, lat/lon + heading, 10 Hz)\n")
+    t0 = time.perf_counter()
+    fit_opts = fit_options_for("xy", n_gaussians=5, n_asym=1)
+    model, prep, summary = fit_and_save(read_log([source]), PrepOptions(state="xy"), fit_opts, files["model"], True,
+                                        err, show_progress=not args.quiet, quiet=args.quiet)
+    summary["evaluation"] = evaluation(model, prep.demos, DEMO_STARTS, True)
+    write_json(files["summary"], summary, force=True, strict=False)
+    fig = overview_figure(model, prep.demos, title="clfgmr demo: SIMULATED harbour entry (east/north metres from the berth)")
+    save_figure(fig, files["figure"], force=True)
+    if not args.quiet:
+        print_summary(summary, out)
+        conv = summary["evaluation"]["convergence"]
+        out.write(f"random starts: {100 * conv['fraction']:.0f} % of {conv['n_starts']} reach the target "
+                  f"(within {conv['tolerance']:.1f} m)\n")
+        out.write(f"wrote {files['model']}, {files['summary']}, {files['figure']} in {time.perf_counter() - t0:.1f} s\n")
+    return EXIT_OK

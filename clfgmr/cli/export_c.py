@@ -1,0 +1,33 @@
+"""``clfgmr export-c``: write the model as standalone C with a manifest."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any, TextIO
+
+from ..codegen import export_c
+from ..modelfile import load_model
+from ._common import EXIT_OK, parents
+
+__all__ = ["add", "run"]
+
+
+def add(sub: Any) -> None:
+    p = sub.add_parser("export-c", help="write the model as standalone C with a manifest",
+                       parents=[parents["force"], parents["quiet"]])
+    p.add_argument("model", help="model file (JSON)")
+    p.add_argument("-o", "--output", required=True, help="directory")
+    p.add_argument("--name", default="clfgmr_model", metavar="PREFIX", help="C prefix (default: clfgmr_model)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    model = load_model(args.model)
+    result = export_c(model, args.output, prefix=args.name, force=args.force)
+    if not args.quiet:
+        out.write(f"C code for {args.name} written to {result.directory}:\n")
+        for name in result.files:
+            out.write(f"  {name}\n")
+        out.write("  manifest.json\n")
+        out.write(f"build the example with: make -C {result.directory}\n")
+    return EXIT_OK

@@ -1,0 +1,168 @@
+"""``clfgmr fit``: fit a model to recorded demonstrations (CSV)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any, TextIO
+
+from .. import vessel
+from .._files import check_writable
+from ..errors import UsageError
+from ..fit import FitOptions
+from ..metrics import distance_to_target, reproduce
+from ..model import GuidanceModel
+from ..modelfile import model_hash, save_model
+from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, read_log
+from ._common import EXIT_OK, Progress, columns, numbers, optional, parents
+
+__all__ = ["add", "run", "fit_and_save", "summary", "print_summary"]
+
+
+def add(sub: Any) -> None:
+    fit_defaults, prep_defaults = FitOptions(), PrepOptions()
+    p = sub.add_parser("fit", help="fit a model to recorded demonstrations (CSV)",
+                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
+    p.add_argument("demos", nargs="+", help="CSV log file(s)")
+    p.add_argument("-o", "--output", required=True, help="model file to write (JSON)")
+    p.add_argument("--state", choices=STATE_KINDS, default="xy",
+                   help="xy: east/north; xyh: + heading; polar: distance + heading (default: xy)")
+    p.add_argument("--gaussians", type=int, default=None, metavar="K",
+                   help=f"number of Gaussians (default: {fit_defaults.n_gaussians})")
+    p.add_argument("--asym", type=int, default=None, metavar="L",
+                   help=f"asymmetric terms of the Lyapunov function (default: {fit_defaults.n_asym})")
+    p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {fit_defaults.rho0:g})")
+    p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
+                   help="constrain the learned field to rest at the target, v_gmr(0) = 0 (default: "
+                        f"{'on' if fit_defaults.rest_at_target else 'off'})")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
+    p.add_argument("--max-iter", type=int, default=None,
+                   help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
+    p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
+                   help="loss weights of the state components (default: balanced with a heading, else uniform)")
+    p.add_argument("--target", metavar="LAT,LON[,HEADING]", help="target (default: mean of the demos' end points)")
+    p.add_argument("--target-xy", metavar="X,Y[,HEADING]", help="target in the log's x/y (or projected) frame")
+    p.add_argument("--crs", metavar="EPSG:NNNN", help="projected CRS (default: UTM zone of the data, ETRS89 in Europe)")
+    p.add_argument("--dt", type=float, default=None, help="resampling step in s (default: median step of the data)")
+    p.add_argument("--window", type=float, default=None,
+                   help=f"Savitzky-Golay smoothing window in s (default: {prep_defaults.window_s:g})")
+    p.add_argument("--blend", type=float, default=None,
+                   help="length in s of the end-point correction (default: 1/4 of each demo, <= 60 s)")
+    p.set_defaults(run=run)
+
+
+def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
+    return fit_options_for(state, n_gaussians=args.gaussians, n_asym=args.asym, rho0=args.rho0,
+                           random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
+                           max_iter=args.max_iter)
+
+
+def _prep_options(args: argparse.Namespace) -> PrepOptions:
+    target = numbers(args.target, 2, 3, "--target LAT,LON[,HEADING]") if args.target else None
+    target_xy = numbers(args.target_xy, 2, 3, "--target-xy X,Y[,HEADING]") if args.target_xy else None
+    try:
+        return PrepOptions(**optional(state=args.state, dt=args.dt, window_s=args.window, target_latlon=target,
+                                      target_xy=target_xy, crs=args.crs, blend_s=args.blend))
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+
+
+def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output: str, wall: float,
+            final_distances: list[float]) -> dict[str, Any]:
+    """The fit summary (printed by :func:`print_summary`, or as JSON)."""
+    r = model.fit_result
+    if r is None:  # a fitted model always carries its record
+        raise ValueError("the model has no fit record")
+    frame = prep.local_frame
+    return {
+        "model": output,
+        "model_sha256": model_hash(model),
+        "state": prep.state.kind,
+        "frame": {"crs": frame.crs if frame else None, "target_xy": list(prep.target_xy),
+                  "target_latlon": [frame.origin_lat, frame.origin_lon] if frame else None,
+                  "target_heading_deg": prep.target_heading_deg},
+        "demos": [
+            {"label": lab, "raw_points": prep.raw_points[lab], "points": int(len(p)),
+             "duration_s": float(t[-1] - t[0]), "end_correction_m": prep.corrections_m[lab],
+             "end_heading_correction_deg": prep.heading_corrections_deg.get(lab),
+             "rollout_final_distance_m": dist}
+            for lab, p, t, dist in zip(prep.demos.labels, prep.demos.positions, prep.demos.times, final_distances)
+        ],
+        "dt_s": prep.dt,
+        "n_gaussians": model.n_gaussians,
+        "n_asym": model.n_asym,
+        "rho0": model.rho0,
+        "axis_weights": options.axis_weights,
+        "rest_at_target": options.rest_at_target,
+        "J_gmr_alone": r.objective_gmr,
+        "J_warm_start": r.objective_warm_start,
+        "J_final": r.objective,
+        "ipopt_status": r.status,
+        "ipopt_iterations": r.iterations,
+        "fit_time_s": r.wall_time,
+        "wall_time_s": wall,
+        "warnings": list(prep.warnings),
+    }
+
+
+def print_summary(s: dict[str, Any], out: TextIO) -> None:
+    frame = s["frame"]
+    where = f"{frame['crs']}, target lat {frame['target_latlon'][0]:.6f} lon {frame['target_latlon'][1]:.6f}" \
+        if frame["crs"] else f"x/y frame, target ({frame['target_xy'][0]:.2f}, {frame['target_xy'][1]:.2f})"
+    if frame["target_heading_deg"] is not None:
+        where += f", heading {frame['target_heading_deg']:.1f} deg"
+    out.write(f"state {s['state']} in {where}; resampled at dt = {s['dt_s']:.3g} s\n")
+    out.write("  demo            points (raw)   duration   end correction   rollout end (2x duration)\n")
+    for d in s["demos"]:
+        hc = f" / {d['end_heading_correction_deg']:.1f} deg" if d["end_heading_correction_deg"] is not None else ""
+        out.write(f"  {d['label']:<14s} {d['points']:6d} ({d['raw_points']:6d}) {d['duration_s']:8.1f} s"
+                  f"   {d['end_correction_m']:6.2f} m{hc:<10s}   {d['rollout_final_distance_m']:8.2f} m from the target\n")
+    out.write(f"K = {s['n_gaussians']} Gaussians, L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
+              f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
+    out.write(f"J (internal units): GMR alone {s['J_gmr_alone']:.5g}, warm start {s['J_warm_start']:.5g}, "
+              f"final {s['J_final']:.5g}\n")
+    out.write(f"Ipopt: {s['ipopt_status']} after {s['ipopt_iterations']} iterations, fit {s['fit_time_s']:.1f} s "
+              f"(total {s['wall_time_s']:.1f} s)\n")
+    out.write(f"model written to {s['model']} (sha256 {s['model_sha256'][:16]}...)\n")
+
+
+def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, output: Path, force: bool,
+                 err: TextIO, show_progress: bool, quiet: bool) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
+    """Fit ``log``, check rollouts from the demo starts, save the model; returns (model,
+    prepared log, summary). Warnings (e.g. large end-point corrections) go into the summary and,
+    unless ``quiet``, to ``err``: they do not stop the fit."""
+    progress = Progress(err, enabled=show_progress)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
+        finally:
+            progress.done()
+    # distance to the target after 2x each demo's duration, from each demo's start
+    distances = [float(distance_to_target(model, r[-1])) for r in reproduce(model, prep.demos, horizon=2.0)]
+    save_model(model, output, force=force)
+    result = summary(model, prep, fit_opts, str(output), time.perf_counter() - t0, distances)
+    result["warnings"] += [str(w.message) for w in caught]
+    if not quiet:
+        for w in result["warnings"]:
+            err.write(f"clfgmr: warning: {w}\n")
+    return model, prep, result
+
+
+def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    check_writable(args.output, args.force)
+    prep_opts = _prep_options(args)
+    fit_opts = _fit_options(args, prep_opts.state)
+    log = read_log(args.demos, columns(args))
+    _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
+                                show_progress=not (args.quiet or args.json), quiet=args.quiet)
+    if args.json:
+        out.write(json.dumps(result, indent=1) + "\n")
+    elif not args.quiet:
+        print_summary(result, out)
+    return EXIT_OK

@@ -1,0 +1,98 @@
+"""``clfgmr simulate``: roll the closed loop out from starts, with currents and engine-off drift."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any, TextIO
+
+import numpy as np
+
+from .._files import check_writable, write_csv
+from ..errors import InputFileError, UsageError
+from ..modelfile import load_model
+from ..simulate import Disturbance, simulate
+from ..vessel import data_period, options_for_model, prepare_log, read_log, start_state, trajectory_table
+from ._common import EXIT_OK, columns, interval, numbers, parents
+
+__all__ = ["add", "run"]
+
+
+def add(sub: Any) -> None:
+    p = sub.add_parser("simulate", help="roll the closed loop out from starts, with currents and engine-off drift",
+                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
+    p.add_argument("model", help="model file (JSON)")
+    g = p.add_argument_group("starts (at least one)")
+    g.add_argument("--start", metavar="LAT,LON[,HDG]", help="a start in degrees (true heading in degrees)")
+    g.add_argument("--start-xy", metavar="X,Y[,HDG]", help="in the log's x/y (or projected) frame")
+    g.add_argument("--from-demos", metavar="DEMOS.csv", help="one run per demo, from its first sample")
+    p.add_argument("--duration", type=float, default=None, help="seconds (default with --from-demos: 2x each demo)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="integration step in s (default: twice the model's data period, else 0.5)")
+    p.add_argument("--current", metavar="EAST,NORTH", help="current in m/s")
+    p.add_argument("--current-variation", type=float, default=0.0,
+                   help="relative amplitude of a slow variation of the current")
+    p.add_argument("--current-period", type=float, default=300.0, help="period of that variation in s (default: 300)")
+    p.add_argument("--engine-off", metavar="T0:T1", help="guidance off (drift) between T0 and T1 seconds")
+    p.add_argument("--compensate-current", action="store_true",
+                   help="the vessel tracks the guidance over ground: the current acts only while the guidance is off")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="settling radius in m (default: 1 %% of the start distance)")
+    p.add_argument("-o", "--output", required=True, help="trajectory CSV to write")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    check_writable(args.output, args.force)
+    model = load_model(args.model)
+    starts: list[tuple[str, np.ndarray, float | None]] = []
+    if args.start:
+        starts.append(("start", start_state(model, numbers(args.start, 2, 3, "--start"), geodetic=True), None))
+    if args.start_xy:
+        starts.append(("start", start_state(model, numbers(args.start_xy, 2, 3, "--start-xy"), geodetic=False), None))
+    if args.from_demos:
+        prep = prepare_log(read_log([args.from_demos], columns(args)), options_for_model(model))
+        for label, p, t in zip(prep.demos.labels, prep.demos.positions, prep.demos.times):
+            starts.append((label, p[0], float(t[-1] - t[0])))
+    if not starts:
+        raise UsageError("give a start: --start LAT,LON[,HDG], --start-xy X,Y[,HDG] or --from-demos DEMOS.csv")
+    current = numbers(args.current, 2, 2, "--current EAST,NORTH") if args.current else (0.0, 0.0)
+    engine_off = interval(args.engine_off, "--engine-off") if args.engine_off else None
+    try:
+        dist = Disturbance(current=(current[0], current[1]), current_amplitude=args.current_variation,
+                           current_period=args.current_period, engine_off=engine_off,
+                           compensated=args.compensate_current)
+    except ValueError as e:
+        raise UsageError(str(e)) from e
+    dt = args.dt
+    if dt is None:
+        # RK4 at a step much longer than the data's can get trapped in a discrete-time cycle
+        # where Sontag's term switches on (measured on LASA CShape; see docs/benchmarks.md)
+        period = data_period(model)
+        dt = 2.0 * period if period else 0.5
+    if dt <= 0:
+        raise UsageError(f"--dt must be > 0, got {dt}")
+    try:
+        runs = []
+        for label, x0, demo_duration in starts:
+            duration = args.duration or (2.0 * demo_duration if demo_duration else None)
+            if duration is None:
+                raise UsageError("--duration is needed with --start/--start-xy")
+            runs.append(simulate(model, x0, duration, dt, dist, tolerance=args.tolerance, label=label))
+    except ValueError as e:
+        if isinstance(e, UsageError):
+            raise
+        raise InputFileError(f"{args.model}: {e}") from e
+    header, rows = trajectory_table(model, runs)
+    write_csv(args.output, header, rows, force=args.force)
+    report = [{"run": r.label, "duration_s": float(r.t[-1]), "final_distance_m": r.final_distance,
+               "tolerance_m": r.tolerance, "settled_at_s": r.settled_at} for r in runs]
+    if args.json:
+        out.write(json.dumps({"output": str(args.output), "runs": report}, indent=1) + "\n")
+    elif not args.quiet:
+        for r in report:
+            when = f"settles within {r['tolerance_m']:.2f} m at t = {r['settled_at_s']:.1f} s" if r["settled_at_s"] is not None \
+                else f"does not settle within {r['tolerance_m']:.2f} m"
+            out.write(f"{r['run']}: {r['duration_s']:.0f} s, ends {r['final_distance_m']:.2f} m from the target, {when}\n")
+        out.write(f"trajectories written to {args.output}\n")
+    return EXIT_OK

@@ -1,1 +1,0 @@
-"""Runnable examples (``python -m clfgmr.examples.quickstart``)."""

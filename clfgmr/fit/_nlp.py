@@ -1,0 +1,258 @@
+"""The NLP of one stage: the residual, its objective and Jacobian, bounds, constraints, projection.
+
+Everything derives from one residual (:func:`residuals`), ``r = sqrt(w) * (v - f(x))`` per
+sample, written for ``(d, n)`` matrices of states so that the same expression gives the
+objective ``J = |r|^2 / (2 N)`` on all data at once (MX) and the per-sample Jacobian of the
+Gauss-Newton Hessian (SX, one sample, mapped).
+
+A :class:`Stage` says what is solved (which parameters are free, on which data, with which
+constraints); :func:`build` turns it into a :class:`StageProblem` for :mod:`._ipopt`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .._sym import Sym
+from .._typing import FloatArray, IntArray
+from ..field import FieldParameters, closed_loop
+from ..gmr import responsibilities
+from ._layout import Layout
+from ._options import FitOptions
+
+__all__ = ["Stage", "StageProblem", "build", "residuals", "objective_function", "axis_weights", "project",
+           "bounds"]
+
+#: Lower bound of every diagonal entry of a triangular factor (W_k, R_0, R_l): SPD by construction.
+MIN_DIAG = 1e-3
+#: Bound on the entries of the Cholesky factors R_l of P_l (internal units, where the data span
+#: [-1, 1]): without it the fit can make the asymmetric terms arbitrarily steep off the data,
+#: which leaves stability intact but makes the closed loop stiff (RK4 and on-board integrators
+#: then need tiny steps).
+MAX_ASYM_CHOL = 3.0
+
+
+# --- the residual ------------------------------------------------------------------------------
+
+
+def _weighted(r: Sym, weights: FloatArray | None) -> Sym:
+    return r if weights is None else ca.repmat(ca.DM(np.sqrt(weights)), 1, r.shape[1]) * r
+
+
+def residuals(params: FieldParameters, x: Sym, v: Sym, rho0: float,
+              weights: FloatArray | None) -> tuple[Sym, Sym]:
+    """THE residual: ``sqrt(w) * (v - f(x))`` of the closed loop and ``sqrt(w) * (v - v_gmr(x))``
+    of the GMR alone, each (d, n) for states ``x`` and velocities ``v`` (d, n), internal units."""
+    loop = closed_loop(x, params, rho0)
+    return _weighted(v - loop.f, weights), _weighted(v - loop.v_gmr, weights)
+
+
+def _columns(a: FloatArray) -> ca.DM:
+    """(n, d) samples as a (d, n) DM, one column per sample."""
+    return ca.DM(np.ascontiguousarray(a.T))
+
+
+def residual(layout: Layout, theta: ca.MX, x: FloatArray, v: FloatArray, rho0: float,
+             weights: FloatArray | None) -> ca.MX:
+    """The closed-loop residual on data x, v (n, d), stacked ``vec`` (d N entries)."""
+    r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), rho0, weights)
+    return ca.vec(r)
+
+
+def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float,
+                       weights: FloatArray | None = None) -> ca.Function:
+    """CasADi Function ``theta -> (J_closed_loop, J_gmr_alone)`` on data x, v (n, d), internal units."""
+    theta = ca.MX.sym("theta", layout.size)
+    r_cl, r_gmr = residuals(layout.field_parameters(theta), _columns(x), _columns(v), rho0, weights)
+    n = x.shape[0]
+    return ca.Function("clfgmr_objective", [theta], [ca.sumsqr(r_cl) / (2 * n), ca.sumsqr(r_gmr) / (2 * n)],
+                       ["theta"], ["J", "J_gmr"])
+
+
+def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, rho0: float, weights: FloatArray | None,
+                      fixed_head: FloatArray | None = None) -> ca.Function:
+    """``theta -> J_r`` laid out ``(d, P N)`` (sample-major blocks of ``(d, P)``), for the
+    Gauss-Newton Hessian.
+
+    One SX function of a single sample, differentiated and ``map``-ped over the data: built in
+    0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279), where the Jacobian of the MX
+    graph of all samples took 13.5 s to build and 0.42 s to evaluate. With ``fixed_head`` the
+    first parameters are constants and ``theta`` holds the rest (the CLF pre-fit).
+    """
+    d = layout.n_dims
+    n_free = layout.size - (0 if fixed_head is None else fixed_head.size)
+    ts = ca.SX.sym("theta", n_free)
+    full = ts if fixed_head is None else ca.vertcat(ca.SX(ca.DM(fixed_head)), ts)
+    xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
+    r, _ = residuals(layout.field_parameters(full), xi, vi, rho0, weights)
+    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
+    many = one.map(x.shape[0], "serial")
+    th = ca.MX.sym("theta", n_free)
+    return ca.Function("clfgmr_residual_jacobian", [th], [many(th, _columns(x), _columns(v))])
+
+
+def axis_weights(options: FitOptions, vs: FloatArray) -> FloatArray | None:
+    """The loss weights per state component, normalised to mean 1 (None = uniform)."""
+    d = vs.shape[1]
+    if options.axis_weights == "uniform":
+        return None
+    if options.axis_weights == "balanced":
+        w = 1.0 / np.maximum(np.mean(vs**2, axis=0), 1e-12)
+    else:
+        w = np.asarray(options.axis_weights, dtype=float)
+        if w.size != d:
+            raise ValueError(f"axis_weights has {w.size} entries for {d}-dimensional states")
+    out: FloatArray = w / w.mean()
+    return out
+
+
+# --- bounds, constraints, projection ----------------------------------------------------------
+
+
+def bounds(layout: Layout) -> tuple[FloatArray, FloatArray]:
+    """Box bounds: priors inside the simplex, positive diagonals of the triangular factors,
+    ``|R_l| <= MAX_ASYM_CHOL``."""
+    lbx = np.full(layout.size, -np.inf)
+    ubx = np.full(layout.size, np.inf)
+    sl = layout.slices()
+    if layout.n_gaussians == 1:  # the simplex is a point
+        lbx[sl["priors"]] = ubx[sl["priors"]] = 1.0
+    else:
+        lbx[sl["priors"]] = 1e-6
+        ubx[sl["priors"]] = 1 - 1e-6
+    lbx[sl["p_chol"]] = -MAX_ASYM_CHOL
+    ubx[sl["p_chol"]] = MAX_ASYM_CHOL
+    lbx[layout.diagonal_mask()] = MIN_DIAG
+    return lbx, ubx
+
+
+def _gmr_at_target(layout: Layout, theta: ca.MX) -> ca.MX:
+    """``v_gmr(0)`` (d entries; = 0 when the field rests at the target)."""
+    return layout.field_parameters(theta).gmr(ca.DM.zeros(layout.n_dims, 1))
+
+
+def _scale_constraint(layout: Layout, theta: ca.MX, offset: int) -> ca.MX:
+    """``trace(P_0) - d = |R_0|_F^2 - d`` (= 0): fixes the scale of V.
+
+    ``V`` and ``c V`` certify the same stability, but Sontag's ``rho = rho_0 sqrt(a^2 + |b|^4)``
+    is not scale-invariant: near the target the guaranteed decrease is ``~ rho_0 |grad V|^2``. With
+    a free scale the fit shrinks V to weaken the correction (trading convergence speed for
+    fidelity), which makes ``rho_0`` meaningless and convergence slow. Fixing ``trace(P_0) = d``
+    (internal units) restores ``rho_0`` as the knob the paper describes.
+    """
+    sl = layout.slices()["p0_chol"]
+    r0 = theta[sl.start + offset : sl.stop + offset]
+    return ca.sumsqr(r0) - layout.n_dims
+
+
+def project(layout: Layout, theta: FloatArray, rest_at_target: bool) -> FloatArray:
+    """Exact projection onto the equality constraints, in closed form.
+
+    Priors are normalised (the gating depends on their ratios only), ``R_0`` is rescaled to
+    ``|R_0|_F^2 = d`` (the GMR does not depend on it), and, with ``rest_at_target``, the offsets
+    get the minimum-norm correction that makes ``sum_k gamma_k(0) c_k = 0`` (linear in ``c`` for
+    the given gating).
+    """
+    out = np.array(theta, dtype=float)
+    sl = layout.slices()
+    out[sl["priors"]] /= out[sl["priors"]].sum()
+    r0 = out[sl["p0_chol"]]
+    out[sl["p0_chol"]] = r0 * np.sqrt(layout.n_dims / float(r0 @ r0))
+    if rest_at_target:
+        p = layout.unpack(out)
+        zero = ca.DM.zeros(layout.n_dims, 1)
+        gamma = np.array(
+            responsibilities(zero, ca.DM(p["priors"]), [ca.DM(m) for m in p["mu_x"]],
+                             [ca.DM(w) for w in p["precision_chol"]])
+        ).reshape(-1)
+        offsets = p["offsets"]
+        residual_at_zero = gamma @ offsets
+        offsets = offsets - np.outer(gamma, residual_at_zero) / float(gamma @ gamma)
+        out[sl["offsets"]] = offsets.reshape(-1)
+    return out
+
+
+# --- stages -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stage:
+    """What one solver stage solves.
+
+    ``name``: 'clf', 'joint_subsampled' or 'joint'; ``x``, ``v``: its data (n, d), internal
+    units; ``free_from``: the first free parameter (0: all are free; ``layout.gmr_size``: the
+    Lyapunov parameters alone, the GMR held fixed); ``rest_at_target``: add ``v_gmr(0) = 0``.
+    """
+
+    name: str
+    x: FloatArray
+    v: FloatArray
+    max_iter: int
+    free_from: int = 0
+    rest_at_target: bool = False
+
+
+@dataclass(frozen=True)
+class StageProblem:
+    """A stage as the Ipopt driver needs it (free parameters only).
+
+    ``constraints`` are equalities ``g(theta) = 0``; ``trace_index`` is the row of
+    ``|R_0|_F^2 = d`` among them and ``trace_rows`` the entries of ``R_0`` in ``theta`` (that
+    constraint's curvature, ``2 lambda I`` there, enters the Gauss-Newton Hessian).
+    ``project`` maps an iterate onto the equalities exactly; ``jacobian`` builds the residual
+    Jacobian Function (on demand: only the Gauss-Newton Hessian needs it).
+    """
+
+    stage: Stage
+    theta: ca.MX
+    residual: ca.MX
+    n_samples: int
+    constraints: ca.MX
+    trace_index: int
+    trace_rows: IntArray
+    x0: FloatArray
+    lbx: FloatArray
+    ubx: FloatArray
+    project: Callable[[FloatArray], FloatArray]
+    jacobian: Callable[[], ca.Function]
+
+
+def build(layout: Layout, stage: Stage, theta: FloatArray, rho0: float, weights: FloatArray | None) -> StageProblem:
+    """The NLP of ``stage`` started from the full parameter vector ``theta``."""
+    lbx, ubx = bounds(layout)
+    head = stage.free_from
+    r0_rows = layout.block("p0_chol") - head
+    if head:
+        # CLF pre-fit: the GMR parameters are constants; only the trace constraint applies.
+        fixed = theta[:head]
+        free = ca.MX.sym("clf", layout.size - head)
+        theta_all = ca.MX.sym("theta", layout.size)
+        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, stage.x, stage.v, rho0, weights)])
+        resid = r_fn(ca.vertcat(ca.DM(fixed), free))
+        constraints = _scale_constraint(layout, free, -head)
+
+        def project_free(x: FloatArray) -> FloatArray:
+            return project(layout, np.r_[fixed, x], rest_at_target=False)[head:]
+
+        def jacobian() -> ca.Function:
+            return residual_jacobian(layout, stage.x, stage.v, rho0, weights, fixed_head=fixed)
+    else:
+        free = ca.MX.sym("theta", layout.size)
+        parts = [ca.sum1(free[layout.slices()["priors"]]) - 1]
+        if stage.rest_at_target:
+            parts.append(_gmr_at_target(layout, free))
+        constraints = ca.vertcat(*parts, _scale_constraint(layout, free, 0))
+        resid = residual(layout, free, stage.x, stage.v, rho0, weights)
+
+        def project_free(x: FloatArray) -> FloatArray:
+            return project(layout, x, stage.rest_at_target)
+
+        def jacobian() -> ca.Function:
+            return residual_jacobian(layout, stage.x, stage.v, rho0, weights)
+
+    return StageProblem(stage, free, resid, stage.x.shape[0], constraints, int(constraints.shape[0]) - 1,
+                        r0_rows, theta[head:], lbx[head:], ubx[head:], project_free, jacobian)

@@ -1,0 +1,174 @@
+"""Fit options (validated on construction) and the progress record of :func:`clfgmr.fit`."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Literal
+
+import casadi as ca
+
+from .._checks import Interval, Options, validate, validate_fields
+
+__all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS"]
+
+HessianMode = Literal["gauss-newton", "exact", "limited-memory"]
+HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory")
+#: Named loss weightings (a sequence of positive numbers is accepted too).
+AXIS_WEIGHTS: tuple[str, ...] = ("uniform", "balanced")
+
+#: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
+_RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
+
+_CONSTRAINTS: dict[str, tuple[Any, ...]] = {
+    "n_gaussians": (Interval(int, 1, None),),
+    "n_asym": (Interval(int, 0, None),),
+    "max_iter": (Interval(int, 1, None),),
+    "stall_iter": (Interval(int, 1, None),),
+    "subsample": (Interval(int, 1, None), None),
+    "rho0": (Interval(float, 0, 1, closed="neither"),),
+    "tol": (Interval(float, 0, None, closed="neither"),),
+    "stall_tol": (Interval(float, 0, None),),
+    "hessian": (Options(HESSIAN_MODES),),
+    "gn_damping": (Interval(float, 0, None, closed="neither"),),
+    "clf_prefit": (bool,),
+    "refit_experts": (bool,),
+    "rest_at_target": (bool,),
+    "random_state": (Interval(int, None, None), None),
+}
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Hyperparameters of :func:`fit` (validated on construction).
+
+    Parameters
+    ----------
+    n_gaussians : int
+        K, the number of Gaussians (paper: 5 in 2-D, 12 in 3-D).
+    n_asym : int
+        L, the number of asymmetric quadratic terms in V (0 gives a pure quadratic).
+    rho0 : float
+        Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
+    max_iter : int
+        Ipopt iteration limit of each joint stage (the CLF pre-fit has its own limit of 200).
+    tol : float
+        Ipopt's convergence tolerance.
+    stall_tol, stall_iter : float, int
+        Stop a stage when the lowest J improved by less than ``stall_tol`` (relative) over the
+        last ``stall_iter`` iterations; checked only after ``3 * stall_iter`` iterations of each
+        stage, since the first interior-point iterations seldom lower J (a burn-in of only
+        ``stall_iter`` in the full-data stage made the 3-D benchmark stop at J 0.059 instead of
+        0.027). J is measured at the iterate projected onto the equality constraints.
+        ``stall_tol=0`` disables the rule.
+    hessian : {"gauss-newton", "exact", "limited-memory"}
+        Ipopt's Hessian: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt damping
+        (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or L-BFGS.
+    gn_damping : float
+        Relative Levenberg-Marquardt damping of the Gauss-Newton Hessian (> 0).
+    clf_prefit : bool
+        Fit the Lyapunov function first with the GMR fixed (recommended).
+    refit_experts : bool
+        Replace the GMM's conditional-mean gains by least-squares gains for the same gating
+        before the fit (closed form; lowers the warm-start J of GMR alone).
+    rest_at_target : bool
+        Constrain the GMR field to vanish at the target, ``v_gmr(0) = 0`` (d equalities). The
+        demonstrations end at rest there; without it GMR usually keeps a residual velocity at
+        the target that Sontag's term must cancel, which makes the closed loop discontinuous at
+        the target and the final approach slow (``dV/dt ~ -rho_0 |grad V|^2``) and chattering
+        in discrete time. With it the closed loop is continuous at the target.
+    subsample : int or None
+        Solve first on every ``subsample``-th sample of each demo, then refine on all data
+        (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive
+        samples of a demonstration are nearly identical, so the bulk of the iterations runs 10x
+        cheaper and the full-data stage only polishes (see docs/benchmarks.md).
+    axis_weights : "uniform", "balanced" or sequence of float
+        Weights ``w_i`` of the state components in ``J = 1/(2N) sum_i w_i sum (v_i - f_i)^2``
+        (internal units). ``"uniform"`` (default) is the paper's J. ``"balanced"`` sets
+        ``w_i = 1 / mean(v_i^2)`` (normalised to mean 1), so that every component counts the
+        same: use it when one component's velocity is much larger or noisier than the others in
+        internal units (a vessel's yaw rate next to its slow position change). Loss weights do
+        not touch the field's structure: the convergence guarantee is unaffected.
+    random_state : int or None
+        Seed of the GMM warm start.
+    ipopt_options : mapping
+        Extra Ipopt options (names without the ``ipopt.`` prefix). Unknown names are rejected.
+    """
+
+    n_gaussians: int = 5
+    n_asym: int = 1
+    rho0: float = 0.1
+    max_iter: int = 1000
+    tol: float = 1e-8
+    stall_tol: float = 1e-3
+    stall_iter: int = 20
+    hessian: HessianMode = "gauss-newton"
+    gn_damping: float = 1e-2
+    clf_prefit: bool = True
+    refit_experts: bool = True
+    rest_at_target: bool = False
+    subsample: int | None = None
+    axis_weights: str | tuple[float, ...] = "uniform"
+    random_state: int | None = 0
+    ipopt_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.axis_weights, str):
+            validate("axis_weights", self.axis_weights, Options(AXIS_WEIGHTS))
+        else:
+            try:
+                weights = tuple(float(w) for w in self.axis_weights)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"axis_weights must be 'uniform', 'balanced' or numbers, got {self.axis_weights!r}") from err
+            if not weights or not all(math.isfinite(w) and w > 0 for w in weights):
+                raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
+            object.__setattr__(self, "axis_weights", weights)
+        validate_fields(self, _CONSTRAINTS)
+        if not isinstance(self.ipopt_options, Mapping):
+            raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
+        for key in self.ipopt_options:
+            if not isinstance(key, str):
+                raise ValueError(f"Ipopt option names must be strings, got {key!r}")
+            if key in _RESERVED_IPOPT:
+                raise ValueError(f"Ipopt option {key!r} is set by FitOptions; use the matching field instead")
+        _check_ipopt_options(self.ipopt_options)
+        object.__setattr__(self, "ipopt_options", MappingProxyType(dict(self.ipopt_options)))
+
+    def provenance(self) -> dict[str, Any]:
+        """The options a model records about its fit (its metadata's ``fit_options``)."""
+        return {
+            "n_gaussians": self.n_gaussians,
+            "n_asym": self.n_asym,
+            "rho0": self.rho0,
+            "random_state": self.random_state,
+            "hessian": self.hessian,
+            "axis_weights": self.axis_weights,
+            "rest_at_target": self.rest_at_target,
+        }
+
+
+@dataclass(frozen=True)
+class FitProgress:
+    """One progress report: stage ('clf', 'joint_subsampled' or 'joint'), Ipopt iteration, J (of
+    that stage's data), seconds since the fit started."""
+
+    stage: str
+    iteration: int
+    objective: float
+    elapsed: float
+
+
+def _check_ipopt_options(extra: Mapping[str, Any]) -> None:
+    """Let Ipopt itself vet names and values on a one-variable probe problem."""
+    if not extra:
+        return
+    x = ca.MX.sym("x")
+    opts = {f"ipopt.{k}": v for k, v in extra.items()}
+    opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False})
+    try:
+        ca.nlpsol("clfgmr_probe", "ipopt", {"x": x, "f": x**2}, opts)
+    except RuntimeError as err:
+        text = str(err).strip().splitlines()[-1]
+        raise ValueError(f"invalid Ipopt option in {dict(extra)!r}: {text}") from err

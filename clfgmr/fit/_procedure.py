@@ -1,0 +1,159 @@
+"""The fit procedure (paper Algorithm 1, with the additions of docs/guide.md), stage by stage."""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .._typing import FloatArray
+from ..demos import Demonstrations
+from ..errors import FitError, FitWarning
+from ..gmr import RegressionGMM
+from ..model import FitResult, GuidanceModel, StageResult
+from . import _ipopt, _nlp
+from ._layout import Layout
+from ._options import FitOptions, FitProgress
+from ._warm_start import WarmStart, initial_theta, refit_experts, warm_start
+
+__all__ = ["fit"]
+
+logger = logging.getLogger("clfgmr.fit")
+
+#: The automatic subsample step leaves about this many samples for the bulk of the iterations.
+AUTO_SUBSAMPLE = 300
+#: Iteration limit of the CLF pre-fit.
+CLF_PREFIT_MAX_ITER = 200
+
+
+def fit(
+    demos: Demonstrations,
+    options: FitOptions | None = None,
+    *,
+    progress: Callable[[FitProgress], None] | None = None,
+    **kwargs: Any,
+) -> GuidanceModel:
+    """Fit a provably convergent guidance model to demonstrations.
+
+    Parameters
+    ----------
+    demos : Demonstrations
+        States relative to the target (target = origin), physical units.
+    options : FitOptions, optional
+        Hyperparameters; alternatively pass its fields as keywords
+        (``fit(demos, n_gaussians=5, n_asym=1, rho0=0.1, random_state=0)``).
+    progress : callable, optional
+        Called with a :class:`FitProgress` after every Ipopt iteration.
+
+    Returns
+    -------
+    GuidanceModel
+        The fitted model; ``model.fit_result`` is the :class:`FitResult`.
+
+    Raises
+    ------
+    FitError
+        Ipopt failed (``err.status`` holds its status).
+    """
+    if options is None:
+        options = FitOptions(**kwargs)
+    elif kwargs:
+        raise TypeError("give either options or keyword hyperparameters, not both")
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos must be a Demonstrations, got {type(demos).__name__}")
+
+    start = time.perf_counter()
+    warm = warm_start(demos, options.n_gaussians, options.random_state)
+    xs, vs = warm.x, warm.v
+    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym)
+    weights = _nlp.axis_weights(options, vs)
+    objective = _nlp.objective_function(layout, xs, vs, options.rho0, weights)
+    warm_reg = warm.gmm.to_regression()
+    j_em = None
+    if options.refit_experts:
+        j_em = float(objective(initial_theta(layout, warm_reg))[1])
+        warm_reg = refit_experts(warm_reg, xs, vs)
+    theta = initial_theta(layout, warm_reg)
+    j_warm, j_gmr = (float(v) for v in objective(theta))
+    logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
+
+    datasets = [(xs, vs)]
+    step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / AUTO_SUBSAMPLE))
+    if step > 1:
+        xsub, vsub = demos.subsample(step).stacked()
+        datasets.insert(0, (xsub / warm.scaling.position_scale, vsub / warm.scaling.velocity_scale))
+
+    records: list[StageResult] = []
+    if options.clf_prefit and layout.size > layout.gmr_size:
+        xd, vd = datasets[0]
+        stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size)
+        record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, options.rho0, weights), options, start,
+                                        progress)
+        records.append(record)
+        theta = np.r_[theta[: layout.gmr_size], clf_part]
+    # Priors and trace(P0) = d are projected before the joint stages; v_gmr(0) = 0 is left to
+    # Ipopt (started from the projected point it crawled: measured, see docs/benchmarks.md) and
+    # projected exactly after each stage.
+    theta = _nlp.project(layout, theta, rest_at_target=False)
+    j_prefit = float(objective(theta)[0])
+
+    for i, (xd, vd) in enumerate(datasets):
+        name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
+        stage = _nlp.Stage(name, xd, vd, options.max_iter, rest_at_target=options.rest_at_target)
+        record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, options.rho0, weights), options, start,
+                                     progress)
+        records.append(record)
+        theta = _nlp.project(layout, theta, options.rest_at_target)
+
+    j_final = float(objective(theta)[0])
+    status = records[-1].status
+    iterations = sum(r.iterations for r in records)
+    result = FitResult(
+        success=status in _ipopt.SUCCESS,
+        status=status,
+        message=_ipopt.MESSAGES.get(status, status),
+        iterations=iterations,
+        objective_gmr=j_gmr,
+        objective_warm_start=j_warm,
+        objective_after_clf_prefit=j_prefit,
+        objective=j_final,
+        wall_time=time.perf_counter() - start,
+        stages=tuple(records),
+    )
+    if not np.all(np.isfinite(theta)):
+        raise FitError(f"the fit produced non-finite parameters (Ipopt status {status})", status, result)
+    if status not in _ipopt.SUCCESS:
+        if status in _ipopt.LIMIT and j_final < j_warm:
+            warnings.warn(
+                f"Ipopt stopped at its limit ({status}) after {iterations} iterations; "
+                f"J improved from {j_warm:.4g} to {j_final:.4g} and the model is returned",
+                FitWarning,
+                stacklevel=2,
+            )
+        else:
+            raise FitError(f"Ipopt failed: {status} ({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
+                           status, result)
+    return _model(layout, theta, warm, warm_reg, options, result)
+
+
+def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
+           result: FitResult) -> GuidanceModel:
+    """The model of the decision vector ``theta`` (internal units); the conditional covariances,
+    which the field does not depend on, are the warm start's."""
+    p = layout.unpack(theta)
+    reg = RegressionGMM(
+        priors=p["priors"] / p["priors"].sum(),
+        mu_x=p["mu_x"],
+        precision_chol=p["precision_chol"],
+        gains=p["gains"],
+        offsets=p["offsets"],
+        conditional_cov=warm_reg.conditional_cov,
+    )
+    r0 = p["p0_chol"]
+    p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
+    return GuidanceModel(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], warm.scaling, options.rho0,
+                         {"fit_options": options.provenance()}, result)

@@ -1,0 +1,50 @@
+"""Classical RK4, written once, used by everything that rolls a field out.
+
+:func:`rk4_step` is plain arithmetic on whatever ``rhs`` returns, so the same step serves
+CasADi symbols (:func:`rk4_function`, mapped over many starts by :func:`rollout`) and numpy
+arrays (the disturbed rollouts of :mod:`clfgmr.simulate`, the toy problems).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import casadi as ca
+import numpy as np
+
+from ._typing import FloatArray
+
+__all__ = ["rk4_step", "rk4_function", "rollout"]
+
+X = TypeVar("X")
+
+
+def rk4_step(rhs: Callable[[Any, X], X], x: X, h: Any, t: Any = 0.0) -> X:
+    """One classical Runge-Kutta step of ``dx/dt = rhs(t, x)`` from ``(t, x)`` with step ``h``."""
+    k1: Any = rhs(t, x)
+    k2: Any = rhs(t + h / 2, x + h / 2 * k1)  # type: ignore[operator]
+    k3: Any = rhs(t + h / 2, x + h / 2 * k2)  # type: ignore[operator]
+    k4: Any = rhs(t + h, x + h * k3)  # type: ignore[operator]
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)  # type: ignore[operator, no-any-return]
+
+
+def rk4_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str) -> ca.Function:
+    """``name: (x (d,1), h) -> x_next``, one RK4 step of the autonomous ``dx/dt = field(x)``."""
+    x = ca.SX.sym("x", n_dims)
+    h = ca.SX.sym("h")
+    x_next = rk4_step(lambda _t, s: field(s), x, h)
+    return ca.Function(name, [x, h], [x_next], ["x", "h"], ["x_next"])
+
+
+def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int) -> FloatArray:
+    """``n_steps`` steps of ``step`` (from :func:`rk4_function`) from each row of ``starts``
+    (m, d), evaluated as one mapped CasADi call. Returns (m, n_steps + 1, d)."""
+    m, d = starts.shape
+    out = np.zeros((m, n_steps + 1, d))
+    out[:, 0] = starts
+    if n_steps:
+        many = step.mapaccum(n_steps).map(m)
+        traj = np.array(many(ca.DM(np.ascontiguousarray(starts.T)), ca.DM.ones(1, n_steps * m) * dt))
+        out[:, 1:] = traj.T.reshape(m, n_steps, d)
+    return out

@@ -1,0 +1,40 @@
+"""What is about boats: recorded logs, geodesy, preprocessing into demonstrations, poses, and
+fit defaults per state (paper section 4).
+
+* :mod:`.log` -- CSV logs in (validated; errors name file, line and column),
+* :mod:`.geo` -- lat/lon <-> a local metric frame (UTM on ETRS89 via pyproj), headings,
+* :mod:`.prep` -- resampling, smoothing, target, end-point correction, the state layouts,
+* :mod:`.poses` -- starts and trajectories between lat/lon + true heading and model states,
+* :mod:`.defaults` -- fit defaults per state and :func:`fit_log`.
+"""
+
+from ..state import STATE_KINDS
+from .defaults import STATE_DEFAULTS, fit_log, fit_options_for
+from .geo import GeoError, LocalFrame, utm_crs_for
+from .log import MIN_LOG_SAMPLES, LogColumns, LogTrack, VesselLog, read_log
+from .poses import local_frame, needs_heading, start_state, trajectory_table
+from .prep import PreparedLog, PrepOptions, data_period, options_for_model, prepare_log
+
+__all__ = [
+    "STATE_KINDS",
+    "STATE_DEFAULTS",
+    "fit_log",
+    "fit_options_for",
+    "GeoError",
+    "LocalFrame",
+    "utm_crs_for",
+    "MIN_LOG_SAMPLES",
+    "LogColumns",
+    "LogTrack",
+    "VesselLog",
+    "read_log",
+    "local_frame",
+    "needs_heading",
+    "start_state",
+    "trajectory_table",
+    "PreparedLog",
+    "PrepOptions",
+    "data_period",
+    "options_for_model",
+    "prepare_log",
+]

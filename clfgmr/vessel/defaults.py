@@ -1,0 +1,59 @@
+"""Fit defaults per vessel state, and the one call that prepares a log and fits it."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from ..errors import UsageError
+from ..fit import FitOptions, FitProgress, fit
+from ..model import GuidanceModel
+from ..state import STATE_KINDS
+from .log import VesselLog
+from .prep import PreparedLog, PrepOptions, prepare_log
+
+__all__ = ["STATE_DEFAULTS", "fit_options_for", "fit_log"]
+
+#: What differs from :class:`clfgmr.FitOptions`' defaults, by state: the paper's rho0 = 0.1
+#: without the rest constraint for all; loss weights balanced when the state has a heading (its
+#: internal rate is ~50x the position rates on the bundled log). Measured on that log (xy, 200
+#: random starts, integrated at twice the data period): rho0 0.1 / no rest: 100 % converge, SEA
+#: 3496/2292/4035 m²; rho0 0.3 / rest: 100 %, SEA 3761/2266/4446 m².
+STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
+    "xy": {"axis_weights": "uniform"},
+    "xyh": {"axis_weights": "balanced"},
+    "polar": {"axis_weights": "balanced"},
+}
+
+
+def fit_options_for(state: str, **overrides: Any) -> FitOptions:
+    """:class:`FitOptions` for a vessel state: the library's defaults, then
+    :data:`STATE_DEFAULTS`, then ``overrides`` (entries that are None are left at the default).
+
+    Raises
+    ------
+    UsageError
+        An unknown state or an invalid option value.
+    """
+    if state not in STATE_KINDS:
+        raise UsageError(f"state must be one of {', '.join(STATE_KINDS)}, got {state!r}")
+    chosen = {**STATE_DEFAULTS[state], **{k: v for k, v in overrides.items() if v is not None}}
+    try:
+        return FitOptions(**chosen)
+    except (TypeError, ValueError) as err:
+        raise UsageError(str(err)) from err
+
+
+def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options: FitOptions | None = None,
+            progress: Callable[[FitProgress], None] | None = None) -> tuple[GuidanceModel, PreparedLog]:
+    """Prepare ``log`` and fit a model on it; the model carries the state description (frame,
+    target) and records the preprocessing and the source files (with their sha256).
+
+    ``fit_options`` defaults to :func:`fit_options_for` the prepared state.
+    """
+    prep = prepare_log(log, prep_options)
+    opts = fit_options if fit_options is not None else fit_options_for(prep.state.kind or "xy")
+    model = fit(prep.demos, opts, progress=progress)
+    meta = {**dict(model.metadata), **prep.provenance(log.sources)}
+    return dataclasses.replace(model, metadata=meta, state=prep.state), prep

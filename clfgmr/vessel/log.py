@@ -1,0 +1,259 @@
+"""Recorded vessel logs (CSV) in: validated tracks, in the file's own units.
+
+See docs/usage.md for the format. Every problem is an :class:`~clfgmr.errors.InputFileError`
+whose one-line message names the file, the line/column and what is wrong.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import hashlib
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._typing import FloatArray, IntArray
+from ..errors import InputFileError
+
+__all__ = ["LogColumns", "LogTrack", "VesselLog", "read_log", "MIN_LOG_SAMPLES", "InputFileError"]
+
+
+#: Fewest samples a demo in a log may have (read, and after resampling).
+MIN_LOG_SAMPLES = 10
+
+
+@dataclass(frozen=True)
+class LogColumns:
+    """Column names of a recorded log (each overridable from the command line)."""
+
+    demo: str = "demo"
+    t: str = "t"
+    lat: str = "lat"
+    lon: str = "lon"
+    x: str = "x"
+    y: str = "y"
+    heading: str = "heading_deg"
+
+
+@dataclass(frozen=True)
+class LogTrack:
+    """One demonstration as read from a log, in the file's units.
+
+    ``lines`` are the file line numbers (the header is line 1) of each sample, for messages.
+    Exactly one of (lat, lon) and (x, y) is set; ``heading_deg`` is optional.
+    """
+
+    label: str
+    source: str
+    lines: IntArray
+    t: FloatArray
+    lat: FloatArray | None = None
+    lon: FloatArray | None = None
+    x: FloatArray | None = None
+    y: FloatArray | None = None
+    heading_deg: FloatArray | None = None
+
+    @property
+    def geodetic(self) -> bool:
+        return self.lat is not None
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.t.size)
+
+
+@dataclass(frozen=True)
+class VesselLog:
+    """Every track of one or more log files, with the files' sha256 (provenance)."""
+
+    tracks: tuple[LogTrack, ...]
+    sources: tuple[tuple[str, str], ...]
+
+    @property
+    def geodetic(self) -> bool:
+        return self.tracks[0].geodetic
+
+    @property
+    def has_heading(self) -> bool:
+        return self.tracks[0].heading_deg is not None
+
+
+def _closest(name: str, options: Sequence[str]) -> str:
+    match = difflib.get_close_matches(name, list(options), n=1, cutoff=0.5)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+def _read_one(path: Path, columns: LogColumns) -> tuple[list[LogTrack], str]:
+    if not path.exists():
+        raise InputFileError(f"{path}: no such file")
+    if path.is_dir():
+        raise InputFileError(f"{path}: is a directory, not a CSV file")
+    try:
+        raw = path.read_bytes()
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise InputFileError(f"{path}: not a UTF-8 text file ({err.reason} at byte {err.start})") from err
+    except OSError as err:
+        raise InputFileError(f"{path}: cannot read ({err.strerror})") from err
+    digest = hashlib.sha256(raw).hexdigest()
+    rows = list(csv.reader(text.splitlines()))
+    numbered = [(i + 1, r) for i, r in enumerate(rows) if any(cell.strip() for cell in r)]
+    if not numbered:
+        raise InputFileError(f"{path}: the file is empty (a header line and data rows are needed)")
+    header_line, header = numbered[0]
+    header = [h.strip() for h in header]
+    data = numbered[1:]
+    if not data:
+        raise InputFileError(f"{path}: line {header_line}: only a header, no data rows")
+    index = {h: i for i, h in enumerate(header)}
+    if len(index) != len(header):
+        dup = next(h for h in header if header.count(h) > 1)
+        raise InputFileError(f"{path}: line {header_line}: column {dup!r} appears twice in the header")
+
+    def need(name: str, role: str) -> int:
+        if name not in index:
+            raise InputFileError(f"{path}: line {header_line}: no column {name!r} ({role}){_closest(name, header)}; "
+                             f"the header has {', '.join(repr(h) for h in header)}")
+        return index[name]
+
+    geodetic = columns.lat in index or columns.lon in index
+    metric = columns.x in index or columns.y in index
+    if geodetic and metric:
+        raise InputFileError(f"{path}: line {header_line}: both {columns.lat!r}/{columns.lon!r} and "
+                         f"{columns.x!r}/{columns.y!r} columns; keep one pair (or name other columns)")
+    if not geodetic and not metric:
+        hint = _closest(columns.lat, header) or _closest(columns.x, header)
+        raise InputFileError(f"{path}: line {header_line}: no position columns: need {columns.lat!r} and {columns.lon!r} "
+                         f"(degrees) or {columns.x!r} and {columns.y!r} (metres){hint}; the header has "
+                         f"{', '.join(repr(h) for h in header)}")
+    i_t = need(columns.t, "time in seconds")
+    if geodetic:
+        i_a, i_b = need(columns.lat, "latitude in degrees"), need(columns.lon, "longitude in degrees")
+    else:
+        i_a, i_b = need(columns.x, "east in metres"), need(columns.y, "north in metres")
+    i_h = index.get(columns.heading)
+    i_d = index.get(columns.demo)
+    numeric = [(i_t, columns.t), (i_a, columns.lat if geodetic else columns.x), (i_b, columns.lon if geodetic else columns.y)]
+    if i_h is not None:
+        numeric.append((i_h, columns.heading))
+
+    groups: dict[str, list[tuple[int, list[float]]]] = {}
+    for line, row in data:
+        if len(row) != len(header):
+            raise InputFileError(f"{path}: line {line}: {len(row)} fields, the header has {len(header)}")
+        values = []
+        for i, name in numeric:
+            cell = row[i].strip()
+            try:
+                value = float(cell)
+            except ValueError:
+                raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a number") from None
+            if not math.isfinite(value):
+                raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a finite number")
+            values.append(value)
+        if geodetic:
+            if not -90.0 <= values[1] <= 90.0:
+                raise InputFileError(f"{path}: line {line}, column {columns.lat!r}: latitude {values[1]!r} is outside [-90, 90]")
+            if not -180.0 <= values[2] <= 180.0:
+                raise InputFileError(f"{path}: line {line}, column {columns.lon!r}: longitude {values[2]!r} is outside [-180, 180]")
+        label = row[i_d].strip() if i_d is not None else path.stem
+        if i_d is not None and not label:
+            raise InputFileError(f"{path}: line {line}, column {columns.demo!r}: empty demo label")
+        groups.setdefault(label, []).append((line, values))
+
+    tracks = []
+    for label, items in groups.items():
+        lines = np.array([ln for ln, _ in items], dtype=np.int64)
+        arr = np.array([v for _, v in items], dtype=float)
+        who = f"{path}: demo {label!r}"
+        t = arr[:, 0]
+        steps = np.diff(t)
+        if np.any(steps <= 0):
+            k = int(np.argmax(steps <= 0)) + 1
+            what = "repeats" if steps[k - 1] == 0 else "goes backwards from"
+            raise InputFileError(f"{path}: line {lines[k]}, column {columns.t!r}: demo {label!r}: time {t[k]!r} {what} "
+                             f"{t[k - 1]!r} (line {lines[k - 1]}); a demo's rows must be in increasing time order")
+        if t.size < MIN_LOG_SAMPLES:
+            raise InputFileError(f"{who}: {t.size} samples (lines {lines[0]}-{lines[-1]}); at least {MIN_LOG_SAMPLES} are needed")
+        a, b = arr[:, 1], arr[:, 2]
+        if geodetic:
+            north = (a - a[0]) * 111_320.0
+            east = (b - b[0]) * 111_320.0 * math.cos(math.radians(float(a[0])))
+        else:
+            east, north = a - a[0], b - b[0]
+        travel = float(np.max(np.hypot(east, north)))
+        if travel < 1.0:
+            raise InputFileError(f"{who}: the position never moves more than {travel:.2f} m from its first sample "
+                             f"(lines {lines[0]}-{lines[-1]}): no motion to learn")
+        heading = arr[:, 3] if i_h is not None else None
+        if heading is not None:
+            _check_heading_degrees(path, label, columns.heading, lines, t, east, north, heading)
+        kwargs: dict[str, Any] = {"lat": a, "lon": b} if geodetic else {"x": a, "y": b}
+        tracks.append(LogTrack(label, str(path), lines, t, heading_deg=heading, **kwargs))
+    return tracks, digest
+
+
+def _check_heading_degrees(path: Path, label: str, column: str, lines: IntArray, t: FloatArray,
+                           east: FloatArray, north: FloatArray, heading: FloatArray) -> None:
+    """Refuse a heading column that holds radians: compare it, read as degrees and as radians,
+    with the course over ground where the vessel moves (heading ~ course within the drift angle)."""
+    if np.max(np.abs(heading)) > 2 * math.pi + 1e-9:
+        return  # values beyond 2 pi cannot be radians of a compass heading
+    de, dn = np.gradient(east, t), np.gradient(north, t)
+    speed = np.hypot(de, dn)
+    moving = speed > max(0.2, 0.3 * float(np.median(speed)))
+    if np.count_nonzero(moving) < 5:
+        return  # too little motion to compare the heading with a course
+    course = np.arctan2(de[moving], dn[moving])  # clockwise from north
+
+    def mismatch(h: FloatArray) -> float:
+        return float(np.degrees(np.mean(np.abs(np.angle(np.exp(1j * (h[moving] - course)))))))
+
+    as_degrees, as_radians = mismatch(np.radians(heading)), mismatch(heading)
+    if as_radians < 30.0 and as_degrees > 2 * as_radians:
+        raise InputFileError(
+            f"{path}: lines {lines[0]}-{lines[-1]}, column {column!r}: demo {label!r}: the heading looks like radians "
+            f"(all values within +-2 pi; read as radians it follows the track within {as_radians:.0f} deg on average, "
+            f"read as degrees it is off by {as_degrees:.0f} deg); convert it to degrees"
+        )
+
+
+def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None = None) -> VesselLog:
+    """Read one or more CSV logs (see docs/usage.md for the format) and validate them.
+
+    Raises
+    ------
+    InputFileError
+        With one line naming the file, the line/column and what is wrong.
+    """
+    columns = columns or LogColumns()
+    if not paths:
+        raise InputFileError("no input file given")
+    tracks: list[LogTrack] = []
+    sources: list[tuple[str, str]] = []
+    seen: dict[str, str] = {}
+    for p in paths:
+        path = Path(p)
+        file_tracks, digest = _read_one(path, columns)
+        sources.append((str(path), digest))
+        for tr in file_tracks:
+            if tracks and tr.geodetic != tracks[0].geodetic:
+                kind = "lat/lon" if tr.geodetic else "x/y"
+                raise InputFileError(f"{path}: has {kind} positions but {tracks[0].source} does not; use one kind for all files")
+            if tracks and (tr.heading_deg is None) != (tracks[0].heading_deg is None):
+                raise InputFileError(f"{path}: column {columns.heading!r} is present in one file and missing in "
+                                 f"{tracks[0].source if tr.heading_deg is None else path}; all files need the same columns")
+            if tr.label in seen:
+                if seen[tr.label] == tr.source:
+                    raise InputFileError(f"{path}: demo {tr.label!r} appears twice")
+                tr = LogTrack(f"{Path(tr.source).stem}/{tr.label}", tr.source, tr.lines, tr.t, tr.lat, tr.lon, tr.x, tr.y,
+                              tr.heading_deg)
+            seen[tr.label] = tr.source
+            tracks.append(tr)
+    return VesselLog(tuple(tracks), tuple(sources))
