@@ -7,10 +7,15 @@ the exported C of a 3-D, K=12 model calls max ~15 times per evaluation.
 
 from __future__ import annotations
 
+from typing import Any, TypeAlias
+
 import casadi as ca
 
-Sym = ca.MX | ca.SX | ca.DM
-"""A CasADi matrix: symbolic (MX, SX) or numeric (DM)."""
+#: A CasADi matrix: symbolic (``MX``, ``SX``) or numeric (``DM``). To the type checker it is
+#: ``Any`` on purpose: CasADi's stubs give ``MX``, ``SX`` and ``DM`` arithmetic operators that
+#: accept only their own class, so no union describes functions written once for all three (mypy
+#: would report every ``a + b``). Everything else in the package is checked strictly.
+Sym: TypeAlias = Any
 
 
 def positive_part(y: Sym) -> Sym:

@@ -1,3 +1,7 @@
+# CasADi's stubs resolve ca.sum1, ca.fabs, ca.repmat ... on untyped (Sym) arguments to their
+# Sparsity overload, so every arithmetic operator on their results is reported; the symbolic
+# expressions here are checked by the tests against closed forms instead.
+# mypy: disable-error-code="operator"
 """The WSAQF control Lyapunov function, its gradient and Sontag's controller, in CasADi.
 
 States are ``(n_dims, n_points)`` CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).

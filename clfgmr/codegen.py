@@ -388,7 +388,7 @@ def export_c(
             "format": "clfgmr-c-export",
             "model_sha256": digest,
             "clfgmr_version": __version__,
-            "casadi_version": ca.__version__,
+            "casadi_version": ca.CasadiMeta.version(),
             "prefix": prefix,
             "state": {"n_dims": model.n_dims, "names": state_names, "units": state_units,
                       "relative_to_target": True},

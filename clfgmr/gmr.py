@@ -1,3 +1,7 @@
+# CasADi's stubs resolve ca.sum1, ca.fabs, ca.repmat ... on untyped (Sym) arguments to their
+# Sparsity overload, so every arithmetic operator on their results is reported; the symbolic
+# expressions here are checked by the tests against closed forms instead.
+# mypy: disable-error-code="operator"
 """Gaussian mixture warm start (scikit-learn) and the GMR velocity field, written once in CasADi.
 
 Two equivalent descriptions of the same mixture are used:

@@ -23,10 +23,11 @@ X = TypeVar("X")
 def rk4_step(rhs: Callable[[Any, X], X], x: X, h: Any, t: Any = 0.0) -> X:
     """One classical Runge-Kutta step of ``dx/dt = rhs(t, x)`` from ``(t, x)`` with step ``h``."""
     k1: Any = rhs(t, x)
-    k2: Any = rhs(t + h / 2, x + h / 2 * k1)  # type: ignore[operator]
-    k3: Any = rhs(t + h / 2, x + h / 2 * k2)  # type: ignore[operator]
-    k4: Any = rhs(t + h, x + h * k3)  # type: ignore[operator]
-    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)  # type: ignore[operator, no-any-return]
+    k2: Any = rhs(t + h / 2, x + h / 2 * k1)
+    k3: Any = rhs(t + h / 2, x + h / 2 * k2)
+    k4: Any = rhs(t + h, x + h * k3)
+    x_next: X = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x_next
 
 
 def rk4_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str) -> ca.Function:

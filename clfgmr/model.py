@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._checks import Interval, check_spd, is_integer, validate
+from ._sym import Sym
 from ._typing import FloatArray
 from .demos import Scaling
 from .field import FieldParameters, closed_loop, energy_of
@@ -161,7 +162,7 @@ class GuidanceModel:
             [ca.DM(m) for m in self.mu_asym],
         )
 
-    def expressions(self, x: ca.SX | ca.MX) -> dict[str, ca.SX | ca.MX]:
+    def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points)."""
         s = self.scaling
         n = x.shape[1]

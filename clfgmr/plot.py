@@ -13,7 +13,7 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -74,7 +74,8 @@ def _same_units(model: GuidanceModel) -> bool:
     return state.units is not None and state.unit(0) == state.unit(1) and not {0, 1} & set(state.angles)
 
 
-def _finish_plane(ax: Axes, model: GuidanceModel, title: str | None = None, *, adjustable: str = "box") -> None:
+def _finish_plane(ax: Axes, model: GuidanceModel, title: str | None = None, *,
+                  adjustable: Literal["box", "datalim"] = "box") -> None:
     """The target, axis labels, aspect, title and legend every plane picture shares."""
     ax.plot(0, 0, marker="*", color="gold", mec="k", ms=15, ls="none", label="target", zorder=5)
     xl, yl = _labels(model)

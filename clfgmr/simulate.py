@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -157,7 +158,7 @@ def simulate(
     on = np.array([dist_fn.guidance_on(t) for t in times])
     for k in range(n_steps):
         mode = bool(on[k])
-        states[k + 1] = rk4_step(lambda t, s, on=mode: rhs(t, s, on), states[k], dt, times[k])
+        states[k + 1] = rk4_step(partial(rhs, on=mode), states[k], dt, times[k])
     distance = distance_to_target(model, states)
     tol = tolerance if tolerance is not None else max(1e-9, 0.01 * float(distance[0]))
     last_event = dist_fn.engine_off[1] if dist_fn.engine_off is not None else 0.0

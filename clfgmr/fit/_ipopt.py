@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import casadi as ca
@@ -49,7 +49,7 @@ MESSAGES = {
 class _GaussNewtonHessian(ca.Callback):
     """Ipopt ``hess_lag`` for ``J = |r|^2 / (2 N)``: ``sigma (J_r^T J_r / N + damping D)``.
 
-    ``J_r`` comes from :func:`_sample_jacobian` (evaluated straight into numpy memory); the
+    ``J_r`` comes from :func:`clfgmr.fit._nlp.residual_jacobian` (evaluated straight into numpy memory); the
     product is one BLAS call. The
     Gauss-Newton matrix is singular along redundant directions of the parametrisation (the
     mixture's gating has a few), so a Levenberg-Marquardt term ``D = diag(J_r^T J_r / N) +
@@ -63,7 +63,7 @@ class _GaussNewtonHessian(ca.Callback):
         trace_index: int,
     ) -> None:
         ca.Callback.__init__(self)
-        self.jacobian, self.n_x, self.n_g = jacobian, n_x, n_g
+        self._jacobian_fn, self.n_x, self.n_g = jacobian, n_x, n_g  # kept alive with the buffer
         self.scale, self.damping = 1.0 / n_samples, damping
         self.trace_rows = trace_rows  # entries of R_0: the constraint |R_0|_F^2 = d has Hessian 2 I there
         self.trace_index = trace_index
@@ -74,8 +74,9 @@ class _GaussNewtonHessian(ca.Callback):
         # (d, n_x * N) column-major = (N, n_x, d) row-major
         self._jac = np.zeros((int(jacobian.size2_out(0)) // n_x, n_x, d))
         self._buffer, self._trigger = jacobian.buffer()
-        self._buffer.set_arg(0, memoryview(self._x))
-        self._buffer.set_res(0, memoryview(self._jac))
+        # CasADi's stubs want a size argument that its Python binding takes from the memoryview
+        self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
+        self._buffer.set_res(0, memoryview(self._jac))  # type: ignore[call-arg, arg-type]
         self.construct("clfgmr_gauss_newton", {})
 
     def get_n_in(self) -> int:
@@ -96,7 +97,7 @@ class _GaussNewtonHessian(ca.Callback):
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
         return ca.Sparsity.upper(self.n_x)
 
-    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+    def eval(self, arg: Sequence[ca.DM]) -> list[ca.DM]:
         self._x[:] = np.asarray(arg[0]).reshape(-1)
         self._trigger()
         h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
@@ -165,7 +166,7 @@ class _Monitor(ca.Callback):
             return ca.Sparsity.dense(self.n_g)
         return ca.Sparsity(0, 0)
 
-    def eval(self, arg: list[ca.DM]) -> list[int]:
+    def eval(self, arg: Sequence[ca.DM]) -> list[int]:
         try:
             names = ca.nlpsol_out()
             f = float(arg[names.index("f")])

@@ -19,6 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .._sym import Sym
 from .._typing import BoolArray, FloatArray, IntArray
 from ..field import FieldParameters
 
@@ -64,7 +65,7 @@ class Layout:
     @property
     def gmr_size(self) -> int:
         """Number of GMR parameters (the head of the vector; the CLF parameters follow)."""
-        return self.slices()["p0_chol"].start
+        return int(self.slices()["p0_chol"].start)
 
     def block(self, name: str) -> IntArray:
         """Indices of one parameter block (e.g. ``"p0_chol"``)."""
@@ -138,7 +139,7 @@ class Layout:
         }
 
     # -- symbolic -----------------------------------------------------------------------------
-    def field_parameters(self, theta: ca.MX | ca.SX) -> FieldParameters:
+    def field_parameters(self, theta: Sym) -> FieldParameters:
         """The closed loop's parameters as symbolic views of ``theta`` (``P_l = R_l R_l^T``)."""
         sym = self.unpack_sym(theta)
         r0 = sym["p0_chol"]
@@ -153,24 +154,24 @@ class Layout:
             mu_asym=sym["mu_asym"],
         )
 
-    def unpack_sym(self, theta: ca.MX | ca.SX) -> dict[str, Any]:
+    def unpack_sym(self, theta: Sym) -> dict[str, Any]:
         """Symbolic views: lists of (d, d) / (d, 1) matrices of theta's type, MX or SX (row-major like numpy)."""
         d, k, l, t = self.n_dims, self.n_gaussians, self.n_asym, self.n_tri
         sl = self.slices()
         rows, cols = self.tri_indices()
 
-        def block(name: str, i: int, size: int) -> ca.MX:
+        def block(name: str, i: int, size: int) -> Sym:
             start = sl[name].start + i * size
             return theta[start : start + size]
 
-        def tri(name: str, i: int) -> ca.MX:
+        def tri(name: str, i: int) -> Sym:
             v = block(name, i, t)
             entries = [[type(theta)(0) for _ in range(d)] for _ in range(d)]
             for j, (r, c) in enumerate(zip(rows, cols)):
                 entries[r][c] = v[j]
             return ca.vertcat(*[ca.horzcat(*row) for row in entries])
 
-        def square(name: str, i: int) -> ca.MX:
+        def square(name: str, i: int) -> Sym:
             # numpy row-major order: reshape(d, d) of the block
             return ca.reshape(block(name, i, d * d), d, d).T
 

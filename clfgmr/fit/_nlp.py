@@ -56,8 +56,8 @@ def _columns(a: FloatArray) -> ca.DM:
     return ca.DM(np.ascontiguousarray(a.T))
 
 
-def residual(layout: Layout, theta: ca.MX, x: FloatArray, v: FloatArray, rho0: float,
-             weights: FloatArray | None) -> ca.MX:
+def residual(layout: Layout, theta: Sym, x: FloatArray, v: FloatArray, rho0: float,
+             weights: FloatArray | None) -> Sym:
     """The closed-loop residual on data x, v (n, d), stacked ``vec`` (d N entries)."""
     r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), rho0, weights)
     return ca.vec(r)
@@ -130,12 +130,12 @@ def bounds(layout: Layout) -> tuple[FloatArray, FloatArray]:
     return lbx, ubx
 
 
-def _gmr_at_target(layout: Layout, theta: ca.MX) -> ca.MX:
+def _gmr_at_target(layout: Layout, theta: Sym) -> Sym:
     """``v_gmr(0)`` (d entries; = 0 when the field rests at the target)."""
     return layout.field_parameters(theta).gmr(ca.DM.zeros(layout.n_dims, 1))
 
 
-def _scale_constraint(layout: Layout, theta: ca.MX, offset: int) -> ca.MX:
+def _scale_constraint(layout: Layout, theta: Sym, offset: int) -> Sym:
     """``trace(P_0) - d = |R_0|_F^2 - d`` (= 0): fixes the scale of V.
 
     ``V`` and ``c V`` certify the same stability, but Sontag's ``rho = rho_0 sqrt(a^2 + |b|^4)``

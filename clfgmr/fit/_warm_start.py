@@ -4,6 +4,7 @@ paper's initial Lyapunov function (``P_l = I``, ``mu_l = 0``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import casadi as ca
 import numpy as np
@@ -53,7 +54,7 @@ def refit_experts(reg: RegressionGMM, xs: FloatArray, vs: FloatArray, ridge: flo
     gram[np.diag_indices_from(gram)] += ridge * max(1.0, float(np.trace(gram)) / gram.shape[0])
     coef = np.linalg.solve(gram, design.T @ vs).reshape(k, d + 1, d)  # coef[k] maps [x, 1] -> v
     gains = np.transpose(coef[:, :d, :], (0, 2, 1))
-    offsets = coef[:, d, :]
+    offsets = cast(FloatArray, coef[:, d, :])
     return RegressionGMM(reg.priors, reg.mu_x, reg.precision_chol, gains, offsets, reg.conditional_cov)
 
 

@@ -54,7 +54,7 @@ def start_state(model: GuidanceModel, values: Sequence[float], *, geodetic: bool
     if geodetic:
         if geo is None:
             raise UsageError("a lat/lon start needs a model fitted on a lat/lon log; give the start in x/y")
-        xy = geo.to_local(np.array([values[0]]), np.array([values[1]]))[0]
+        xy: FloatArray = geo.to_local(np.array([values[0]]), np.array([values[1]]))[0]
     elif state.frame is not None:
         xy = np.array([values[0] - state.frame.target.east, values[1] - state.frame.target.north])
     else:
