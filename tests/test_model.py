@@ -186,3 +186,51 @@ def test_save_refuses_non_finite_content_and_writes_nothing(planted_fit, tmp_pat
     with pytest.raises(ValueError, match="metadata.note"):
         save_model(bad, path)
     assert not path.exists() and not list(tmp_path.iterdir())
+
+
+# --- the state description ----------------------------------------------------------------------
+def test_state_description_survives_a_model_file_in_the_established_layout(tmp_path):
+    from dataclasses import replace
+
+    from clfgmr import Frame, StateSpace, Target
+
+    target = Target(291127.2, 3974421.1, lat=35.8918, lon=-5.3142, heading_deg=263.05)
+    state = StateSpace.of_kind("xyh", Frame("EPSG:25830", target, "grid heading, radians"))
+    model = replace(toy.random_model(3, 3, 1, seed=2), state=state, metadata={"note": "x"})
+    path = tmp_path / "m.json"
+    save_model(model, path)
+    meta = json.loads(path.read_text())["model"]["metadata"]
+    assert meta["state"] == "xyh" and meta["state_names"] == ["east", "north", "heading"]
+    assert meta["state_units"] == ["m", "m", "rad"] and meta["note"] == "x"
+    assert list(meta["frame"]["target"]) == ["lat", "lon", "east", "north", "heading_deg"]  # the C header prints them in order
+    back = load_model(path)
+    assert back.state == state and back.metadata == {"note": "x"}
+    assert back.state.plane == (0, 1) and back.state.heading == 2 and back.state.radial is None
+
+
+def test_generic_state_writes_nothing_and_reads_back_generic(tmp_path):
+    from clfgmr import StateSpace
+
+    model = toy.planted_model()
+    path = tmp_path / "m.json"
+    save_model(model, path)
+    assert json.loads(path.read_text())["model"]["metadata"] == {}
+    back = load_model(path)
+    assert back.state == StateSpace.generic(2) and back.state.plane == (0, 1) and not back.state.described
+
+
+def test_state_keys_in_metadata_are_refused_and_layouts_checked():
+    from dataclasses import replace
+
+    from clfgmr import StateSpace
+
+    with pytest.raises(ValueError, match="reserved for the state description"):
+        replace(toy.planted_model(), metadata={"state": "xy"})
+    with pytest.raises(ValueError, match="3 dimensions, the model 2"):
+        replace(toy.planted_model(), state=StateSpace.of_kind("xyh"))
+    with pytest.raises(ValueError, match="state must be one of"):
+        StateSpace.of_kind("xyz")
+    with pytest.raises(ValueError, match="do not match the 2 dimensions"):
+        StateSpace(2, names=("a", "b", "c"))
+    polar = StateSpace.of_kind("polar")
+    assert polar.plane is None and polar.radial == 0 and polar.heading == 1
