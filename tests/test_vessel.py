@@ -103,3 +103,17 @@ def test_bundled_example_is_what_the_generator_writes(tmp_path):
     assert [t.label for t in log.tracks] == ["run1", "run2", "run3"]
     assert all(t.n_samples > 3000 for t in log.tracks)
     assert "SIMULATED" in example_path("metadata").read_text()
+
+
+def test_the_held_out_scene_is_deterministic_and_different(tmp_path):
+    from problems.port.generator import BASIN, ENTRY, generate
+
+    a = generate(tmp_path / "a", BASIN)
+    b = generate(tmp_path / "b", BASIN)
+    for name in ("entry", "engine_off", "metadata"):
+        assert a[name].read_bytes() == b[name].read_bytes(), name
+    assert BASIN.current_speed >= 0.3 > ENTRY.current_speed and BASIN.heading_noise_deg > ENTRY.heading_noise_deg
+    drift = read_log([a["engine_off"]])
+    assert [t.label for t in drift.tracks] == ["drift1", "drift2"]
+    entry = read_log([a["entry"]])
+    assert len(entry.tracks) == 3 and all(t.n_samples > 1000 for t in entry.tracks)

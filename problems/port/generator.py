@@ -30,10 +30,12 @@ Environment: a current of ~0.25 m/s setting east-south-east (as in the Strait of
 slow fluctuations; GNSS fixes with 0.7 m white noise plus a 0.3 m first-order Gauss-Markov bias
 (60 s), a compass with 1 degree noise; logged at 10 Hz.
 
-Scene (local east/north metres from the berth, placed at Ceuta harbour): three starts outside the
-harbour to the north-east, through the entrance between the breakwaters, to one berth. The
-``engine_off`` scenario is a fourth run with the engine off between 120 s and 170 s (the boat
-drifts with the current), then the pilot takes over again.
+Scenes (:class:`Scene`; local east/north metres from the berth): ``ENTRY``, the bundled one, placed
+at Ceuta harbour: three starts outside the harbour to the north-east, through the entrance
+between the breakwaters, to one berth; its ``engine_off`` file is a fourth run with the engine off
+between 120 s and 170 s (the boat drifts with the current), then the pilot takes over again.
+``BASIN``, held out for benchmarks and generated on demand (``--scene basin -o DIR``): another
+harbour shape, a stronger current, noisier sensors and two engine-off runs.
 """
 
 from __future__ import annotations
@@ -51,10 +53,6 @@ from clfgmr.vessel.geo import LocalFrame
 
 #: The package's data folder: what ``clfgmr demo`` reads (shipped in the wheel).
 DATA_DIR = Path(__file__).resolve().parents[2] / "clfgmr" / "data"
-SEED = 20261215
-#: Where the scene is placed (a berth in Ceuta's harbour; ETRS89 / UTM zone 30N).
-BERTH_LAT, BERTH_LON = 35.8918, -5.3142
-CRS = "EPSG:25830"
 RATE_HZ = 10.0
 
 
@@ -77,12 +75,65 @@ class Vessel:
 
 VESSEL = Vessel()
 
-#: Waypoints (east, north) in metres from the berth: off the entrance, the entrance between the
-#: breakwaters (it opens to the east), the inner basin; then the berth at the origin.
-APPROACH = (540.0, 210.0)
-ENTRANCE = (350.0, 150.0)
-INNER = (130.0, 60.0)
-STARTS = ((700.0, 650.0, 200.0), (800.0, 560.0, 215.0), (610.0, 720.0, 190.0))  # east, north, true heading
+@dataclass(frozen=True)
+class Scene:
+    """A harbour scene: where it is, the pilot's waypoints, the starts, the water and the sensors.
+
+    Positions are (east, north) metres from the berth; headings true, degrees.
+    """
+
+    name: str
+    seed: int
+    place: str
+    berth_lat: float
+    berth_lon: float
+    crs: str
+    approach: tuple[float, float]
+    entrance: tuple[float, float]
+    inner: tuple[float, float]
+    waypoint_noise_m: tuple[float, float, float]
+    starts: tuple[tuple[float, float, float], ...]
+    #: engine-off runs: (start, (t0, t1)) each
+    drifts: tuple[tuple[tuple[float, float, float], tuple[float, float]], ...]
+    current_north_east: tuple[float, float]
+    current_fluctuation: float
+    current_periods_s: tuple[float, float]
+    gnss_white_m: float
+    gnss_bias_m: float
+    gnss_bias_tau_s: float
+    heading_noise_deg: float
+    entry_file: str = "port_entry.csv"
+    engine_off_file: str = "port_engine_off.csv"
+
+    @property
+    def current_speed(self) -> float:
+        return math.hypot(*self.current_north_east)
+
+
+#: The bundled example: a berth in Ceuta's harbour (ETRS89 / UTM zone 30N); off the entrance,
+#: the entrance between the breakwaters (it opens to the east), the inner basin, the berth; a
+#: 0.25 m/s current setting east-south-east (as in the Strait of Gibraltar).
+ENTRY = Scene(
+    name="entry", seed=20261215, place="Ceuta", berth_lat=35.8918, berth_lon=-5.3142, crs="EPSG:25830",
+    approach=(540.0, 210.0), entrance=(350.0, 150.0), inner=(130.0, 60.0), waypoint_noise_m=(12.0, 5.0, 4.0),
+    starts=((700.0, 650.0, 200.0), (800.0, 560.0, 215.0), (610.0, 720.0, 190.0)),
+    drifts=(((740.0, 620.0, 205.0), (120.0, 170.0)),),
+    current_north_east=(-0.10, 0.23), current_fluctuation=0.2, current_periods_s=(240.0, 410.0),
+    gnss_white_m=0.7, gnss_bias_m=0.3, gnss_bias_tau_s=60.0, heading_noise_deg=1.0,
+)
+#: A second, held-out scene for benchmarks (not shipped: ``generate(BASIN, DIR)``): another
+#: harbour (Cartagena) whose entrance opens to the south-west and whose berth lies round a
+#: left turn at the end of a concave basin, a 0.34 m/s current setting north-west, noisier
+#: GNSS and compass, and two engine-off runs.
+BASIN = Scene(
+    name="basin", seed=20270118, place="Cartagena", berth_lat=37.5965, berth_lon=-0.9797, crs="EPSG:25830",
+    approach=(-620.0, -480.0), entrance=(-330.0, -260.0), inner=(-60.0, -170.0), waypoint_noise_m=(15.0, 6.0, 4.0),
+    starts=((-1050.0, -700.0, 50.0), (-900.0, -950.0, 30.0), (-1150.0, -450.0, 70.0)),
+    drifts=(((-980.0, -820.0, 40.0), (90.0, 130.0)), ((-1100.0, -600.0, 60.0), (150.0, 190.0))),
+    current_north_east=(0.22, -0.26), current_fluctuation=0.25, current_periods_s=(300.0, 520.0),
+    gnss_white_m=0.9, gnss_bias_m=0.4, gnss_bias_tau_s=90.0, heading_noise_deg=2.5,
+)
+SCENES = {scene.name: scene for scene in (ENTRY, BASIN)}
 #: Pilot's heading loop: yaw moment / max = clip(KP * heading error [rad] - KD * yaw rate [rad/s]).
 PILOT_KP, PILOT_KD = 0.5, 3.0
 #: The log ends when the boat is alongside: within this distance of the berth, or at its
@@ -107,7 +158,7 @@ def _dynamics(state: FloatArray, tau: FloatArray, current: FloatArray, p: Vessel
 
 
 def simulate_run(start: tuple[float, float, float], rng: np.random.Generator, *, engine_off: tuple[float, float] | None = None,
-                 max_time: float = 900.0) -> dict[str, FloatArray]:
+                 max_time: float = 900.0, scene: Scene = ENTRY) -> dict[str, FloatArray]:
     """One maneuver. Returns true and measured tracks sampled at RATE_HZ (local metres, degrees)."""
     p = VESSEL
     h = 0.02  # integration step, s
@@ -115,14 +166,17 @@ def simulate_run(start: tuple[float, float, float], rng: np.random.Generator, *,
     delay_steps = int(round(rng.uniform(0.6, 0.9) / h))
     lookahead = rng.uniform(35.0, 55.0)
     cruise = rng.uniform(3.0, 3.5)
-    waypoints = [np.array(start[:2]), np.array(APPROACH) + rng.normal(0, 12, 2), np.array(ENTRANCE) + rng.normal(0, 5, 2),
-                 np.array(INNER) + rng.normal(0, 4, 2), np.zeros(2)]
+    noise = scene.waypoint_noise_m
+    waypoints = [np.array(start[:2]), np.array(scene.approach) + rng.normal(0, noise[0], 2),
+                 np.array(scene.entrance) + rng.normal(0, noise[1], 2), np.array(scene.inner) + rng.normal(0, noise[2], 2),
+                 np.zeros(2)]
     psi0 = math.radians(start[2])
     state = np.array([start[1], start[0], psi0, cruise * 0.9, 0.0, 0.0])
     tau = np.zeros(2)
     cmd_buffer = [np.zeros(2)] * delay_steps
     steer_noise = 0.0
-    current_base = np.array([-0.10, 0.23])  # north, east (m/s): 0.25 m/s setting ESE
+    current_base = np.array(scene.current_north_east)  # north, east (m/s)
+    periods = np.array(scene.current_periods_s)
     current_phase = rng.uniform(0, 2 * math.pi, 2)
     leg = 1
     out_t, out_ne, out_psi = [], [], []
@@ -130,7 +184,7 @@ def simulate_run(start: tuple[float, float, float], rng: np.random.Generator, *,
     step = 0
     closest = math.inf
     while t < max_time:
-        current = current_base * (1 + 0.2 * np.sin(2 * math.pi * t / np.array([240.0, 410.0]) + current_phase))
+        current = current_base * (1 + scene.current_fluctuation * np.sin(2 * math.pi * t / periods + current_phase))
         east, north, psi = state[1], state[0], state[2]
         pos = np.array([east, north])
         # leg switching: next waypoint once within 30 m of the current one (not for the berth)
@@ -178,47 +232,54 @@ def simulate_run(start: tuple[float, float, float], rng: np.random.Generator, *,
     # sensors: GNSS white noise + Gauss-Markov bias, compass noise
     bias = np.zeros((n, 2))
     dt = 1 / RATE_HZ
-    phi = math.exp(-dt / 60.0)
+    phi = math.exp(-dt / scene.gnss_bias_tau_s)
     for i in range(1, n):
-        bias[i] = phi * bias[i - 1] + math.sqrt(1 - phi**2) * 0.3 * rng.normal(size=2)
-    meas_en = true_en + bias + rng.normal(0, 0.7, (n, 2))
-    heading = np.mod(np.degrees(psi + rng.normal(0, math.radians(1.0), n)), 360.0)
+        bias[i] = phi * bias[i - 1] + math.sqrt(1 - phi**2) * scene.gnss_bias_m * rng.normal(size=2)
+    meas_en = true_en + bias + rng.normal(0, scene.gnss_white_m, (n, 2))
+    heading = np.mod(np.degrees(psi + rng.normal(0, math.radians(scene.heading_noise_deg), n)), 360.0)
     return {"t": t_arr, "true_en": true_en, "en": meas_en, "heading_grid_deg": heading}
 
 
-def _to_rows(label: str, run: dict[str, FloatArray]) -> list[str]:
-    frame = LocalFrame.at(CRS, BERTH_LAT, BERTH_LON)
+def _to_rows(label: str, run: dict[str, FloatArray], scene: Scene) -> list[str]:
+    frame = LocalFrame.at(scene.crs, scene.berth_lat, scene.berth_lon)
     lat, lon = frame.to_geodetic(run["en"])
     true_heading = frame.true_heading_deg(run["heading_grid_deg"], lat, lon)
     return [f"{label},{t:.2f},{la:.8f},{lo:.8f},{hd:.2f}" for t, la, lo, hd in zip(run["t"], lat, lon, true_heading)]
 
 
-def generate(directory: Path = DATA_DIR) -> dict[str, Path]:
-    """Write the bundled example files into ``directory`` and return their paths."""
-    rng = np.random.default_rng(SEED)
-    runs = {f"run{i + 1}": simulate_run(s, rng) for i, s in enumerate(STARTS)}
-    drift = simulate_run((740.0, 620.0, 205.0), rng, engine_off=(120.0, 170.0))
+def generate(directory: Path = DATA_DIR, scene: Scene = ENTRY) -> dict[str, Path]:
+    """Write ``scene``'s log files (training runs; engine-off runs) and their metadata into
+    ``directory`` and return their paths. Deterministic: the same bytes every time."""
+    rng = np.random.default_rng(scene.seed)
+    runs = {f"run{i + 1}": simulate_run(s, rng, scene=scene) for i, s in enumerate(scene.starts)}
+    labels = ["drift"] if len(scene.drifts) == 1 else [f"drift{i + 1}" for i in range(len(scene.drifts))]
+    drifts = {lab: simulate_run(start, rng, engine_off=off, scene=scene) for lab, (start, off) in zip(labels, scene.drifts)}
     header = "demo,t,lat,lon,heading_deg"
     directory.mkdir(parents=True, exist_ok=True)
-    files = {"entry": directory / "port_entry.csv", "engine_off": directory / "port_engine_off.csv"}
-    files["entry"].write_text("\n".join([header] + [r for k, v in runs.items() for r in _to_rows(k, v)]) + "\n")
-    files["engine_off"].write_text("\n".join([header] + _to_rows("drift", drift)) + "\n")
+    files = {"entry": directory / scene.entry_file, "engine_off": directory / scene.engine_off_file}
+    files["entry"].write_text("\n".join([header] + [r for k, v in runs.items() for r in _to_rows(k, v, scene)]) + "\n")
+    files["engine_off"].write_text("\n".join([header] + [r for k, v in drifts.items() for r in _to_rows(k, v, scene)]) + "\n")
+    offs = {lab: [float(t0), float(t1)] for lab, (_, (t0, t1)) in zip(labels, scene.drifts)}
+    north, east = scene.current_north_east
+    pct = round(100 * scene.current_fluctuation)
     meta = {
         "simulated": True,
         "description": "SIMULATED pilot logs of a 10 m boat entering a harbour (not real data); "
         "see problems/port/generator.py for the vessel, pilot and sensor models",
-        "generator": "python -m problems.port.generator",
-        "seed": SEED,
-        "place": {"berth_lat": BERTH_LAT, "berth_lon": BERTH_LON, "crs": CRS,
-                  "note": "placed at Ceuta harbour for realism of the geodesy only"},
+        "generator": "python -m problems.port.generator" + ("" if scene is ENTRY else f" --scene {scene.name} -o DIR"),
+        "seed": scene.seed,
+        "place": {"berth_lat": scene.berth_lat, "berth_lon": scene.berth_lon, "crs": scene.crs,
+                  "note": f"placed at {scene.place} harbour for realism of the geodesy only"},
         "rate_hz": RATE_HZ,
-        "noise": {"gnss_white_m": 0.7, "gnss_bias_m": 0.3, "gnss_bias_tau_s": 60.0, "heading_deg": 1.0},
-        "current": {"north_m_s": -0.10, "east_m_s": 0.23, "fluctuation": "+-20 %, periods 240 s and 410 s"},
+        "noise": {"gnss_white_m": scene.gnss_white_m, "gnss_bias_m": scene.gnss_bias_m,
+                  "gnss_bias_tau_s": scene.gnss_bias_tau_s, "heading_deg": scene.heading_noise_deg},
+        "current": {"north_m_s": north, "east_m_s": east,
+                    "fluctuation": f"+-{pct} %, periods {scene.current_periods_s[0]:g} s and {scene.current_periods_s[1]:g} s"},
         "files": {
-            "port_entry.csv": {"demos": list(runs), "samples": {k: int(v["t"].size) for k, v in runs.items()},
+            scene.entry_file: {"demos": list(runs), "samples": {k: int(v["t"].size) for k, v in runs.items()},
                                "final_true_distance_m": {k: float(np.linalg.norm(v["true_en"][-1])) for k, v in runs.items()}},
-            "port_engine_off.csv": {"demos": ["drift"], "samples": {"drift": int(drift["t"].size)},
-                                    "engine_off_s": [120.0, 170.0]},
+            scene.engine_off_file: {"demos": labels, "samples": {k: int(v["t"].size) for k, v in drifts.items()},
+                                    "engine_off_s": offs[labels[0]] if len(labels) == 1 else offs},
         },
         "columns": {"demo": "run label", "t": "seconds", "lat": "degrees (ETRS89)", "lon": "degrees (ETRS89)",
                     "heading_deg": "true heading, degrees clockwise from north"},
@@ -229,10 +290,15 @@ def generate(directory: Path = DATA_DIR) -> dict[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Regenerate the bundled SIMULATED harbour-entry logs.")
-    parser.add_argument("-o", "--output", type=Path, default=DATA_DIR, help="directory (default: the package's data/)")
+    parser = argparse.ArgumentParser(description="Regenerate the bundled SIMULATED harbour-entry logs (or another scene's).")
+    parser.add_argument("--scene", choices=sorted(SCENES), default=ENTRY.name, help="which scene (default: entry, the bundled one)")
+    parser.add_argument("-o", "--output", type=Path, default=None,
+                        help="directory (default: the package's data/ for the bundled scene; required for others)")
     args = parser.parse_args(argv)
-    for name, path in generate(args.output).items():
+    scene = SCENES[args.scene]
+    if args.output is None and scene is not ENTRY:
+        parser.error("give -o DIR for a scene that is not the bundled one")
+    for name, path in generate(args.output or DATA_DIR, scene).items():
         print(f"{name}: {path}")
     return 0
 
