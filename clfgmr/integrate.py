@@ -15,7 +15,10 @@ import numpy as np
 
 from ._typing import FloatArray
 
-__all__ = ["rk4_step", "rk4_function", "rollout"]
+__all__ = ["rk4_step", "rk4_function", "euler_function", "step_function", "rollout", "METHODS"]
+
+#: The fixed-step integrators a rollout can use.
+METHODS = ("rk4", "euler")
 
 X = TypeVar("X")
 
@@ -36,6 +39,22 @@ def rk4_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str) -> ca.
     h = ca.SX.sym("h")
     x_next = rk4_step(lambda _t, s: field(s), x, h)
     return ca.Function(name, [x, h], [x_next], ["x", "h"], ["x_next"])
+
+
+def euler_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str) -> ca.Function:
+    """``name: (x (d,1), h) -> x_next``, one explicit Euler step ``x + h field(x)``."""
+    x = ca.SX.sym("x", n_dims)
+    h = ca.SX.sym("h")
+    return ca.Function(name, [x, h], [x + h * field(x)], ["x", "h"], ["x_next"])
+
+
+def step_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str, method: str = "rk4") -> ca.Function:
+    """The step Function of ``method`` (one of :data:`METHODS`)."""
+    if method == "rk4":
+        return rk4_function(field, n_dims, name)
+    if method == "euler":
+        return euler_function(field, n_dims, name)
+    raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
 
 
 def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int) -> FloatArray:

@@ -24,7 +24,7 @@ from ._typing import FloatArray
 from .demos import Scaling
 from .field import FieldParameters, closed_loop, energy_of
 from .gmr import GMMParameters
-from .integrate import rk4_function, rollout
+from .integrate import METHODS, rollout, step_function
 from .state import StateSpace
 
 __all__ = ["GuidanceModel", "FitResult", "StageResult", "FIELDS", "STATE_KEYS"]
@@ -233,18 +233,23 @@ class GuidanceModel:
         return self.gmm.transformed(self.scaling.position_scale, self.scaling.velocity_scale)
 
     @cached_property
-    def _rk4(self) -> ca.Function:
-        f = self._function
-        return rk4_function(lambda x: f(x)[0], self.n_dims, "clfgmr_rk4")
-
-    @cached_property
-    def _rk4_gmr(self) -> ca.Function:
+    def _gmr_function(self) -> ca.Function:
         x = ca.SX.sym("x", self.n_dims)
-        g = ca.Function("g", [x], [self.expressions(x)["v_gmr"]])
-        return rk4_function(g, self.n_dims, "clfgmr_rk4_gmr")
+        return ca.Function("g", [x], [self.expressions(x)["v_gmr"]])
 
-    def rollout(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop") -> FloatArray:
-        """Integrate the guidance field with classical RK4.
+    def _step(self, field: str, method: str) -> ca.Function:
+        key = (field, method)
+        cache: dict[tuple[str, str], ca.Function] = self.__dict__.setdefault("_steps", {})
+        if key not in cache:
+            f, g = self._function, self._gmr_function
+            rhs = (lambda x: f(x)[0]) if field == "closed-loop" else g
+            suffix = "" if field == "closed-loop" else "_gmr"
+            cache[key] = step_function(rhs, self.n_dims, f"clfgmr_{method}{suffix}", method)
+        return cache[key]
+
+    def rollout(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop",
+                method: str = "rk4") -> FloatArray:
+        """Integrate the guidance field at a fixed step (classical RK4 by default).
 
         Parameters
         ----------
@@ -255,6 +260,8 @@ class GuidanceModel:
         n_steps : int
         field : {"closed-loop", "gmr"}
             Integrate ``f = v_gmr + u`` (default) or the GMR field alone.
+        method : {"rk4", "euler"}
+            Classical Runge-Kutta (default) or explicit Euler (what a simple on-board loop does).
 
         Returns
         -------
@@ -271,6 +278,7 @@ class GuidanceModel:
             raise ValueError(f"x0 must be finite with shape ({self.n_dims},) or (m, {self.n_dims}), got {x.shape}")
         if field not in FIELDS:
             raise ValueError(f"field must be 'closed-loop' or 'gmr', got {field!r}")
-        step = self._rk4 if field == "closed-loop" else self._rk4_gmr
-        out = rollout(step, starts, dt, int(n_steps))
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        out = rollout(self._step(field, method), starts, dt, int(n_steps))
         return out[0] if single else out

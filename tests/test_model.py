@@ -38,6 +38,22 @@ def test_rollout_matches_matrix_exponential():
     np.testing.assert_array_equal(single, traj[0, :6])
 
 
+def test_euler_rollout_is_the_matrix_power():
+    """On x' = A x, explicit Euler is x_n = (I + h A)^n x_0 exactly (to rounding)."""
+    _, a_mat = toy.linear_spiral()
+    model = toy.linear_spiral_model(a_mat)
+    x0 = np.array([[1.0, 0.0], [0.3, -0.8]])
+    dt, n = 0.01, 300
+    traj = model.rollout(x0, dt, n, method="euler")
+    step = np.eye(2) + dt * a_mat
+    exact = np.array([[np.linalg.matrix_power(step, i) @ s for i in range(n + 1)] for s in x0])
+    np.testing.assert_allclose(traj, exact, rtol=1e-12, atol=1e-14)
+    # and it is a different integrator: Euler's O(dt) error against the exponential
+    assert np.max(np.abs(traj[:, -1] - np.array([expm(a_mat * dt * n) @ s for s in x0]))) > 1e-4
+    with pytest.raises(ValueError, match="method"):
+        model.rollout(x0, dt, n, method="heun")
+
+
 def test_outputs_agree_and_are_in_physical_units(planted_fit):
     demos, model = planted_fit
     x = np.vstack(demos.positions)[::7]
