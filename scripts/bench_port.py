@@ -253,16 +253,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--starts", type=int, default=1000, help="random starts for item 3 (default: 1000)")
     parser.add_argument("--perturb", action="store_true", help="also item 8 (three refits per scene and state)")
     parser.add_argument("--no-write", action="store_true", help="print only; do not update docs/benchmarks.md")
+    parser.add_argument("--set", nargs="*", default=[], metavar="OPTION=VALUE",
+                        help="FitOptions overrides, e.g. rest_at_target=true n_gaussians=8 (compare variants)")
     args = parser.parse_args(argv)
+    overrides: dict[str, Any] = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key] = {"true": True, "false": False}.get(value.lower(), None)
+        if overrides[key] is None:
+            try:
+                overrides[key] = int(value)
+            except ValueError:
+                overrides[key] = float(value) if value.replace(".", "", 1).replace("e-", "", 1).isdigit() else value
     command = "python scripts/bench_port.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Command: `{command.strip()}` (2-core machine; a run takes several minutes per scene and state).", ""]
     with tempfile.TemporaryDirectory() as tmp:
         for scene in args.scenes:
             log = scene_log(scene, Path(tmp))
             for state in args.states:
-                model, prep, wall = fit_scene(log, state)
+                model, prep, wall = fit_scene(log, state, **overrides)
                 r = model.fit_result
-                head = (f"scene {scene}, state {state}: fit {wall:.1f} s, J {r.objective:.4g} (GMR alone {r.objective_gmr:.4g}), "
+                variant = (" [" + " ".join(args.set) + "]") if args.set else ""
+                head = (f"scene {scene}, state {state}{variant}: fit {wall:.1f} s, J {r.objective:.4g} (GMR alone {r.objective_gmr:.4g}), "
                         f"status {r.status}, p = {prep.dt:g} s" if r else f"scene {scene}, state {state}")
                 print(head, flush=True)
                 t0 = time.perf_counter()
@@ -276,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                     base_sea = np.array(m["sea_km2"])
                     for kind in ("target +1 cm", "every 100th sample dropped", "seed 1"):
                         plog, over = perturbed(log, prep, kind)
-                        pmodel, pprep, _ = fit_scene(plog, state, **over)
+                        pmodel, pprep, _ = fit_scene(plog, state, **{**overrides, **over})
                         pm = measure(pmodel, pprep, min(args.starts, 200))
                         change = float(np.max(np.abs(np.array(pm["sea_km2"]) - base_sea) / base_sea))
                         held = "".join(k for k, v in verdicts(pm).items() if v and k != "6") or "none"

@@ -33,3 +33,30 @@ def test_symbolic_and_numeric_unpacking_agree(d, k, l):
     np.testing.assert_array_equal(np.array(r0), p["p0_chol"])
     for i in range(l):
         np.testing.assert_array_equal(np.array(ca.Function("r", [s], [sym["p_chol"][i]])(theta)), p["p_chol"][i])
+
+
+@pytest.mark.parametrize(("d", "k", "seed"), [(1, 3, 0), (2, 5, 1), (3, 12, 2), (2, 1, 3)])
+def test_rest_at_target_parametrisation_rests_for_any_parameters(d, k, seed):
+    """With rest_at_target, v_gmr(0) = 0 for random parameters (not only fitted ones), the field
+    away from the target is that of the plainly parametrised numbers the projection keeps, and
+    the projection is idempotent."""
+    from clfgmr.fit._nlp import project
+
+    rest, plain = Layout(d, k, 1, rest_at_target=True), Layout(d, k, 1)
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=rest.size)
+    theta[rest.diagonal_mask()] = np.abs(theta[rest.diagonal_mask()]) + 0.5
+    theta[rest.slices()["priors"]] = np.abs(theta[rest.slices()["priors"]]) + 0.1
+    s = ca.MX.sym("s", rest.size)
+    x = ca.DM(np.hstack([np.zeros((d, 1)), rng.normal(size=(d, 30))]))
+
+    def field(layout):
+        return ca.Function("f", [s], [layout.field_parameters(s).gmr(x)])
+
+    with_rest = np.array(field(rest)(theta))
+    scale = np.abs(np.array(field(plain)(theta))).max()
+    assert np.abs(with_rest[:, 0]).max() <= 1e-14 * scale  # at the target
+    assert np.abs(np.array(field(plain)(theta))[:, 0]).max() > 1e-3 * scale  # it was not at rest before
+    projected = project(rest, theta)
+    np.testing.assert_allclose(np.array(field(plain)(projected)), with_rest, rtol=1e-12, atol=1e-14 * scale)
+    np.testing.assert_allclose(project(rest, projected), projected, rtol=1e-13, atol=1e-15)

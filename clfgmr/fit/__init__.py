@@ -14,8 +14,8 @@ Procedure (:func:`fit`)
    GMR fixed, so that the correction starts where it is needed instead of fighting the demos.
 4. Joint fit: Ipopt over every parameter, first on a subsample (``subsample``), then on all
    data. Constraints (:mod:`._nlp`): priors on the simplex, ``trace(P_0) = d`` (fixes the
-   scale of V), optionally ``v_gmr(0) = 0`` (``rest_at_target``); after each stage the chosen
-   iterate is projected onto them exactly.
+   scale of V); after each stage the chosen iterate is projected onto them exactly. With
+   ``rest_at_target`` the field rests at the target by its parametrisation (:class:`Layout`).
    Each stage (:mod:`._ipopt`) uses a Gauss-Newton Hessian and a stall rule.
 
 The house of this package: ``_options`` (options, progress record), ``_layout`` (the decision

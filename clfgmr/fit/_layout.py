@@ -22,17 +22,21 @@ import numpy as np
 from .._sym import Sym
 from .._typing import BoolArray, FloatArray, IntArray
 from ..field import FieldParameters
+from ..gmr import responsibilities
 
 __all__ = ["Layout"]
 
 
 @dataclass(frozen=True)
 class Layout:
-    """Sizes of the model (d, K, L) and where each parameter block sits in the decision vector."""
+    """Sizes of the model (d, K, L), where each parameter block sits in the decision vector,
+    and whether the field rests at the target by construction (``rest_at_target``, see
+    :meth:`field_parameters`)."""
 
     n_dims: int
     n_gaussians: int
     n_asym: int
+    rest_at_target: bool = False
 
     @property
     def n_tri(self) -> int:
@@ -140,15 +144,29 @@ class Layout:
 
     # -- symbolic -----------------------------------------------------------------------------
     def field_parameters(self, theta: Sym) -> FieldParameters:
-        """The closed loop's parameters as symbolic views of ``theta`` (``P_l = R_l R_l^T``)."""
+        """The closed loop's parameters as symbolic views of ``theta`` (``P_l = R_l R_l^T``).
+
+        With ``rest_at_target`` the offsets enter the field through their minimum-norm
+        correction for the gating at the target, ``c_k' = c_k - gamma_k(0) r / |gamma(0)|^2``
+        with ``r = sum_j gamma_j(0) c_j``, so that ``v_gmr(0) = sum_k gamma_k(0) c_k' = 0`` for
+        every value of the parameters (the map is idempotent: :func:`clfgmr.fit._nlp.project`
+        applies the same correction to the numbers the model keeps).
+        """
         sym = self.unpack_sym(theta)
         r0 = sym["p0_chol"]
+        offsets = sym["offsets"]
+        if self.rest_at_target:
+            zero = ca.DM.zeros(self.n_dims, 1)
+            gamma = responsibilities(zero, sym["priors"], sym["mu_x"], sym["precision_chol"])  # (K, 1)
+            at_target = sum(gamma[k] * c for k, c in enumerate(offsets))
+            norm2 = ca.sumsqr(gamma)
+            offsets = [c - at_target * (gamma[k] / norm2) for k, c in enumerate(offsets)]
         return FieldParameters(
             priors=sym["priors"],
             mu_x=sym["mu_x"],
             precision_chol=sym["precision_chol"],
             gains=sym["gains"],
-            offsets=sym["offsets"],
+            offsets=offsets,
             p0=ca.mtimes(r0, r0.T),
             p_asym=[ca.mtimes(r, r.T) for r in sym["p_chol"]],
             mu_asym=sym["mu_asym"],

@@ -130,11 +130,6 @@ def bounds(layout: Layout) -> tuple[FloatArray, FloatArray]:
     return lbx, ubx
 
 
-def _gmr_at_target(layout: Layout, theta: Sym) -> Sym:
-    """``v_gmr(0)`` (d entries; = 0 when the field rests at the target)."""
-    return layout.field_parameters(theta).gmr(ca.DM.zeros(layout.n_dims, 1))
-
-
 def _scale_constraint(layout: Layout, theta: Sym, offset: int) -> Sym:
     """``trace(P_0) - d = |R_0|_F^2 - d`` (= 0): fixes the scale of V.
 
@@ -149,20 +144,21 @@ def _scale_constraint(layout: Layout, theta: Sym, offset: int) -> Sym:
     return ca.sumsqr(r0) - layout.n_dims
 
 
-def project(layout: Layout, theta: FloatArray, rest_at_target: bool) -> FloatArray:
+def project(layout: Layout, theta: FloatArray) -> FloatArray:
     """Exact projection onto the equality constraints, in closed form.
 
     Priors are normalised (the gating depends on their ratios only), ``R_0`` is rescaled to
-    ``|R_0|_F^2 = d`` (the GMR does not depend on it), and, with ``rest_at_target``, the offsets
-    get the minimum-norm correction that makes ``sum_k gamma_k(0) c_k = 0`` (linear in ``c`` for
-    the given gating).
+    ``|R_0|_F^2 = d`` (the GMR does not depend on it), and, with ``layout.rest_at_target``, the
+    offsets get the minimum-norm correction that makes ``sum_k gamma_k(0) c_k = 0`` (linear in
+    ``c`` for the given gating): the numbers of the field that :meth:`Layout.field_parameters`
+    builds, which the model keeps.
     """
     out = np.array(theta, dtype=float)
     sl = layout.slices()
     out[sl["priors"]] /= out[sl["priors"]].sum()
     r0 = out[sl["p0_chol"]]
     out[sl["p0_chol"]] = r0 * np.sqrt(layout.n_dims / float(r0 @ r0))
-    if rest_at_target:
+    if layout.rest_at_target:
         p = layout.unpack(out)
         zero = ca.DM.zeros(layout.n_dims, 1)
         gamma = np.array(
@@ -185,7 +181,7 @@ class Stage:
 
     ``name``: 'clf', 'joint_subsampled' or 'joint'; ``x``, ``v``: its data (n, d), internal
     units; ``free_from``: the first free parameter (0: all are free; ``layout.gmr_size``: the
-    Lyapunov parameters alone, the GMR held fixed); ``rest_at_target``: add ``v_gmr(0) = 0``.
+    Lyapunov parameters alone, the GMR held fixed).
     """
 
     name: str
@@ -193,7 +189,6 @@ class Stage:
     v: FloatArray
     max_iter: int
     free_from: int = 0
-    rest_at_target: bool = False
 
 
 @dataclass(frozen=True)
@@ -236,20 +231,18 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, rho0: float, weights:
         constraints = _scale_constraint(layout, free, -head)
 
         def project_free(x: FloatArray) -> FloatArray:
-            return project(layout, np.r_[fixed, x], rest_at_target=False)[head:]
+            return project(layout, np.r_[fixed, x])[head:]
 
         def jacobian() -> ca.Function:
             return residual_jacobian(layout, stage.x, stage.v, rho0, weights, fixed_head=fixed)
     else:
         free = ca.MX.sym("theta", layout.size)
-        parts = [ca.sum1(free[layout.slices()["priors"]]) - 1]
-        if stage.rest_at_target:
-            parts.append(_gmr_at_target(layout, free))
-        constraints = ca.vertcat(*parts, _scale_constraint(layout, free, 0))
+        simplex = ca.sum1(free[layout.slices()["priors"]]) - 1
+        constraints = ca.vertcat(simplex, _scale_constraint(layout, free, 0))
         resid = residual(layout, free, stage.x, stage.v, rho0, weights)
 
         def project_free(x: FloatArray) -> FloatArray:
-            return project(layout, x, stage.rest_at_target)
+            return project(layout, x)
 
         def jacobian() -> ca.Function:
             return residual_jacobian(layout, stage.x, stage.v, rho0, weights)

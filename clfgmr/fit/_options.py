@@ -74,11 +74,13 @@ class FitOptions:
         Replace the GMM's conditional-mean gains by least-squares gains for the same gating
         before the fit (closed form; lowers the warm-start J of GMR alone).
     rest_at_target : bool
-        Constrain the GMR field to vanish at the target, ``v_gmr(0) = 0`` (d equalities). The
-        demonstrations end at rest there; without it GMR usually keeps a residual velocity at
-        the target that Sontag's term must cancel, which makes the closed loop discontinuous at
-        the target and the final approach slow (``dV/dt ~ -rho_0 |grad V|^2``) and chattering
-        in discrete time. With it the closed loop is continuous at the target.
+        Make the GMR field vanish at the target, ``v_gmr(0) = 0``, by construction: the offsets
+        enter the field through their minimum-norm correction for the gating at the target
+        (see :class:`clfgmr.fit.Layout`), so the guidance rests at the berth, ``f(0) = 0``, and
+        is continuous there (``|f(x)| <= c |x|``) for any parameters; the Gauss-Newton Hessian
+        sees the correction. The demonstrations end at rest there; without it GMR usually keeps
+        a residual velocity at the target that Sontag's term must cancel, which makes the closed
+        loop discontinuous at the target and the final approach slow and step-dependent.
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo, then refine on all data
         (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive

@@ -69,7 +69,7 @@ def fit(
     start = time.perf_counter()
     warm = warm_start(demos, options.n_gaussians, options.random_state)
     xs, vs = warm.x, warm.v
-    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym)
+    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target)
     weights = _nlp.axis_weights(options, vs)
     objective = _nlp.objective_function(layout, xs, vs, options.rho0, weights)
     warm_reg = warm.gmm.to_regression()
@@ -95,19 +95,18 @@ def fit(
                                         progress)
         records.append(record)
         theta = np.r_[theta[: layout.gmr_size], clf_part]
-    # Priors and trace(P0) = d are projected before the joint stages; v_gmr(0) = 0 is left to
-    # Ipopt (started from the projected point it crawled: measured, see docs/benchmarks.md) and
-    # projected exactly after each stage.
-    theta = _nlp.project(layout, theta, rest_at_target=False)
+    # the equalities (priors, trace(P0) = d) hold exactly from here on; with rest_at_target the
+    # offsets are their projected values (the field is the same: the parametrisation is idempotent)
+    theta = _nlp.project(layout, theta)
     j_prefit = float(objective(theta)[0])
 
     for i, (xd, vd) in enumerate(datasets):
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
-        stage = _nlp.Stage(name, xd, vd, options.max_iter, rest_at_target=options.rest_at_target)
+        stage = _nlp.Stage(name, xd, vd, options.max_iter)
         record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, options.rho0, weights), options, start,
                                      progress)
         records.append(record)
-        theta = _nlp.project(layout, theta, options.rest_at_target)
+        theta = _nlp.project(layout, theta)
 
     j_final = float(objective(theta)[0])
     status = records[-1].status
