@@ -28,7 +28,7 @@ from .errors import (
     UsageError,
 )
 from .fit import FitOptions, FitProgress, fit
-from .model import FitResult, GuidanceModel, StageResult
+from .model import FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .modelfile import load_model, model_hash, save_model
 from .state import Frame, StateSpace, Target
 
@@ -41,6 +41,7 @@ __all__ = [
     "FitResult",
     "StageResult",
     "GuidanceModel",
+    "SpeedEnvelope",
     "StateSpace",
     "Frame",
     "Target",

@@ -77,14 +77,20 @@ def _nonzero(y: Sym) -> Sym:
     return y + (y == 0)
 
 
-def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym) -> Sym:
+def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym, decay: Sym | None = None) -> Sym:
     """Sontag's universal formula ``u = -max(a + rho, 0) b / |b|^2``, shape (d, n_points).
+
+    With ``decay`` (``lambda V``, shape (1, n_points)) the switch also asks for the rate:
+    ``u = -max(a + lambda V + rho, 0) b / |b|^2``, so that ``dV/dt = b . (v_hat + u) =
+    min(a, -lambda V - rho) < -lambda V`` wherever ``b != 0`` (exponential decrease of V).
+    Near the target ``lambda V / |b| = O(|x|)``, so ``u`` stays continuous there.
 
     Parameters
     ----------
     v_hat : (d, n_points) open-loop field (GMR)
     grad : (d, n_points) b = grad V
     rho0 : rho_0 > 0
+    decay : (1, n_points) lambda V, optional
     """
     d = grad.shape[0]
     largest = ca.fabs(grad[0, :])
@@ -97,4 +103,8 @@ def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym) -> Sym:
     grad_norm2 = largest * largest * norm2_scaled
     s = a_unit * a_unit + grad_norm2
     rho_unit = rho0 * ca.sqrt(_nonzero(s)) * (s > 0)
-    return -ca.repmat(positive_part(a_unit + rho_unit), d, 1) * b_unit
+    switch = a_unit + rho_unit
+    if decay is not None:
+        grad_norm = largest * ca.sqrt(norm2_scaled)
+        switch = switch + decay / _nonzero(grad_norm)  # lambda V / |b|: 0 at the target, where V = 0
+    return -ca.repmat(positive_part(switch), d, 1) * b_unit

@@ -113,6 +113,11 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
             lines.append(f"Heading: {frame.heading}")
     else:
         lines.append("Frame: the frame of the demonstrations (no geodetic frame recorded).")
+    if model.envelope is not None:
+        caps = [f"|v[{', '.join(str(i) for i in g)}]| < {lim:.6g}" for g, lim in zip(model.envelope.groups, model.envelope.limits)]
+        lines.append("Speed envelope (velocity units): " + "; ".join(caps) + " everywhere.")
+    if model.decay_rate is not None:
+        lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
     return [_c_comment(s) for s in lines]
 
 
@@ -393,7 +398,10 @@ def export_c(
             "state": {"n_dims": model.n_dims, "names": state_names, "units": state_units,
                       "relative_to_target": True},
             "frame": jsonable(model.state.frame.to_dict()) if model.state.frame is not None else None,
-            "model": {"n_gaussians": model.n_gaussians, "n_asym": model.n_asym, "rho0": model.rho0},
+            "model": {"n_gaussians": model.n_gaussians, "n_asym": model.n_asym, "rho0": model.rho0,
+                      **({"decay_rate": model.decay_rate} if model.decay_rate is not None else {}),
+                      **({"envelope": {"groups": [list(g) for g in model.envelope.groups],
+                                       "limits": list(model.envelope.limits)}} if model.envelope is not None else {})},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}
                 for suffix, name, size, doc in _FUNCTIONS

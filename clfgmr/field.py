@@ -1,20 +1,31 @@
-"""The closed loop, built once: ``(x, parameters) -> v_gmr, u, f = v_gmr + u, V``.
+"""The closed loop, built once: ``(x, parameters) -> v_gmr, u, f, V``.
 
 Both the fit (symbolic parameters, internal units) and the fitted model (numeric parameters)
-build their field here, so the formula ``f = v_gmr + u`` with Sontag's ``u`` for the WSAQF
-energy exists exactly once. States are ``(n_dims, n_points)`` CasADi matrices, one column per
-point (see :mod:`clfgmr.gmr`).
+build their field here, so the formula exists exactly once. States are ``(n_dims, n_points)``
+CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).
+
+The guidance is ``f = s(x) (v_gmr + u)`` with Sontag's ``u`` for the WSAQF energy ``V``:
+
+* ``u = -max(a + [lambda V] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`; the
+  bracket only with a decay rate ``lambda``), so ``b . (v_gmr + u) = min(a, -[lambda V] - rho)``;
+* ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
+  where ``|W_g f_g|`` is the speed of component group ``g`` over its limit: ``s > 0`` keeps the
+  sign of ``dV/dt = s b . (v_gmr + u)`` and ``|f_g| < limit_g`` everywhere.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import casadi as ca
+
 from ._sym import Sym
+from ._typing import FloatArray
 from .clf import energy, energy_gradient, sontag_control
 from .gmr import gmr_field
 
-__all__ = ["FieldParameters", "ClosedLoop", "closed_loop", "energy_of"]
+__all__ = ["FieldParameters", "Envelope", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of", "envelope_for"]
 
 
 @dataclass(frozen=True)
@@ -45,22 +56,77 @@ class FieldParameters:
 
 
 @dataclass(frozen=True)
+class Envelope:
+    """A smooth speed envelope in internal units.
+
+    ``groups`` are tuples of component indices (e.g. the east/north position, the heading);
+    ``weights[i]`` is ``1 / limit`` of component ``i``'s group in internal velocity units (so
+    ``|W_g f_g|`` is the group's speed over its limit); ``sharpness`` is the even exponent ``p``
+    (larger: closer to a hard cap; 8 leaves speeds below 80 % of a limit within 2 %).
+    """
+
+    groups: tuple[tuple[int, ...], ...]
+    weights: tuple[float, ...]
+    sharpness: int = 8
+
+    def scale(self, f: Sym) -> Sym:
+        """``s(x)`` of the module docstring for the unscaled guidance ``f`` (d, n): (1, n)."""
+        half = self.sharpness // 2
+        total = 0
+        for group in self.groups:
+            q2 = 0
+            for i in group:
+                q2 = q2 + (self.weights[i] * f[i, :]) ** 2
+            total = total + q2**half
+        return (1 + total) ** (-1.0 / self.sharpness)
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """How the closed loop is formed besides its parameters: Sontag's ``rho0``, the decay rate
+    ``lambda`` of V in internal time units (None: sign only), the speed :class:`Envelope` (None:
+    no envelope)."""
+
+    rho0: float
+    decay: float | None = None
+    envelope: Envelope | None = None
+
+
+@dataclass(frozen=True)
 class ClosedLoop:
-    """``v_gmr``, Sontag's ``u``, the guidance ``f = v_gmr + u`` and ``grad V`` (all (d, n))."""
+    """``v_gmr``, Sontag's ``u``, the guidance ``f = s (v_gmr + u)``, ``grad V`` (all (d, n))
+    and ``V`` (1, n)."""
 
     v_gmr: Sym
     u: Sym
     f: Sym
     grad: Sym
+    energy: Sym
 
 
-def closed_loop(x: Sym, params: FieldParameters, rho0: float | Sym) -> ClosedLoop:
-    """The closed loop at states ``x`` (d, n_points): ``dV/dt = grad V . f = min(a, -rho) < 0``
-    for every ``x != 0``, whatever the parameters (see :mod:`clfgmr.clf`)."""
+def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings) -> ClosedLoop:
+    """The closed loop at states ``x`` (d, n_points): ``dV/dt = grad V . f = s min(a, -rho) < 0``
+    (``< -s lambda V`` with a decay rate) for every ``x != 0``, whatever the parameters."""
     v_gmr = params.gmr(x)
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
-    u = sontag_control(v_gmr, grad, rho0)
-    return ClosedLoop(v_gmr, u, v_gmr + u, grad)
+    v = energy_of(x, params)
+    decay = None if settings.decay is None else settings.decay * v
+    u = sontag_control(v_gmr, grad, settings.rho0, decay)
+    f = v_gmr + u
+    if settings.envelope is not None:
+        f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)
+    return ClosedLoop(v_gmr, u, f, grad, v)
+
+
+def envelope_for(groups: Sequence[Sequence[int]], limits: Sequence[float], velocity_scale: Sequence[float] | FloatArray,
+                 n_dims: int) -> Envelope:
+    """The internal-units :class:`Envelope` of physical speed ``limits`` (one per group) for a
+    model whose internal velocity ``i`` is ``velocity_scale[i]`` physical units."""
+    weights = [0.0] * n_dims
+    for group, limit in zip(groups, limits):
+        for i in group:
+            weights[i] = float(velocity_scale[i]) / float(limit)
+    return Envelope(tuple(tuple(int(i) for i in g) for g in groups), tuple(weights))
 
 
 def energy_of(x: Sym, params: FieldParameters) -> Sym:

@@ -22,12 +22,12 @@ from ._checks import Interval, check_spd, is_integer, validate
 from ._sym import Sym
 from ._typing import FloatArray
 from .demos import Scaling
-from .field import FieldParameters, closed_loop, energy_of
+from .field import FieldParameters, LoopSettings, closed_loop, envelope_for
 from .gmr import GMMParameters
 from .integrate import METHODS, rollout, step_function
 from .state import StateSpace
 
-__all__ = ["GuidanceModel", "FitResult", "StageResult", "FIELDS", "STATE_KEYS"]
+__all__ = ["GuidanceModel", "SpeedEnvelope", "FitResult", "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
 
 FUNCTION_NAME = "clfgmr_guidance"
 OUTPUT_NAMES = ("v", "v_gmr", "u", "V")
@@ -35,6 +35,46 @@ OUTPUT_NAMES = ("v", "v_gmr", "u", "V")
 FIELDS = ("closed-loop", "gmr")
 #: Metadata keys that model files use for the state description (give it as ``state=``).
 STATE_KEYS = ("state", "state_names", "state_units", "frame")
+
+
+@dataclass(frozen=True)
+class SpeedEnvelope:
+    """Speed limits of the guidance, physical units: ``groups`` of state components (e.g. the
+    east/north position, the heading) and one ``limit`` per group (units of the components per
+    second). The guidance is ``f = s(x) (v_gmr + u)`` with the smooth factor ``s`` of
+    :class:`clfgmr.field.Envelope` in ``(0, 1]``, so each group's speed stays below its limit
+    everywhere and ``dV/dt`` keeps its sign."""
+
+    groups: tuple[tuple[int, ...], ...]
+    limits: tuple[float, ...]
+    sharpness: int = 8
+
+    def __post_init__(self) -> None:
+        groups = tuple(tuple(int(i) for i in g) for g in self.groups)
+        limits = tuple(float(v) for v in self.limits)
+        if not groups or len(groups) != len(limits) or any(not g for g in groups):
+            raise ValueError(f"a speed envelope needs one limit per non-empty group, got {self.groups!r}, {self.limits!r}")
+        flat = [i for g in groups for i in g]
+        if len(set(flat)) != len(flat) or min(flat) < 0:
+            raise ValueError(f"envelope groups must not overlap and indices must be >= 0, got {groups!r}")
+        for v in limits:
+            validate("envelope limit", v, Interval(float, 0, None, closed="neither"))
+        if not is_integer(self.sharpness) or self.sharpness < 2 or self.sharpness % 2:
+            raise ValueError(f"envelope sharpness must be an even integer >= 2, got {self.sharpness!r}")
+        object.__setattr__(self, "groups", groups)
+        object.__setattr__(self, "limits", limits)
+
+
+def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
+                  scaling: Scaling) -> LoopSettings:
+    """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
+    share this, so the fitted field is the model's)."""
+    decay = None if decay_rate is None else decay_rate / scaling.time_scale
+    internal = None
+    if envelope is not None:
+        base = envelope_for(envelope.groups, envelope.limits, scaling.velocity_scale, scaling.n_dims)
+        internal = type(base)(base.groups, base.weights, envelope.sharpness)
+    return LoopSettings(rho0, decay, internal)
 
 
 @dataclass(frozen=True)
@@ -105,6 +145,9 @@ class GuidanceModel:
     metadata: Mapping[str, Any] = field(default_factory=dict)
     fit_result: FitResult | None = None
     state: StateSpace = field(default=None, kw_only=True)  # type: ignore[assignment]
+    #: decay rate lambda of V in 1/s (dV/dt < -lambda V; None: the sign only)
+    decay_rate: float | None = field(default=None, kw_only=True)
+    envelope: SpeedEnvelope | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -122,6 +165,9 @@ class GuidanceModel:
         p0 = check_spd("p0", p0)
         p_asym = np.array([check_spd(f"p_asym[{i}]", m) for i, m in enumerate(p_asym)]).reshape(-1, d, d)
         validate("rho0", self.rho0, Interval(float, 0, 1, closed="neither"))
+        validate("decay_rate", self.decay_rate, Interval(float, 0, None, closed="neither"), None)
+        if self.envelope is not None and max(i for g in self.envelope.groups for i in g) >= d:
+            raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
         clash = [k for k in STATE_KEYS if k in self.metadata]
         if clash:
             raise ValueError(f"metadata key {clash[0]!r} is reserved for the state description: pass state=StateSpace(...)")
@@ -162,19 +208,24 @@ class GuidanceModel:
             [ca.DM(m) for m in self.mu_asym],
         )
 
+    def loop_settings(self) -> LoopSettings:
+        """How the closed loop is formed, internal units (rho0, decay rate, envelope)."""
+        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling)
+
     def expressions(self, x: Sym) -> dict[str, Sym]:
-        """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points)."""
+        """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).
+
+        ``v = s(x) (v_gmr + u)`` (``s = 1`` without an envelope); ``u`` is Sontag's term."""
         s = self.scaling
         n = x.shape[1]
         xi = x * ca.repmat(ca.DM(1 / s.position_scale), 1, n)
-        params = self.field_parameters()
-        loop = closed_loop(xi, params, self.rho0)
+        loop = closed_loop(xi, self.field_parameters(), self.loop_settings())
         scale = ca.repmat(ca.DM(s.velocity_scale), 1, n)
         return {
             "v": loop.f * scale,
             "v_gmr": loop.v_gmr * scale,
             "u": loop.u * scale,
-            "V": energy_of(xi, params),
+            "V": loop.energy,
         }
 
     @cached_property

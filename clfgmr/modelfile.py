@@ -1,6 +1,7 @@
 """Model files: JSON, schema-versioned, content-hashed. No pickle anywhere.
 
-Layout (``schema_version`` 1)::
+Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s) and
+``"envelope"`` (``{"groups", "limits", "sharpness"}``, physical units) beside ``"rho0"``)::
 
     {
       "format": "clfgmr-model",
@@ -42,12 +43,15 @@ from ._typing import FloatArray
 from .demos import Scaling
 from .errors import ModelFileError
 from .gmr import GMMParameters
-from .model import STATE_KEYS, FitResult, GuidanceModel, StageResult
+from .model import STATE_KEYS, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .state import Frame, StateSpace
 
-__all__ = ["save_model", "load_model", "model_hash", "SCHEMA_VERSION", "FORMAT", "STATE_KEYS"]
+__all__ = ["save_model", "load_model", "model_hash", "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
 
-SCHEMA_VERSION = 1
+#: Written for models with a decay rate or a speed envelope (``"decay_rate"``, ``"envelope"``
+#: under ``"model"``); models without them are written as version 1, which every clfgmr reads.
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 FORMAT = "clfgmr-model"
 
 
@@ -137,6 +141,12 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         },
         "model",
     )
+    if model.decay_rate is not None:
+        content["decay_rate"] = model.decay_rate
+    if model.envelope is not None:
+        env = model.envelope
+        content["envelope"] = {"groups": [list(g) for g in env.groups], "limits": list(env.limits),
+                               "sharpness": env.sharpness}
     out: dict[str, Any] = content
     return out
 
@@ -155,11 +165,15 @@ def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: boo
     content = _content(model)
     doc = {
         "format": FORMAT,
-        "schema_version": SCHEMA_VERSION,
+        "schema_version": _version_of(content),
         "sha256": hashlib.sha256(_canonical(content)).hexdigest(),
         "model": content,
     }
     return atomic_write(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
+
+
+def _version_of(content: dict[str, Any]) -> int:
+    return SCHEMA_VERSION if ("decay_rate" in content or "envelope" in content) else 1
 
 
 def _array(doc: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> FloatArray:
@@ -200,8 +214,9 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelFileError(f"{p}: not a clfgmr model file (no \"format\": \"{FORMAT}\")")
     version = doc.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise ModelFileError(f"{p}: schema_version {version!r} is not supported (this clfgmr reads {SCHEMA_VERSION})")
+    if version not in READABLE_VERSIONS:
+        raise ModelFileError(f"{p}: schema_version {version!r} is not supported (this clfgmr reads "
+                             f"{', '.join(str(v) for v in READABLE_VERSIONS)})")
     content = doc.get("model")
     if not isinstance(content, dict):
         raise ModelFileError(f"{p}: 'model' is missing or not an object")
@@ -243,7 +258,16 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
             raise ModelFileError(f"{where}: 'metadata' must be an object")
         metadata = dict(metadata)
         state = _state_from_metadata(metadata, d, where)
-        return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state)
+        if version == 1 and ("decay_rate" in content or "envelope" in content):
+            raise ModelFileError(f"{where}: a version 1 file cannot hold 'decay_rate' or 'envelope'")
+        decay = content.get("decay_rate")
+        env_doc = content.get("envelope")
+        envelope = None
+        if env_doc is not None:
+            envelope = SpeedEnvelope(tuple(tuple(g) for g in env_doc["groups"]), tuple(env_doc["limits"]),
+                                     int(env_doc.get("sharpness", 8)))
+        return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
+                             decay_rate=None if decay is None else float(decay), envelope=envelope)
     except ModelFileError:
         raise
     except (KeyError, TypeError, ValueError) as err:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -12,7 +13,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from clfgmr import OutputExistsError, model_hash
+from clfgmr import OutputExistsError, SpeedEnvelope, model_hash
 from clfgmr.codegen import ERROR_CODES, STRICT_CFLAGS, ExportError, compile_c, export_c, find_c_compiler
 from problems.toy import planted_model, random_model
 
@@ -57,12 +58,15 @@ def _build(model, tmp_path, prefix="clfgmr_model"):
     return result, Library(lib, prefix, model.n_dims)
 
 
-@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d"])
+@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d", "random-3d-envelope-rate"])
 def model(request, planted_fit):
     if request.param == "planted-2d":
         return planted_model()
     if request.param == "random-3d-K12":
         return random_model(3, 12, 1, seed=3)
+    if request.param == "random-3d-envelope-rate":
+        return dataclasses.replace(random_model(3, 6, 1, seed=4), decay_rate=0.05,
+                                   envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)))
     return planted_fit[1]
 
 

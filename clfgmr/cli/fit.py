@@ -38,6 +38,10 @@ def add(sub: Any) -> None:
     p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                    help="constrain the learned field to rest at the target, v_gmr(0) = 0 (default: "
                         f"{'on' if fit_defaults.rest_at_target else 'off'})")
+    p.add_argument("--envelope", type=float, default=None, metavar="FACTOR",
+                   help="bound the speed (and yaw rate) by FACTOR times the demos' largest, e.g. 1.25 (default: off)")
+    p.add_argument("--decay", default=None, metavar="auto|RATE",
+                   help="require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: off)")
     p.add_argument("--seed", type=int, default=None,
                    help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
     p.add_argument("--max-iter", type=int, default=None,
@@ -56,9 +60,12 @@ def add(sub: Any) -> None:
 
 
 def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
+    decay: float | str | None = args.decay
+    if isinstance(decay, str) and decay != "auto":
+        decay = numbers(decay, 1, 1, "--decay auto|RATE")[0]
     return fit_options_for(state, n_gaussians=args.gaussians, n_asym=args.asym, rho0=args.rho0,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
-                           max_iter=args.max_iter)
+                           max_iter=args.max_iter, speed_envelope=args.envelope, decay_rate=decay)
 
 
 def _prep_options(args: argparse.Namespace) -> PrepOptions:

@@ -19,7 +19,7 @@ import numpy as np
 
 from .._sym import Sym
 from .._typing import FloatArray, IntArray
-from ..field import FieldParameters, closed_loop
+from ..field import FieldParameters, LoopSettings, closed_loop
 from ..gmr import responsibilities
 from ._layout import Layout
 from ._options import FitOptions
@@ -43,11 +43,11 @@ def _weighted(r: Sym, weights: FloatArray | None) -> Sym:
     return r if weights is None else ca.repmat(ca.DM(np.sqrt(weights)), 1, r.shape[1]) * r
 
 
-def residuals(params: FieldParameters, x: Sym, v: Sym, rho0: float,
+def residuals(params: FieldParameters, x: Sym, v: Sym, settings: LoopSettings,
               weights: FloatArray | None) -> tuple[Sym, Sym]:
     """THE residual: ``sqrt(w) * (v - f(x))`` of the closed loop and ``sqrt(w) * (v - v_gmr(x))``
     of the GMR alone, each (d, n) for states ``x`` and velocities ``v`` (d, n), internal units."""
-    loop = closed_loop(x, params, rho0)
+    loop = closed_loop(x, params, settings)
     return _weighted(v - loop.f, weights), _weighted(v - loop.v_gmr, weights)
 
 
@@ -56,24 +56,24 @@ def _columns(a: FloatArray) -> ca.DM:
     return ca.DM(np.ascontiguousarray(a.T))
 
 
-def residual(layout: Layout, theta: Sym, x: FloatArray, v: FloatArray, rho0: float,
+def residual(layout: Layout, theta: Sym, x: FloatArray, v: FloatArray, settings: LoopSettings,
              weights: FloatArray | None) -> Sym:
     """The closed-loop residual on data x, v (n, d), stacked ``vec`` (d N entries)."""
-    r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), rho0, weights)
+    r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights)
     return ca.vec(r)
 
 
-def objective_function(layout: Layout, x: FloatArray, v: FloatArray, rho0: float,
+def objective_function(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings,
                        weights: FloatArray | None = None) -> ca.Function:
     """CasADi Function ``theta -> (J_closed_loop, J_gmr_alone)`` on data x, v (n, d), internal units."""
     theta = ca.MX.sym("theta", layout.size)
-    r_cl, r_gmr = residuals(layout.field_parameters(theta), _columns(x), _columns(v), rho0, weights)
+    r_cl, r_gmr = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights)
     n = x.shape[0]
     return ca.Function("clfgmr_objective", [theta], [ca.sumsqr(r_cl) / (2 * n), ca.sumsqr(r_gmr) / (2 * n)],
                        ["theta"], ["J", "J_gmr"])
 
 
-def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, rho0: float, weights: FloatArray | None,
+def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings, weights: FloatArray | None,
                       fixed_head: FloatArray | None = None) -> ca.Function:
     """``theta -> J_r`` laid out ``(d, P N)`` (sample-major blocks of ``(d, P)``), for the
     Gauss-Newton Hessian.
@@ -88,7 +88,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, rho0: float,
     ts = ca.SX.sym("theta", n_free)
     full = ts if fixed_head is None else ca.vertcat(ca.SX(ca.DM(fixed_head)), ts)
     xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
-    r, _ = residuals(layout.field_parameters(full), xi, vi, rho0, weights)
+    r, _ = residuals(layout.field_parameters(full), xi, vi, settings, weights)
     one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
     many = one.map(x.shape[0], "serial")
     th = ca.MX.sym("theta", n_free)
@@ -216,7 +216,7 @@ class StageProblem:
     jacobian: Callable[[], ca.Function]
 
 
-def build(layout: Layout, stage: Stage, theta: FloatArray, rho0: float, weights: FloatArray | None) -> StageProblem:
+def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSettings, weights: FloatArray | None) -> StageProblem:
     """The NLP of ``stage`` started from the full parameter vector ``theta``."""
     lbx, ubx = bounds(layout)
     head = stage.free_from
@@ -226,7 +226,7 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, rho0: float, weights:
         fixed = theta[:head]
         free = ca.MX.sym("clf", layout.size - head)
         theta_all = ca.MX.sym("theta", layout.size)
-        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, stage.x, stage.v, rho0, weights)])
+        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, stage.x, stage.v, settings, weights)])
         resid = r_fn(ca.vertcat(ca.DM(fixed), free))
         constraints = _scale_constraint(layout, free, -head)
 
@@ -234,18 +234,18 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, rho0: float, weights:
             return project(layout, np.r_[fixed, x])[head:]
 
         def jacobian() -> ca.Function:
-            return residual_jacobian(layout, stage.x, stage.v, rho0, weights, fixed_head=fixed)
+            return residual_jacobian(layout, stage.x, stage.v, settings, weights, fixed_head=fixed)
     else:
         free = ca.MX.sym("theta", layout.size)
         simplex = ca.sum1(free[layout.slices()["priors"]]) - 1
         constraints = ca.vertcat(simplex, _scale_constraint(layout, free, 0))
-        resid = residual(layout, free, stage.x, stage.v, rho0, weights)
+        resid = residual(layout, free, stage.x, stage.v, settings, weights)
 
         def project_free(x: FloatArray) -> FloatArray:
             return project(layout, x)
 
         def jacobian() -> ca.Function:
-            return residual_jacobian(layout, stage.x, stage.v, rho0, weights)
+            return residual_jacobian(layout, stage.x, stage.v, settings, weights)
 
     return StageProblem(stage, free, resid, stage.x.shape[0], constraints, int(constraints.shape[0]) - 1,
                         r0_rows, theta[head:], lbx[head:], ubx[head:], project_free, jacobian)

@@ -37,6 +37,8 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "refit_experts": (bool,),
     "rest_at_target": (bool,),
     "random_state": (Interval(int, None, None), None),
+    "decay_rate": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
+    "speed_envelope": (Interval(float, 1, None), None),
 }
 
 
@@ -86,6 +88,18 @@ class FitOptions:
         (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive
         samples of a demonstration are nearly identical, so the bulk of the iterations runs 10x
         cheaper and the full-data stage only polishes (see docs/benchmarks.md).
+    decay_rate : None, "auto" or float
+        Ask Sontag's switch for an exponential rate, ``dV/dt < -lambda V`` (1/s): ``"auto"``
+        takes ``lambda = 1 / T`` with ``T`` the longest demonstration's duration (a decrease the
+        demonstrations themselves exceed: they bring V to 0 within ``T``). None (default): the
+        sign only, ``dV/dt < 0``.
+    speed_envelope : float or None
+        Bound the guidance's speed by ``speed_envelope`` times the demonstrations' largest
+        speed, per group of components (``speed_groups``), with a smooth positive factor that
+        keeps the sign of ``dV/dt`` (see :class:`clfgmr.SpeedEnvelope`). None (default): no bound.
+    speed_groups : sequence of sequences of int, or None
+        The component groups of the envelope (e.g. ``((0, 1), (2,))`` for the east/north speed
+        and the yaw rate of an ``xyh`` state); None: one group of all components.
     axis_weights : "uniform", "balanced" or sequence of float
         Weights ``w_i`` of the state components in ``J = 1/(2N) sum_i w_i sum (v_i - f_i)^2``
         (internal units). ``"uniform"`` (default) is the paper's J. ``"balanced"`` sets
@@ -112,6 +126,9 @@ class FitOptions:
     refit_experts: bool = True
     rest_at_target: bool = False
     subsample: int | None = None
+    decay_rate: float | str | None = None
+    speed_envelope: float | None = None
+    speed_groups: tuple[tuple[int, ...], ...] | None = None
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
@@ -128,6 +145,16 @@ class FitOptions:
                 raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
             object.__setattr__(self, "axis_weights", weights)
         validate_fields(self, _CONSTRAINTS)
+        if self.speed_groups is not None:
+            try:
+                groups = tuple(tuple(int(i) for i in g) for g in self.speed_groups)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"speed_groups must be sequences of component indices, got {self.speed_groups!r}") from err
+            flat = [i for g in groups for i in g]
+            if not groups or any(not g for g in groups) or len(set(flat)) != len(flat) or min(flat) < 0:
+                raise ValueError(f"speed_groups must be non-empty, non-overlapping groups of indices >= 0, "
+                                 f"got {self.speed_groups!r}")
+            object.__setattr__(self, "speed_groups", groups)
         if not isinstance(self.ipopt_options, Mapping):
             raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
         for key in self.ipopt_options:
@@ -148,6 +175,9 @@ class FitOptions:
             "hessian": self.hessian,
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,
+            "decay_rate": self.decay_rate,
+            "speed_envelope": self.speed_envelope,
+            "speed_groups": self.speed_groups,
         }
 
 

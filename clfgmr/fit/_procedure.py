@@ -14,7 +14,7 @@ from .._typing import FloatArray
 from ..demos import Demonstrations
 from ..errors import FitError, FitWarning
 from ..gmr import RegressionGMM
-from ..model import FitResult, GuidanceModel, StageResult
+from ..model import FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _nlp
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
@@ -71,7 +71,9 @@ def fit(
     xs, vs = warm.x, warm.v
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target)
     weights = _nlp.axis_weights(options, vs)
-    objective = _nlp.objective_function(layout, xs, vs, options.rho0, weights)
+    decay_rate, envelope = _rate_and_envelope(demos, options)
+    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling)
+    objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     warm_reg = warm.gmm.to_regression()
     j_em = None
     if options.refit_experts:
@@ -91,7 +93,7 @@ def fit(
     if options.clf_prefit and layout.size > layout.gmr_size:
         xd, vd = datasets[0]
         stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size)
-        record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, options.rho0, weights), options, start,
+        record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
                                         progress)
         records.append(record)
         theta = np.r_[theta[: layout.gmr_size], clf_part]
@@ -103,7 +105,7 @@ def fit(
     for i, (xd, vd) in enumerate(datasets):
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
         stage = _nlp.Stage(name, xd, vd, options.max_iter)
-        record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, options.rho0, weights), options, start,
+        record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
                                      progress)
         records.append(record)
         theta = _nlp.project(layout, theta)
@@ -136,11 +138,29 @@ def fit(
         else:
             raise FitError(f"Ipopt failed: {status} ({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
                            status, result)
-    return _model(layout, theta, warm, warm_reg, options, result)
+    return _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope)
+
+
+def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[float | None, SpeedEnvelope | None]:
+    """The decay rate (1/s) and the speed envelope (physical) that ``options`` ask for."""
+    decay: float | None = None
+    if options.decay_rate == "auto":
+        decay = 1.0 / max(float(t[-1] - t[0]) for t in demos.times)
+    elif options.decay_rate is not None:
+        decay = float(options.decay_rate)
+    envelope = None
+    if options.speed_envelope is not None:
+        groups = options.speed_groups or (tuple(range(demos.n_dims)),)
+        if max(i for g in groups for i in g) >= demos.n_dims:
+            raise ValueError(f"speed_groups {groups!r} name components beyond the {demos.n_dims} dimensions")
+        _, v = demos.stacked()
+        limits = [options.speed_envelope * float(np.max(np.linalg.norm(v[:, list(g)], axis=1))) for g in groups]
+        envelope = SpeedEnvelope(groups, tuple(max(lim, 1e-12) for lim in limits))
+    return decay, envelope
 
 
 def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
-           result: FitResult) -> GuidanceModel:
+           result: FitResult, decay_rate: float | None, envelope: SpeedEnvelope | None) -> GuidanceModel:
     """The model of the decision vector ``theta`` (internal units); the conditional covariances,
     which the field does not depend on, are the warm start's."""
     p = layout.unpack(theta)
@@ -155,4 +175,4 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     r0 = p["p0_chol"]
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
     return GuidanceModel(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], warm.scaling, options.rho0,
-                         {"fit_options": options.provenance()}, result)
+                         {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope)

@@ -9,11 +9,11 @@ from typing import Any
 from ..errors import UsageError
 from ..fit import FitOptions, FitProgress, fit
 from ..model import GuidanceModel
-from ..state import STATE_KINDS
+from ..state import STATE_KINDS, StateSpace
 from .log import VesselLog
 from .prep import PreparedLog, PrepOptions, prepare_log
 
-__all__ = ["STATE_DEFAULTS", "fit_options_for", "fit_log"]
+__all__ = ["STATE_DEFAULTS", "fit_options_for", "fit_log", "speed_groups"]
 
 #: What differs from :class:`clfgmr.FitOptions`' defaults, by state: the paper's rho0 = 0.1
 #: without the rest constraint for all; loss weights balanced when the state has a heading (its
@@ -38,11 +38,19 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     """
     if state not in STATE_KINDS:
         raise UsageError(f"state must be one of {', '.join(STATE_KINDS)}, got {state!r}")
-    chosen = {**STATE_DEFAULTS[state], **{k: v for k, v in overrides.items() if v is not None}}
+    chosen = {**STATE_DEFAULTS[state], "speed_groups": speed_groups(StateSpace.of_kind(state)),
+              **{k: v for k, v in overrides.items() if v is not None}}
     try:
         return FitOptions(**chosen)
     except (TypeError, ValueError) as err:
         raise UsageError(str(err)) from err
+
+
+def speed_groups(state: StateSpace) -> tuple[tuple[int, ...], ...]:
+    """The envelope's component groups for a vessel state: the east/north speed (or the rate of
+    the distance), and each angle's rate on its own."""
+    first = tuple(state.position) if state.position else ((state.radial,) if state.radial is not None else ())
+    return tuple(g for g in (first, *((i,) for i in state.angles)) if g)
 
 
 def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options: FitOptions | None = None,

@@ -1,0 +1,126 @@
+"""Structural guarantees added to Sontag's formula: a speed envelope and an exponential rate.
+
+Known answers, checked on random valid models (not fitted ones, so that nothing but the
+structure can make them hold): with ``f = s(x) (v_gmr + u)``,
+
+* ``|f_g(x)| < limit_g`` for every group ``g`` and every ``x`` (far from the data too; to
+  rounding: ``<= limit_g (1 + 1e-12)`` where the factor's ``(1 + q^8)^(1/8)`` rounds to ``q``);
+* ``dV/dt = grad V . f < 0`` off the target (``s > 0`` keeps the sign);
+* with a decay rate ``lambda`` and no envelope, ``dV/dt <= -lambda V`` (Sontag's switch on
+  ``a + lambda V``), and ``f(0) = 0`` still.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from clfgmr import FitOptions, SpeedEnvelope, fit, load_model, save_model
+from clfgmr.field import Envelope
+from problems import toy
+
+from helpers import quick_options
+
+
+def _vdot(model, x):
+    """dV/dt = grad V(x) . f(x) for physical states x (n, d), by CasADi's exact Jacobian."""
+    xs = ca.SX.sym("x", model.n_dims)
+    e = model.expressions(xs)
+    fn = ca.Function("vdot", [xs], [ca.mtimes(ca.jacobian(e["V"], xs), e["v"]), e["V"]]).map(len(x))
+    vdot, v = fn(ca.DM(np.ascontiguousarray(x.T)))
+    return np.array(vdot).ravel(), np.array(v).ravel()
+
+
+def _states(model, n=6000, seed=0):
+    rng = np.random.default_rng(seed)
+    scale = model.scaling.position_scale
+    near = rng.uniform(-1.5, 1.5, (n // 2, model.n_dims)) * scale
+    far = rng.uniform(-40, 40, (n - n // 2, model.n_dims)) * scale
+    return np.vstack([near, far])
+
+
+def test_the_envelope_factor_is_the_smooth_cap():
+    env = Envelope(((0, 1),), (0.5, 0.5), sharpness=8)
+    f = ca.DM([[0.0, 1.0, 2.0, 100.0], [0.0, 0.0, 0.0, 0.0]])  # speeds over the limit: 0, 0.5, 1, 50
+    s = np.array(env.scale(f)).ravel()
+    np.testing.assert_allclose(s, (1 + np.array([0.0, 0.5, 1.0, 50.0]) ** 8) ** (-1 / 8), rtol=1e-14)
+    assert s[1] > 0.997 and np.all(np.array([0.0, 1.0, 2.0, 100.0]) * s < 2.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_envelope_bounds_every_group_and_keeps_the_sign(seed):
+    base = toy.random_model(3, 6, 1, seed=seed)
+    speed = np.linalg.norm(base.velocity(_states(base))[:, :2], axis=1)
+    limits = (0.05 * float(np.max(speed)), 0.2)  # far below what the field does off the data
+    model = dataclasses.replace(base, envelope=SpeedEnvelope(((0, 1), (2,)), limits))
+    x = _states(model, seed=seed + 10)
+    f = model.velocity(x)
+    # strictly below in exact arithmetic; far out (1 + q^8)^(1/8) rounds to q, so the cap is
+    # met to the last bit there
+    assert np.max(np.linalg.norm(f[:, :2], axis=1)) <= limits[0] * (1 + 1e-12)
+    assert np.max(np.abs(f[:, 2])) <= limits[1] * (1 + 1e-12)
+    vdot, v = _vdot(model, x)
+    assert np.all(vdot < 0) and np.all(v > 0)
+    # where the guidance is slow the envelope leaves it (almost) alone: s >= 0.99 below 50 % of a limit
+    slow = np.linalg.norm(base.velocity(x)[:, :2], axis=1) < 0.5 * limits[0]
+    slow &= np.abs(base.velocity(x)[:, 2]) < 0.5 * limits[1]
+    assert slow.any()
+    np.testing.assert_allclose(f[slow], base.velocity(x[slow]), rtol=1e-2)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_decay_rate_is_a_lower_bound_on_the_decrease(seed):
+    rate = 0.3
+    model = dataclasses.replace(toy.random_model(2, 5, 1, seed=seed), decay_rate=rate)
+    x = _states(model, seed=seed)
+    vdot, v = _vdot(model, x)
+    assert np.all(vdot <= -rate * v * (1 - 1e-9))
+    # without the rate the same model decreases V more slowly somewhere: the bound is not vacuous
+    plain, _ = _vdot(dataclasses.replace(model, decay_rate=None), x)
+    assert np.any(plain > -rate * v)
+    np.testing.assert_array_equal(model.velocity(np.zeros(2)), model.gmr_velocity(np.zeros(2)))  # u(0) = 0
+
+
+def test_model_files_carry_rate_and_envelope_in_version_2(tmp_path):
+    import json
+
+    model = dataclasses.replace(toy.random_model(3, 4, 1, seed=5), decay_rate=0.1,
+                                envelope=SpeedEnvelope(((0, 1), (2,)), (2.5, 0.4), sharpness=6))
+    save_model(model, tmp_path / "m.json")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["schema_version"] == 2 and doc["model"]["envelope"]["limits"] == [2.5, 0.4]
+    back = load_model(tmp_path / "m.json")
+    assert back.decay_rate == 0.1 and back.envelope == model.envelope
+    x = _states(model, n=200)
+    np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
+    save_model(toy.planted_model(), tmp_path / "plain.json")
+    assert json.loads((tmp_path / "plain.json").read_text())["schema_version"] == 1  # readable by older clfgmr
+
+
+def test_fit_sets_limits_from_the_demonstrations():
+    demos = toy.planted_demos()
+    opts = quick_options(n_gaussians=3, speed_envelope=1.25, decay_rate="auto", rest_at_target=True)
+    model = fit(demos, opts)
+    _, v = demos.stacked()
+    assert model.envelope.groups == ((0, 1),)
+    assert model.envelope.limits[0] == pytest.approx(1.25 * np.max(np.linalg.norm(v, axis=1)), rel=1e-12)
+    duration = max(t[-1] - t[0] for t in demos.times)
+    assert model.decay_rate == pytest.approx(1 / duration, rel=1e-12)
+    grid = _states(model)
+    assert np.max(np.linalg.norm(model.velocity(grid), axis=1)) <= model.envelope.limits[0] * (1 + 1e-12)
+    assert np.max(np.abs(model.velocity(np.zeros(2)))) < 1e-12  # rest at the target
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"speed_envelope": 0.9}, "speed_envelope"),
+    ({"decay_rate": -1.0}, "decay_rate"),
+    ({"decay_rate": "fast"}, "decay_rate"),
+    ({"speed_groups": ((0, 1), (1,))}, "speed_groups"),
+    ({"speed_groups": ((),)}, "speed_groups"),
+])
+def test_invalid_rate_and_envelope_options(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        FitOptions(**kwargs)
