@@ -105,6 +105,8 @@ def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym, decay: Sym | None =
     rho_unit = rho0 * ca.sqrt(_nonzero(s)) * (s > 0)
     switch = a_unit + rho_unit
     if decay is not None:
-        grad_norm = largest * ca.sqrt(norm2_scaled)
+        # |b|, with the square root guarded like b_unit's: at the target norm2_scaled is 0 for every
+        # parameter value, and an unguarded sqrt would make the fit's derivatives inf * 0 = NaN there
+        grad_norm = largest * ca.sqrt(_nonzero(norm2_scaled))
         switch = switch + decay / _nonzero(grad_norm)  # lambda V / |b|: 0 at the target, where V = 0
     return -ca.repmat(positive_part(switch), d, 1) * b_unit

@@ -124,3 +124,21 @@ def test_fit_sets_limits_from_the_demonstrations():
 def test_invalid_rate_and_envelope_options(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FitOptions(**kwargs)
+
+
+def test_the_fit_derivatives_are_finite_at_the_target_with_rate_and_envelope():
+    """Vessel demos end exactly at the target; the residual Jacobian there must be finite."""
+    from clfgmr.field import LoopSettings
+    from clfgmr.fit import Layout
+    from clfgmr.fit._nlp import residual_jacobian
+
+    layout = Layout(2, 3, 1, rest_at_target=True)
+    rng = np.random.default_rng(0)
+    theta = rng.normal(size=layout.size)
+    theta[layout.diagonal_mask()] = np.abs(theta[layout.diagonal_mask()]) + 0.5
+    theta[layout.slices()["priors"]] = np.abs(theta[layout.slices()["priors"]]) + 0.1
+    x = np.vstack([np.zeros((1, 2)), rng.normal(size=(4, 2))])
+    v = rng.normal(size=(5, 2))
+    settings = LoopSettings(0.1, decay=0.5, envelope=Envelope(((0, 1),), (2.0, 2.0)))
+    jac = np.array(residual_jacobian(layout, x, v, settings, None)(theta))
+    assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
