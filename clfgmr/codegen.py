@@ -47,6 +47,7 @@ from pathlib import Path
 
 import casadi as ca
 
+from ._csource import ERROR_CODES, FUNCTIONS, header, main_c, makefile, source, state_layout
 from ._files import jsonable
 from ._version import __version__
 from .errors import ExportError, OutputExistsError
@@ -65,15 +66,6 @@ __all__ = [
 
 #: The flags the export is verified with (tests compile with exactly these).
 STRICT_CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic")
-#: Return codes of the four C functions.
-ERROR_CODES = {"OK": 0, "ERR_NULL": 1, "ERR_NONFINITE_INPUT": 2, "ERR_NONFINITE_OUTPUT": 3, "ERR_EVAL": 4}
-#: (C function suffix, CasADi output name, output size: "nx" or 1, one-line description)
-_FUNCTIONS = (
-    ("velocity", "v", "nx", "closed-loop guidance f(x) = v_gmr(x) + u(x)"),
-    ("gmr_velocity", "v_gmr", "nx", "the learned GMR field v_gmr(x) alone"),
-    ("control", "u", "nx", "Sontag's correction u(x)"),
-    ("energy", "V", 1, "the Lyapunov function V(x) (dimensionless)"),
-)
 _IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 
 
@@ -87,252 +79,10 @@ class ExportResult:
     manifest: Path
 
 
-def _state_layout(model: GuidanceModel) -> tuple[list[str], list[str]]:
-    state = model.state
-    names = [state.name(i) for i in range(model.n_dims)]
-    units = [state.unit(i) or "units of the demonstrations" for i in range(model.n_dims)]
-    return names, units
-
-
-def _c_comment(text: str) -> str:
-    return text.replace("*/", "* /")
-
-
-def _frame_lines(model: GuidanceModel) -> list[str]:
-    names, units = _state_layout(model)
-    lines = ["State x[i] (relative to the target, which is the origin):"]
-    lines += [f"  x[{i}] = {n} [{u}]" for i, (n, u) in enumerate(zip(names, units))]
-    lines.append("Velocities are the same units per second.")
-    frame = model.state.frame
-    if frame is not None:
-        if frame.crs:
-            lines.append(f"Local frame: projected CRS {frame.crs} (east, north in metres), origin at the target.")
-        parts = ", ".join(f"{k} = {v!r}" for k, v in frame.target.to_dict().items())
-        lines.append(f"Target: {parts}")
-        if frame.heading:
-            lines.append(f"Heading: {frame.heading}")
-    else:
-        lines.append("Frame: the frame of the demonstrations (no geodetic frame recorded).")
-    if model.envelope is not None:
-        caps = [f"|v[{', '.join(str(i) for i in g)}]| < {lim:.6g}" for g, lim in zip(model.envelope.groups, model.envelope.limits)]
-        lines.append("Speed envelope (velocity units): " + "; ".join(caps) + " everywhere.")
-    if model.decay_rate is not None:
-        lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
-    return [_c_comment(s) for s in lines]
-
-
-def _header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:
-    guard = f"{prefix.upper()}_H"
-    up = prefix.upper()
-    frame = "\n".join(f" *   {s}" for s in _frame_lines(model))
-    decls = []
-    for suffix, _, size, doc in _FUNCTIONS:
-        out = "v" if size == "nx" else "V"
-        n = f"{prefix}_NX" if size == "nx" else "1"
-        decls.append(
-            f"/* {doc}.\n * x: {prefix}_NX inputs; {out}: {n} output(s). x and {out} may be the same array. */\n"
-            f"int {prefix}_{suffix}(const double *x, double *{out});"
-        )
-    codes = "\n".join(f"#define {prefix}_{k} {v}" for k, v in ERROR_CODES.items())
-    return f"""/* {prefix}.h -- learned guidance law exported by clfgmr {version}.
- *
- * Model sha256: {digest}
- * Gaussians K = {model.n_gaussians}, asymmetric terms L = {model.n_asym}, rho0 = {model.rho0!r}
- *
-{frame}
- *
- * The closed loop dx/dt = {prefix}_velocity(x) makes {prefix}_energy decrease along every
- * trajectory except at the target (dV/dt = min(a, -rho) < 0): it converges to x = 0.
- *
- * Every function returns {prefix}_OK (0) on success. On a NULL pointer, a NaN/inf input, or a
- * non-finite result (a state so far from the data that V overflows) the output is zeroed and a
- * non-zero code is returned. No heap allocation, no global mutable state (thread-safe, reentrant),
- * C99 and libm only. Each call uses at most a few kB of stack.
- */
-#ifndef {guard}
-#define {guard}
-
-#ifdef __cplusplus
-extern "C" {{
-#endif
-
-#define {prefix}_NX {model.n_dims}
-#define {up}_NX {prefix}_NX
-#define {prefix}_MODEL_SHA256 "{digest}"
-
-{codes}
-
-{chr(10).join(decls)}
-
-#ifdef __cplusplus
-}} /* extern "C" */
-#endif
-
-#endif /* {guard} */
-"""
-
-
-def _source(prefix: str, functions: Sequence[ca.Function]) -> str:
-    bodies = []
-    for (suffix, _, size, _doc), fn in zip(_FUNCTIONS, functions):
-        out = "v" if size == "nx" else "V"
-        n_out = f"{prefix}_NX" if size == "nx" else "1"
-        sz_iw = max(1, int(fn.sz_iw()))
-        sz_w = max(1, int(fn.sz_w()))
-        bodies.append(f"""int {prefix}_{suffix}(const double *x, double *{out})
-{{
-    const casadi_real *arg[{max(1, int(fn.sz_arg()))}];
-    casadi_real *res[{max(1, int(fn.sz_res()))}];
-    casadi_int iw[{sz_iw}];
-    casadi_real w[{sz_w}];
-    casadi_real xs[{prefix}_NX];
-    casadi_real r[{n_out}];
-    int status = load_state(x, {out}, {n_out}, xs);
-    if (status != {prefix}_OK) return status;
-    arg[0] = xs;
-    res[0] = r;
-    if ({prefix}_cg_{suffix}(arg, res, iw, w, 0) != 0) {{
-        zero({out}, {n_out});
-        return {prefix}_ERR_EVAL;
-    }}
-    return store_result(r, {out}, {n_out});
-}}
-""")
-    return f"""/* {prefix}.c -- see {prefix}.h. Generated by clfgmr; do not edit. */
-#include <math.h>
-#include "{prefix}.h"
-
-/* The CasADi-generated functions become static to this translation unit (inlined; its
- * remaining external helpers are named {prefix}_casadi_*). Its generic signature leaves iw/w/mem unused and
- * its bookkeeping functions are not called here: exactly those two warnings are silenced. */
-#define CASADI_SYMBOL_EXPORT static
-#if defined(__GNUC__) || defined(__clang__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wunused-parameter"
-#pragma GCC diagnostic ignored "-Wunused-function"
-#endif
-#include "{prefix}_casadi.c"
-#if defined(__GNUC__) || defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
-
-static void zero(double *out, int n)
-{{
-    int i;
-    if (out == 0) return;
-    for (i = 0; i < n; ++i) out[i] = 0.0;
-}}
-
-/* Copy x into xs (so that x and the output may alias); refuse NULL and non-finite input. */
-static int load_state(const double *x, double *out, int n_out, casadi_real *xs)
-{{
-    int i;
-    if (out == 0) return {prefix}_ERR_NULL;
-    if (x == 0) {{
-        zero(out, n_out);
-        return {prefix}_ERR_NULL;
-    }}
-    for (i = 0; i < {prefix}_NX; ++i) {{
-        if (!isfinite(x[i])) {{
-            zero(out, n_out);
-            return {prefix}_ERR_NONFINITE_INPUT;
-        }}
-        xs[i] = x[i];
-    }}
-    return {prefix}_OK;
-}}
-
-static int store_result(const casadi_real *r, double *out, int n_out)
-{{
-    int i;
-    for (i = 0; i < n_out; ++i) {{
-        if (!isfinite(r[i])) {{
-            zero(out, n_out);
-            return {prefix}_ERR_NONFINITE_OUTPUT;
-        }}
-    }}
-    for (i = 0; i < n_out; ++i) out[i] = r[i];
-    return {prefix}_OK;
-}}
-
-{chr(10).join(bodies)}"""
-
-
-def _main_c(prefix: str) -> str:
-    return f"""/* main.c -- example: read states from stdin, print velocity commands.
- *
- * Input: one state per line, {prefix}_NX numbers separated by spaces or commas
- * (lines starting with '#' and blank lines are skipped).
- * Output: one line per state, the {prefix}_NX components of {prefix}_velocity(x) and V(x),
- * printed with 17 significant digits. A bad line is reported on stderr (with its line number)
- * and the program exits with status 1 at the end.
- */
-#include <stdio.h>
-#include <stdlib.h>
-#include <string.h>
-#include "{prefix}.h"
-
-int main(void)
-{{
-    char line[4096];
-    long lineno = 0;
-    int failed = 0;
-    while (fgets(line, sizeof line, stdin) != 0) {{
-        double x[{prefix}_NX], v[{prefix}_NX], V;
-        char *p = line, *end;
-        int i, status;
-        ++lineno;
-        while (*p == ' ' || *p == '\\t') ++p;
-        if (*p == '#' || *p == '\\n' || *p == '\\r' || *p == '\\0') continue;
-        for (i = 0; i < {prefix}_NX; ++i) {{
-            while (*p == ' ' || *p == '\\t' || *p == ',') ++p;
-            x[i] = strtod(p, &end);
-            if (end == p) break;
-            p = end;
-        }}
-        while (*p == ' ' || *p == '\\t' || *p == ',' || *p == '\\n' || *p == '\\r') ++p;
-        if (i < {prefix}_NX || *p != '\\0') {{
-            fprintf(stderr, "line %ld: expected %d numbers\\n", lineno, {prefix}_NX);
-            failed = 1;
-            continue;
-        }}
-        status = {prefix}_velocity(x, v);
-        if (status == {prefix}_OK) status = {prefix}_energy(x, &V);
-        if (status != {prefix}_OK) {{
-            fprintf(stderr, "line %ld: error code %d\\n", lineno, status);
-            failed = 1;
-            continue;
-        }}
-        for (i = 0; i < {prefix}_NX; ++i) printf("%.17g ", v[i]);
-        printf("%.17g\\n", V);
-    }}
-    return failed;
-}}
-"""
-
-
-def _makefile(prefix: str) -> str:
-    return f"""# Builds the example program. `make` then `./{prefix}_demo < states.txt`.
-# To use the model in your own code, compile {prefix}.c (it includes {prefix}_casadi.c) and
-# include {prefix}.h.
-CC ?= cc
-CFLAGS ?= -std=c99 -O2 -Wall -Wextra -pedantic
-LDLIBS = -lm
-
-{prefix}_demo: main.c {prefix}.c {prefix}.h {prefix}_casadi.c
-\t$(CC) $(CFLAGS) -o $@ main.c {prefix}.c $(LDLIBS)
-
-clean:
-\trm -f {prefix}_demo
-
-.PHONY: clean
-"""
-
-
 def _functions(model: GuidanceModel, prefix: str) -> list[ca.Function]:
     x = ca.SX.sym("x", model.n_dims)
     e = model.expressions(x)
-    return [ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name]) for suffix, name, _, _ in _FUNCTIONS]
+    return [ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name]) for suffix, name, _, _ in FUNCTIONS]
 
 
 def _sha256(path: Path) -> str:
@@ -382,13 +132,13 @@ def export_c(
         for fn in functions:
             gen.add(fn)
         gen.generate(str(tmp) + os.sep)
-        (tmp / f"{prefix}.h").write_text(_header(model, prefix, digest, __version__), encoding="utf-8")
-        (tmp / f"{prefix}.c").write_text(_source(prefix, functions), encoding="utf-8")
-        (tmp / "main.c").write_text(_main_c(prefix), encoding="utf-8")
-        (tmp / "Makefile").write_text(_makefile(prefix), encoding="utf-8")
+        (tmp / f"{prefix}.h").write_text(header(model, prefix, digest, __version__), encoding="utf-8")
+        (tmp / f"{prefix}.c").write_text(source(prefix, functions), encoding="utf-8")
+        (tmp / "main.c").write_text(main_c(prefix), encoding="utf-8")
+        (tmp / "Makefile").write_text(makefile(prefix), encoding="utf-8")
         model.casadi_function().save(str(tmp / f"{prefix}_guidance.casadi"))
         digests = {n: _sha256(tmp / n) for n in names}
-        state_names, state_units = _state_layout(model)
+        state_names, state_units = state_layout(model)
         manifest = {
             "format": "clfgmr-c-export",
             "model_sha256": digest,
@@ -404,7 +154,7 @@ def export_c(
                                        "limits": list(model.envelope.limits)}} if model.envelope is not None else {})},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}
-                for suffix, name, size, doc in _FUNCTIONS
+                for suffix, name, size, doc in FUNCTIONS
             },
             "return_codes": {f"{prefix}_{k}": v for k, v in ERROR_CODES.items()},
             "files": digests,
