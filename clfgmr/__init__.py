@@ -28,7 +28,7 @@ from .errors import (
     UsageError,
 )
 from .fit import FitOptions, FitProgress, fit
-from .model import FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .modelfile import load_model, model_hash, save_model
 from .state import Frame, StateSpace, Target
 
@@ -42,6 +42,7 @@ __all__ = [
     "StageResult",
     "GuidanceModel",
     "SpeedEnvelope",
+    "DisturbanceMargin",
     "StateSpace",
     "Frame",
     "Target",

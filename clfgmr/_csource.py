@@ -50,6 +50,10 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
     if model.envelope is not None:
         caps = [f"|v[{', '.join(str(i) for i in g)}]| < {lim:.6g}" for g, lim in zip(model.envelope.groups, model.envelope.limits)]
         lines.append("Speed envelope (velocity units): " + "; ".join(caps) + " everywhere.")
+    if model.margin is not None:
+        m = model.margin
+        lines.append(f"Disturbance margin: a disturbance below {m.speed:.6g} |x|^2/(|x|^2 + {m.radius:.6g}^2) (units/s) on "
+                     f"x[{', '.join(str(i) for i in m.components)}] cannot stop V from decreasing.")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
     return [_c_comment(s) for s in lines]

@@ -77,20 +77,21 @@ def _nonzero(y: Sym) -> Sym:
     return y + (y == 0)
 
 
-def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym, decay: Sym | None = None) -> Sym:
+def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym, extra: Sym | None = None) -> Sym:
     """Sontag's universal formula ``u = -max(a + rho, 0) b / |b|^2``, shape (d, n_points).
 
-    With ``decay`` (``lambda V``, shape (1, n_points)) the switch also asks for the rate:
-    ``u = -max(a + lambda V + rho, 0) b / |b|^2``, so that ``dV/dt = b . (v_hat + u) =
-    min(a, -lambda V - rho) < -lambda V`` wherever ``b != 0`` (exponential decrease of V).
-    Near the target ``lambda V / |b| = O(|x|)``, so ``u`` stays continuous there.
+    With ``extra = e(x) >= 0`` (shape (1, n_points)) the switch also asks for that much
+    decrease: ``u = -max(a + e + rho, 0) b / |b|^2``, so that ``dV/dt = b . (v_hat + u) =
+    min(a, -e - rho) < -e`` wherever ``b != 0`` (``e = lambda V`` gives an exponential rate, a
+    disturbance margin adds to it, see :mod:`clfgmr.field`). ``e`` must vanish at the target
+    faster than ``|b|`` (``e / |b| = O(|x|)``) for ``u`` to stay continuous there.
 
     Parameters
     ----------
     v_hat : (d, n_points) open-loop field (GMR)
     grad : (d, n_points) b = grad V
     rho0 : rho_0 > 0
-    decay : (1, n_points) lambda V, optional
+    extra : (1, n_points) the extra decrease e(x) >= 0, optional
     """
     d = grad.shape[0]
     largest = ca.fabs(grad[0, :])
@@ -104,9 +105,9 @@ def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym, decay: Sym | None =
     s = a_unit * a_unit + grad_norm2
     rho_unit = rho0 * ca.sqrt(_nonzero(s)) * (s > 0)
     switch = a_unit + rho_unit
-    if decay is not None:
+    if extra is not None:
         # |b|, with the square root guarded like b_unit's: at the target norm2_scaled is 0 for every
         # parameter value, and an unguarded sqrt would make the fit's derivatives inf * 0 = NaN there
         grad_norm = largest * ca.sqrt(_nonzero(norm2_scaled))
-        switch = switch + decay / _nonzero(grad_norm)  # lambda V / |b|: 0 at the target, where V = 0
+        switch = switch + extra / _nonzero(grad_norm)  # e / |b|: 0 at the target, where e = 0
     return -ca.repmat(positive_part(switch), d, 1) * b_unit

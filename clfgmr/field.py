@@ -6,8 +6,9 @@ CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).
 
 The guidance is ``f = s(x) (v_gmr + u)`` with Sontag's ``u`` for the WSAQF energy ``V``:
 
-* ``u = -max(a + [lambda V] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`; the
-  bracket only with a decay rate ``lambda``), so ``b . (v_gmr + u) = min(a, -[lambda V] - rho)``;
+* ``u = -max(a + [lambda V + m(x)] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`;
+  ``lambda V`` only with a decay rate, ``m`` only with a disturbance :class:`Margin`), so
+  ``b . (v_gmr + u) = min(a, -[lambda V + m] - rho)``;
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
   where ``|W_g f_g|`` is the speed of component group ``g`` over its limit: ``s > 0`` keeps the
   sign of ``dV/dt = s b . (v_gmr + u)`` and ``|f_g| < limit_g`` everywhere.
@@ -25,7 +26,8 @@ from ._typing import FloatArray
 from .clf import energy, energy_gradient, sontag_control
 from .gmr import gmr_field
 
-__all__ = ["FieldParameters", "Envelope", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of", "envelope_for"]
+__all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
+           "envelope_for"]
 
 
 @dataclass(frozen=True)
@@ -82,14 +84,42 @@ class Envelope:
 
 
 @dataclass(frozen=True)
+class Margin:
+    """A disturbance margin on some state components (the east/north position), internal units.
+
+    Its term ``m(x) = speed * |b_P / ps_P| * sigma(x)``, ``sigma = |x_P ps_P|^2 / (|x_P ps_P|^2 +
+    radius^2)``, added to Sontag's switch makes ``b . f <= -m`` in still water. Physically
+    (``ps``: position scales, ``ts``: time scale, ``speed = delta / ts``) a disturbance ``c`` on
+    those components then gives ``dV/dt <= -|grad_P V| (delta sigma(x) - |c|)``, negative wherever
+    ``|c| < delta sigma(x)``; ``sigma`` (0 at the target, near 1 beyond ``radius``) keeps ``f``
+    continuous and at rest at the target (``m = O(|x|^3)``).
+    """
+
+    components: tuple[int, ...]
+    position_scale: tuple[float, ...]  # of each component, physical per internal unit
+    speed: float  # delta / time_scale
+    radius: float  # physical units of the components
+
+    def term(self, x: Sym, grad: Sym) -> Sym:
+        beta2 = 0
+        dist2 = 0
+        for i, ps in zip(self.components, self.position_scale):
+            beta2 = beta2 + (grad[i, :] / ps) ** 2
+            dist2 = dist2 + (x[i, :] * ps) ** 2
+        beta = beta2 / ca.sqrt(beta2 + (beta2 == 0))  # |grad_P V|, with a derivative finite at 0
+        return self.speed * beta * dist2 / (dist2 + self.radius**2)
+
+
+@dataclass(frozen=True)
 class LoopSettings:
     """How the closed loop is formed besides its parameters: Sontag's ``rho0``, the decay rate
-    ``lambda`` of V in internal time units (None: sign only), the speed :class:`Envelope` (None:
-    no envelope)."""
+    ``lambda`` of V in internal time units (None: sign only), the disturbance :class:`Margin`
+    (None: none), the speed :class:`Envelope` (None: no envelope)."""
 
     rho0: float
     decay: float | None = None
     envelope: Envelope | None = None
+    margin: Margin | None = None
 
 
 @dataclass(frozen=True)
@@ -110,8 +140,11 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings) -> Clos
     v_gmr = params.gmr(x)
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
-    decay = None if settings.decay is None else settings.decay * v
-    u = sontag_control(v_gmr, grad, settings.rho0, decay)
+    extra = None if settings.decay is None else settings.decay * v
+    if settings.margin is not None:
+        m = settings.margin.term(x, grad)
+        extra = m if extra is None else extra + m
+    u = sontag_control(v_gmr, grad, settings.rho0, extra)
     f = v_gmr + u
     if settings.envelope is not None:
         f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)

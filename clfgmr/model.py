@@ -22,12 +22,12 @@ from ._checks import Interval, check_spd, is_integer, validate
 from ._sym import Sym
 from ._typing import FloatArray
 from .demos import Scaling
-from .field import FieldParameters, LoopSettings, closed_loop, envelope_for
+from .field import FieldParameters, LoopSettings, Margin, closed_loop, envelope_for
 from .gmr import GMMParameters
 from .integrate import METHODS, rollout, step_function
 from .state import StateSpace
 
-__all__ = ["GuidanceModel", "SpeedEnvelope", "FitResult", "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
+__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "FitResult", "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
 
 FUNCTION_NAME = "clfgmr_guidance"
 OUTPUT_NAMES = ("v", "v_gmr", "u", "V")
@@ -65,8 +65,31 @@ class SpeedEnvelope:
         object.__setattr__(self, "limits", limits)
 
 
+@dataclass(frozen=True)
+class DisturbanceMargin:
+    """Robustness to a bounded disturbance (a current) on some components, physical units: the
+    closed loop decreases V at least as if it had to beat a disturbance of ``speed`` (units/s)
+    on ``components``, except within about ``radius`` of the target where the margin fades
+    (``sigma = |x|^2 / (|x|^2 + radius^2)``): a current ``|c| < speed * sigma(x)`` cannot stop V
+    from decreasing (see :class:`clfgmr.field.Margin`)."""
+
+    components: tuple[int, ...]
+    speed: float
+    radius: float = 5.0
+
+    def __post_init__(self) -> None:
+        comps = tuple(int(i) for i in self.components)
+        if not comps or len(set(comps)) != len(comps) or min(comps) < 0:
+            raise ValueError(f"margin components must be distinct indices >= 0, got {self.components!r}")
+        validate("margin speed", self.speed, Interval(float, 0, None, closed="neither"))
+        validate("margin radius", self.radius, Interval(float, 0, None, closed="neither"))
+        object.__setattr__(self, "components", comps)
+        object.__setattr__(self, "speed", float(self.speed))
+        object.__setattr__(self, "radius", float(self.radius))
+
+
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
-                  scaling: Scaling) -> LoopSettings:
+                  scaling: Scaling, margin: DisturbanceMargin | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
     share this, so the fitted field is the model's)."""
     decay = None if decay_rate is None else decay_rate / scaling.time_scale
@@ -74,7 +97,11 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
     if envelope is not None:
         base = envelope_for(envelope.groups, envelope.limits, scaling.velocity_scale, scaling.n_dims)
         internal = type(base)(base.groups, base.weights, envelope.sharpness)
-    return LoopSettings(rho0, decay, internal)
+    internal_margin = None
+    if margin is not None:
+        internal_margin = Margin(margin.components, tuple(float(scaling.position_scale[i]) for i in margin.components),
+                                 margin.speed / scaling.time_scale, margin.radius)
+    return LoopSettings(rho0, decay, internal, internal_margin)
 
 
 @dataclass(frozen=True)
@@ -148,6 +175,7 @@ class GuidanceModel:
     #: decay rate lambda of V in 1/s (dV/dt < -lambda V; None: the sign only)
     decay_rate: float | None = field(default=None, kw_only=True)
     envelope: SpeedEnvelope | None = field(default=None, kw_only=True)
+    margin: DisturbanceMargin | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -168,6 +196,8 @@ class GuidanceModel:
         validate("decay_rate", self.decay_rate, Interval(float, 0, None, closed="neither"), None)
         if self.envelope is not None and max(i for g in self.envelope.groups for i in g) >= d:
             raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
+        if self.margin is not None and max(self.margin.components) >= d:
+            raise ValueError(f"margin components {self.margin.components!r} name components beyond the {d} dimensions")
         clash = [k for k in STATE_KEYS if k in self.metadata]
         if clash:
             raise ValueError(f"metadata key {clash[0]!r} is reserved for the state description: pass state=StateSpace(...)")
@@ -210,7 +240,7 @@ class GuidanceModel:
 
     def loop_settings(self) -> LoopSettings:
         """How the closed loop is formed, internal units (rho0, decay rate, envelope)."""
-        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling)
+        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin)
 
     def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).

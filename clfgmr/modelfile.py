@@ -1,7 +1,8 @@
 """Model files: JSON, schema-versioned, content-hashed. No pickle anywhere.
 
-Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s) and
-``"envelope"`` (``{"groups", "limits", "sharpness"}``, physical units) beside ``"rho0"``)::
+Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s),
+``"envelope"`` (``{"groups", "limits", "sharpness"}``) and ``"margin"`` (``{"components",
+"speed", "radius"}``), physical units, beside ``"rho0"``)::
 
     {
       "format": "clfgmr-model",
@@ -43,7 +44,7 @@ from ._typing import FloatArray
 from .demos import Scaling
 from .errors import ModelFileError
 from .gmr import GMMParameters
-from .model import STATE_KEYS, FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import STATE_KEYS, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .state import Frame, StateSpace
 
 __all__ = ["save_model", "load_model", "model_hash", "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
@@ -52,6 +53,7 @@ __all__ = ["save_model", "load_model", "model_hash", "SCHEMA_VERSION", "READABLE
 #: under ``"model"``); models without them are written as version 1, which every clfgmr reads.
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
+_V2_KEYS = ("decay_rate", "envelope", "margin")
 FORMAT = "clfgmr-model"
 
 
@@ -147,6 +149,9 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         env = model.envelope
         content["envelope"] = {"groups": [list(g) for g in env.groups], "limits": list(env.limits),
                                "sharpness": env.sharpness}
+    if model.margin is not None:
+        content["margin"] = {"components": list(model.margin.components), "speed": model.margin.speed,
+                             "radius": model.margin.radius}
     out: dict[str, Any] = content
     return out
 
@@ -173,7 +178,7 @@ def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: boo
 
 
 def _version_of(content: dict[str, Any]) -> int:
-    return SCHEMA_VERSION if ("decay_rate" in content or "envelope" in content) else 1
+    return SCHEMA_VERSION if any(k in content for k in _V2_KEYS) else 1
 
 
 def _array(doc: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> FloatArray:
@@ -258,16 +263,21 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
             raise ModelFileError(f"{where}: 'metadata' must be an object")
         metadata = dict(metadata)
         state = _state_from_metadata(metadata, d, where)
-        if version == 1 and ("decay_rate" in content or "envelope" in content):
-            raise ModelFileError(f"{where}: a version 1 file cannot hold 'decay_rate' or 'envelope'")
+        if version == 1 and any(k in content for k in _V2_KEYS):
+            raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS)}")
         decay = content.get("decay_rate")
         env_doc = content.get("envelope")
         envelope = None
         if env_doc is not None:
             envelope = SpeedEnvelope(tuple(tuple(g) for g in env_doc["groups"]), tuple(env_doc["limits"]),
                                      int(env_doc.get("sharpness", 8)))
+        margin_doc = content.get("margin")
+        margin = None
+        if margin_doc is not None:
+            margin = DisturbanceMargin(tuple(margin_doc["components"]), float(margin_doc["speed"]),
+                                       float(margin_doc["radius"]))
         return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
-                             decay_rate=None if decay is None else float(decay), envelope=envelope)
+                             decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin)
     except ModelFileError:
         raise
     except (KeyError, TypeError, ValueError) as err:

@@ -142,3 +142,54 @@ def test_the_fit_derivatives_are_finite_at_the_target_with_rate_and_envelope():
     settings = LoopSettings(0.1, decay=0.5, envelope=Envelope(((0, 1),), (2.0, 2.0)))
     jac = np.array(residual_jacobian(layout, x, v, settings, None)(theta))
     assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
+
+
+def _vdot_parts(model, x):
+    """(grad V . f, grad V) for physical states x (n, d), by CasADi's exact Jacobian."""
+    xs = ca.SX.sym("x", model.n_dims)
+    e = model.expressions(xs)
+    grad = ca.jacobian(e["V"], xs)
+    fn = ca.Function("parts", [xs], [ca.mtimes(grad, e["v"]), grad.T]).map(len(x))
+    vdot, g = fn(ca.DM(np.ascontiguousarray(x.T)))
+    return np.array(vdot).ravel(), np.array(g).T
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_current_below_the_margin_cannot_stop_the_decrease(seed):
+    """dV/dt = grad V . (f + c) < 0 for every disturbance |c| < delta sigma(x) on the position:
+    the worst c points along grad_P V, so grad V . f + delta sigma |grad_P V| must be < 0."""
+    from clfgmr import DisturbanceMargin
+
+    base = toy.random_model(3, 6, 1, seed=seed)
+    near = _states(base, n=400, seed=seed)[:200]
+    delta, radius = 2.0 * float(np.max(np.linalg.norm(base.velocity(near)[:, :2], axis=1))), 2.0  # beyond its own speed
+    model = dataclasses.replace(base, margin=DisturbanceMargin((0, 1), delta, radius))
+    x = _states(model, seed=seed + 20)
+    vdot, grad = _vdot_parts(model, x)
+    dist2 = np.sum(x[:, :2] ** 2, axis=1)
+    sigma = dist2 / (dist2 + radius**2)
+    worst = vdot + delta * sigma * np.linalg.norm(grad[:, :2], axis=1)
+    assert np.all(worst <= 1e-9 * np.abs(vdot))
+    plain, _ = _vdot_parts(base, x)
+    assert np.any(plain + delta * sigma * np.linalg.norm(grad[:, :2], axis=1) > 0)  # not vacuous
+    np.testing.assert_array_equal(model.velocity(np.zeros(3)), base.velocity(np.zeros(3)))  # m(0) = 0
+    # near the target the margin changes u by (m/|b|) b_unit, i.e. at most
+    # delta sigma(x) max(ps)/min(ps) in physical units: O(|x|^2), continuous
+    ps = model.scaling.position_scale
+    for r in (1e-2, 1e-4):
+        close = np.array([[r, -2 * r, 0.0]])
+        sig = 5 * r**2 / (5 * r**2 + radius**2)
+        change = np.linalg.norm(model.velocity(close) - base.velocity(close))
+        assert change <= delta * sig * ps.max() / ps.min() * (1 + 1e-9)
+
+
+def test_margin_travels_in_the_model_file(tmp_path):
+    import json
+
+    from clfgmr import DisturbanceMargin
+
+    model = dataclasses.replace(toy.random_model(2, 3, 1, seed=6), margin=DisturbanceMargin((0, 1), 0.4, 5.0))
+    save_model(model, tmp_path / "m.json")
+    assert json.loads((tmp_path / "m.json").read_text())["model"]["margin"] == {"components": [0, 1], "speed": 0.4,
+                                                                                 "radius": 5.0}
+    assert load_model(tmp_path / "m.json").margin == model.margin

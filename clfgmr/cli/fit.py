@@ -42,6 +42,8 @@ def add(sub: Any) -> None:
                    help="bound the speed (and yaw rate) by FACTOR times the demos' largest, e.g. 1.25 (default: off)")
     p.add_argument("--decay", default=None, metavar="auto|RATE",
                    help="require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: off)")
+    p.add_argument("--margin", type=float, default=None, metavar="M_S",
+                   help="robustness to a current of up to M_S m/s outside ~5 m of the berth (default: off)")
     p.add_argument("--seed", type=int, default=None,
                    help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
     p.add_argument("--max-iter", type=int, default=None,
@@ -65,7 +67,8 @@ def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
         decay = numbers(decay, 1, 1, "--decay auto|RATE")[0]
     return fit_options_for(state, n_gaussians=args.gaussians, n_asym=args.asym, rho0=args.rho0,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
-                           max_iter=args.max_iter, speed_envelope=args.envelope, decay_rate=decay)
+                           max_iter=args.max_iter, speed_envelope=args.envelope, decay_rate=decay,
+                           disturbance_margin=args.margin)
 
 
 def _prep_options(args: argparse.Namespace) -> PrepOptions:

@@ -39,6 +39,8 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "random_state": (Interval(int, None, None), None),
     "decay_rate": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
     "speed_envelope": (Interval(float, 1, None), None),
+    "disturbance_margin": (Interval(float, 0, None, closed="neither"), None),
+    "margin_radius": (Interval(float, 0, None, closed="neither"),),
 }
 
 
@@ -100,6 +102,15 @@ class FitOptions:
     speed_groups : sequence of sequences of int, or None
         The component groups of the envelope (e.g. ``((0, 1), (2,))`` for the east/north speed
         and the yaw rate of an ``xyh`` state); None: one group of all components.
+    disturbance_margin : float or None
+        Robustness to a current: V decreases as if the guidance had to beat a disturbance of this
+        speed (units/s) on ``margin_components``, fading within ``margin_radius`` of the target
+        (see :class:`clfgmr.DisturbanceMargin`), so a current up to about that speed cannot stop
+        the approach outside that radius. None (default): no margin.
+    margin_components : sequence of int or None
+        Where the disturbance acts (None: every component).
+    margin_radius : float
+        Radius (units of those components) within which the margin fades (default 5).
     axis_weights : "uniform", "balanced" or sequence of float
         Weights ``w_i`` of the state components in ``J = 1/(2N) sum_i w_i sum (v_i - f_i)^2``
         (internal units). ``"uniform"`` (default) is the paper's J. ``"balanced"`` sets
@@ -129,6 +140,9 @@ class FitOptions:
     decay_rate: float | str | None = None
     speed_envelope: float | None = None
     speed_groups: tuple[tuple[int, ...], ...] | None = None
+    disturbance_margin: float | None = None
+    margin_components: tuple[int, ...] | None = None
+    margin_radius: float = 5.0
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
@@ -155,6 +169,14 @@ class FitOptions:
                 raise ValueError(f"speed_groups must be non-empty, non-overlapping groups of indices >= 0, "
                                  f"got {self.speed_groups!r}")
             object.__setattr__(self, "speed_groups", groups)
+        if self.margin_components is not None:
+            try:
+                comps = tuple(int(i) for i in self.margin_components)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"margin_components must be component indices, got {self.margin_components!r}") from err
+            if not comps or len(set(comps)) != len(comps) or min(comps) < 0:
+                raise ValueError(f"margin_components must be distinct indices >= 0, got {self.margin_components!r}")
+            object.__setattr__(self, "margin_components", comps)
         if not isinstance(self.ipopt_options, Mapping):
             raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
         for key in self.ipopt_options:
@@ -178,6 +200,9 @@ class FitOptions:
             "decay_rate": self.decay_rate,
             "speed_envelope": self.speed_envelope,
             "speed_groups": self.speed_groups,
+            "disturbance_margin": self.disturbance_margin,
+            "margin_components": self.margin_components,
+            "margin_radius": self.margin_radius,
         }
 
 

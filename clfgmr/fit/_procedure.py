@@ -14,7 +14,7 @@ from .._typing import FloatArray
 from ..demos import Demonstrations
 from ..errors import FitError, FitWarning
 from ..gmr import RegressionGMM
-from ..model import FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
+from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _nlp
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
@@ -72,7 +72,13 @@ def fit(
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target)
     weights = _nlp.axis_weights(options, vs)
     decay_rate, envelope = _rate_and_envelope(demos, options)
-    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling)
+    margin = None
+    if options.disturbance_margin is not None:
+        comps = options.margin_components or tuple(range(demos.n_dims))
+        if max(comps) >= demos.n_dims:
+            raise ValueError(f"margin_components {comps!r} name components beyond the {demos.n_dims} dimensions")
+        margin = DisturbanceMargin(comps, options.disturbance_margin, options.margin_radius)
+    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     warm_reg = warm.gmm.to_regression()
     j_em = None
@@ -138,7 +144,7 @@ def fit(
         else:
             raise FitError(f"Ipopt failed: {status} ({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
                            status, result)
-    return _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope)
+    return _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin)
 
 
 def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[float | None, SpeedEnvelope | None]:
@@ -160,7 +166,8 @@ def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[floa
 
 
 def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
-           result: FitResult, decay_rate: float | None, envelope: SpeedEnvelope | None) -> GuidanceModel:
+           result: FitResult, decay_rate: float | None, envelope: SpeedEnvelope | None,
+           margin: DisturbanceMargin | None) -> GuidanceModel:
     """The model of the decision vector ``theta`` (internal units); the conditional covariances,
     which the field does not depend on, are the warm start's."""
     p = layout.unpack(theta)
@@ -175,4 +182,5 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     r0 = p["p0_chol"]
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
     return GuidanceModel(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], warm.scaling, options.rho0,
-                         {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope)
+                         {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
+                         margin=margin)

@@ -38,7 +38,9 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     """
     if state not in STATE_KINDS:
         raise UsageError(f"state must be one of {', '.join(STATE_KINDS)}, got {state!r}")
-    chosen = {**STATE_DEFAULTS[state], "speed_groups": speed_groups(StateSpace.of_kind(state)),
+    layout = StateSpace.of_kind(state)
+    chosen = {**STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
+              "margin_components": speed_groups(layout)[0],
               **{k: v for k, v in overrides.items() if v is not None}}
     try:
         return FitOptions(**chosen)
