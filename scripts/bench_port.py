@@ -246,6 +246,19 @@ def perturbed(log: VesselLog, prep: PreparedLog, kind: str) -> tuple[VesselLog, 
     return VesselLog(tuple(tracks), log.sources), {}
 
 
+def _option(item: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` -> (key, bool / int / float / str value)."""
+    key, _, text = item.partition("=")
+    if text.lower() in ("true", "false"):
+        return key, text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return key, kind(text)
+        except ValueError:
+            pass
+    return key, text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", choices=sorted(SCENES), default=["entry", "basin"])
@@ -256,15 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", nargs="*", default=[], metavar="OPTION=VALUE",
                         help="FitOptions overrides, e.g. rest_at_target=true n_gaussians=8 (compare variants)")
     args = parser.parse_args(argv)
-    overrides: dict[str, Any] = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = {"true": True, "false": False}.get(value.lower(), None)
-        if overrides[key] is None:
-            try:
-                overrides[key] = int(value)
-            except ValueError:
-                overrides[key] = float(value) if value.replace(".", "", 1).replace("e-", "", 1).isdigit() else value
+    overrides = dict(_option(item) for item in args.set)
     command = "python scripts/bench_port.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Command: `{command.strip()}` (2-core machine; a run takes several minutes per scene and state).", ""]
     with tempfile.TemporaryDirectory() as tmp:
