@@ -165,3 +165,29 @@ def test_solver_failure_exits_3_and_writes_nothing(small_log, tmp_path, monkeypa
     code, stdout, err = run_cli("fit", small_log, "-o", out, "--quiet")
     assert code == 3 and "Restoration_Failed" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_missed_arrivals_name_the_demo_and_distance():
+    from clfgmr.vessel import missed_arrivals
+
+    assert missed_arrivals(("a", "b", "c"), [4.9, 5.1, float("nan")]) == [
+        "demo 'b': the rollout from its start ends 5.1 m from the berth after twice its duration (more than 5 m)",
+        "demo 'c': the rollout from its start ends nan m from the berth after twice its duration (more than 5 m)",
+    ]
+
+
+def test_a_missed_berth_warns_and_strict_fails_writing_nothing(small_log, tmp_path, monkeypatch):
+    import clfgmr.cli.fit as cli_fit
+
+    def far(labels, distances, tolerance=5.0):  # as if every rollout ended 80 m away
+        return [f"demo {lab!r}: the rollout from its start ends 80.0 m from the berth" for lab in labels]
+
+    monkeypatch.setattr(cli_fit, "missed_arrivals", far)
+    out = tmp_path / "m.json"
+    code, stdout, err = run_cli("fit", small_log, "-o", out, "--json")
+    assert code == 0 and out.exists()
+    assert any("80.0 m from the berth" in w for w in json.loads(stdout)["warnings"])
+    assert "clfgmr: warning: demo 'run1': the rollout from its start ends 80.0 m" in err
+    strict = tmp_path / "strict.json"
+    code, stdout, err = run_cli("fit", small_log, "-o", strict, "--strict")
+    assert code == 3 and not strict.exists() and "misses the berth" in err and "Traceback" not in err

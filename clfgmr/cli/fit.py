@@ -11,12 +11,12 @@ from typing import Any, TextIO
 
 from .. import vessel
 from .._files import check_writable
-from ..errors import UsageError
+from ..errors import FitError, UsageError
 from ..fit import FitOptions
 from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
-from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, read_log
+from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, missed_arrivals, read_log
 from ._common import EXIT_OK, Progress, columns, numbers, optional, parents
 
 __all__ = ["add", "run", "fit_and_save", "summary", "print_summary"]
@@ -42,6 +42,8 @@ def add(sub: Any) -> None:
                    help="bound the speed (and yaw rate) by FACTOR times the demos' largest, e.g. 1.25 (default: off)")
     p.add_argument("--decay", default=None, metavar="auto|RATE",
                    help="require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: off)")
+    p.add_argument("--strict", action="store_true",
+                   help="fail (exit 3, nothing written) if a rollout from a demo's start misses the berth by more than 5 m")
     p.add_argument("--margin", type=float, default=None, metavar="M_S",
                    help="robustness to a current of up to M_S m/s outside ~5 m of the berth (default: off)")
     p.add_argument("--seed", type=int, default=None,
@@ -141,10 +143,12 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
 
 
 def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, output: Path, force: bool,
-                 err: TextIO, show_progress: bool, quiet: bool) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
+                 err: TextIO, show_progress: bool, quiet: bool,
+                 strict: bool = False) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
     """Fit ``log``, check rollouts from the demo starts, save the model; returns (model,
-    prepared log, summary). Warnings (e.g. large end-point corrections) go into the summary and,
-    unless ``quiet``, to ``err``: they do not stop the fit."""
+    prepared log, summary). Warnings (e.g. large end-point corrections, rollouts that miss the
+    berth) go into the summary and, unless ``quiet``, to ``err``: they do not stop the fit,
+    except that with ``strict`` a missed berth raises :class:`FitError` before anything is written."""
     progress = Progress(err, enabled=show_progress)
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
@@ -155,9 +159,12 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
             progress.done()
     # distance to the target after 2x each demo's duration, from each demo's start
     distances = [float(distance_to_target(model, r[-1])) for r in reproduce(model, prep.demos, horizon=2.0)]
+    missed = missed_arrivals(prep.demos.labels, distances)
+    if strict and missed:
+        raise FitError("the model misses the berth: " + "; ".join(missed), "Missed_Berth")
     save_model(model, output, force=force)
     result = summary(model, prep, fit_opts, str(output), time.perf_counter() - t0, distances)
-    result["warnings"] += [str(w.message) for w in caught]
+    result["warnings"] += [str(w.message) for w in caught] + missed
     if not quiet:
         for w in result["warnings"]:
             err.write(f"clfgmr: warning: {w}\n")
@@ -170,7 +177,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     fit_opts = _fit_options(args, prep_opts.state)
     log = read_log(args.demos, columns(args))
     _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
-                                show_progress=not (args.quiet or args.json), quiet=args.quiet)
+                                show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict)
     if args.json:
         out.write(json.dumps(result, indent=1) + "\n")
     elif not args.quiet:

@@ -13,7 +13,10 @@ from ..state import STATE_KINDS, StateSpace
 from .log import VesselLog
 from .prep import PreparedLog, PrepOptions, prepare_log
 
-__all__ = ["STATE_DEFAULTS", "fit_options_for", "fit_log", "speed_groups"]
+__all__ = ["STATE_DEFAULTS", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log", "speed_groups", "missed_arrivals"]
+
+#: A rollout from a demo's start "arrives" when it ends this close to the berth (metres).
+ARRIVAL_TOLERANCE_M = 5.0
 
 #: What differs from :class:`clfgmr.FitOptions`' defaults, by state: the paper's rho0 = 0.1
 #: without the rest constraint for all; loss weights balanced when the state has a heading (its
@@ -53,6 +56,15 @@ def speed_groups(state: StateSpace) -> tuple[tuple[int, ...], ...]:
     the distance), and each angle's rate on its own."""
     first = tuple(state.position) if state.position else ((state.radial,) if state.radial is not None else ())
     return tuple(g for g in (first, *((i,) for i in state.angles)) if g)
+
+
+def missed_arrivals(labels: tuple[str, ...], final_distances: list[float],
+                    tolerance: float = ARRIVAL_TOLERANCE_M) -> list[str]:
+    """One message per demo whose rollout from its start ended farther than ``tolerance``
+    from the berth (or diverged)."""
+    return [f"demo {label!r}: the rollout from its start ends {dist:.1f} m from the berth after twice its "
+            f"duration (more than {tolerance:g} m)" for label, dist in zip(labels, final_distances)
+            if not dist <= tolerance]
 
 
 def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options: FitOptions | None = None,
