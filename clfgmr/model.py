@@ -161,6 +161,12 @@ class GuidanceModel:
         The fit record (kept in memory and in model files).
     state : StateSpace
         What each state component is (default: :meth:`StateSpace.generic`).
+    decay_rate : float or None
+        ``lambda`` (1/s): the closed loop guarantees ``dV/dt < -lambda V`` (None: the sign only).
+    envelope : SpeedEnvelope or None
+        Speed limits per component group, met everywhere by a smooth positive factor.
+    margin : DisturbanceMargin or None
+        Robustness to a current on some components.
     """
 
     gmm: GMMParameters

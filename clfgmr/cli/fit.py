@@ -110,6 +110,9 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "rho0": model.rho0,
         "axis_weights": options.axis_weights,
         "rest_at_target": options.rest_at_target,
+        "speed_envelope": options.speed_envelope,
+        "decay_rate_per_s": model.decay_rate,
+        "disturbance_margin_m_s": model.margin.speed if model.margin is not None else None,
         "J_gmr_alone": r.objective_gmr,
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
@@ -135,6 +138,11 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
                   f"   {d['end_correction_m']:6.2f} m{hc:<10s}   {d['rollout_final_distance_m']:8.2f} m from the target\n")
     out.write(f"K = {s['n_gaussians']} Gaussians, L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
+    extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
+              f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",
+              f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else ""]
+    if any(extras):
+        out.write("guidance: " + ", ".join(e for e in extras if e) + "\n")
     out.write(f"J (internal units): GMR alone {s['J_gmr_alone']:.5g}, warm start {s['J_warm_start']:.5g}, "
               f"final {s['J_final']:.5g}\n")
     out.write(f"Ipopt: {s['ipopt_status']} after {s['ipopt_iterations']} iterations, fit {s['fit_time_s']:.1f} s "
