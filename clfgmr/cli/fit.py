@@ -66,7 +66,10 @@ def add(sub: Any) -> None:
 def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
     decay: float | str | None = args.decay
     if isinstance(decay, str) and decay != "auto":
-        decay = numbers(decay, 1, 1, "--decay auto|RATE")[0]
+        try:
+            decay = float(decay)
+        except ValueError:
+            raise UsageError(f"--decay: {args.decay!r} is neither 'auto' nor a rate in 1/s") from None
     return fit_options_for(state, n_gaussians=args.gaussians, n_asym=args.asym, rho0=args.rho0,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            max_iter=args.max_iter, speed_envelope=args.envelope, decay_rate=decay,
