@@ -6,9 +6,10 @@ CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).
 
 The guidance is ``f = s(x) (v_gmr + u)`` with Sontag's ``u`` for the WSAQF energy ``V``:
 
-* ``u = -max(a + [lambda V + m(x)] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`;
-  ``lambda V`` only with a decay rate, ``m`` only with a disturbance :class:`Margin`), so
-  ``b . (v_gmr + u) = min(a, -[lambda V + m] - rho)``;
+* ``u = -max(a + [lambda V] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`; ``lambda V``
+  only with a decay rate), so ``b . (v_gmr + u) = min(a, -[lambda V] - rho)``; with a disturbance
+  :class:`Margin` ``u`` also gets ``u_m`` on the position components, so that the decrease is at
+  least the margin's ``m(x)`` (:func:`_margin_correction`);
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
   where ``|W_g f_g|`` is the speed of component group ``g`` over its limit: ``s > 0`` keeps the
   sign of ``dV/dt = s b . (v_gmr + u)`` and ``|f_g| < limit_g`` everywhere.
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from ._sym import Sym
+from ._sym import Sym, positive_part
 from ._typing import FloatArray
 from .clf import energy, energy_gradient, sontag_control
 from .gmr import gmr_field
@@ -88,7 +89,8 @@ class Margin:
     """A disturbance margin on some state components (the east/north position), internal units.
 
     Its term ``m(x) = speed * |b_P / ps_P| * sigma(x)``, ``sigma = |x_P ps_P|^2 / (|x_P ps_P|^2 +
-    radius^2)``, added to Sontag's switch makes ``b . f <= -m`` in still water. Physically
+    radius^2)``, is delivered through the components ``P`` only (:func:`closed_loop`: a heading
+    state cannot meet it by turning), so that ``b . f <= -m`` in still water. Physically
     (``ps``: position scales, ``ts``: time scale, ``speed = delta / ts``) a disturbance ``c`` on
     those components then gives ``dV/dt <= -|grad_P V| (delta sigma(x) - |c|)``, negative wherever
     ``|c| < delta sigma(x)``; ``sigma`` (0 at the target, near 1 beyond ``radius``) keeps ``f``
@@ -140,15 +142,30 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings) -> Clos
     v_gmr = params.gmr(x)
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
-    extra = None if settings.decay is None else settings.decay * v
+    decay = None if settings.decay is None else settings.decay * v
+    u = sontag_control(v_gmr, grad, settings.rho0, decay)
     if settings.margin is not None:
-        m = settings.margin.term(x, grad)
-        extra = m if extra is None else extra + m
-    u = sontag_control(v_gmr, grad, settings.rho0, extra)
+        u = u + _margin_correction(x, grad, v_gmr + u, settings.margin)
     f = v_gmr + u
     if settings.envelope is not None:
         f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)
     return ClosedLoop(v_gmr, u, f, grad, v)
+
+
+def _margin_correction(x: Sym, grad: Sym, f: Sym, margin: Margin) -> Sym:
+    """``u_m = -max(b . f + m, 0) b_P / |b_P|^2`` on the margin's components (0 elsewhere), so that
+    ``b . (f + u_m) = min(b . f, -m)``. With ``b . f = min(a, -lambda V - rho) < 0`` the factor is at
+    most ``m``, which is proportional to ``|b_P / ps_P|``: ``u_m`` stays bounded (by about the
+    margin's speed) and vanishes like ``|x|^2`` at the target."""
+    d, n = grad.shape
+    m = margin.term(x, grad)
+    deficit = positive_part(ca.sum1(grad * f) + m)
+    norm2 = 0
+    for i in margin.components:
+        norm2 = norm2 + grad[i, :] ** 2
+    scale = deficit / (norm2 + (norm2 == 0))
+    rows = [-scale * grad[i, :] if i in margin.components else ca.DM.zeros(1, n) for i in range(d)]
+    return ca.vertcat(*rows)
 
 
 def envelope_for(groups: Sequence[Sequence[int]], limits: Sequence[float], velocity_scale: Sequence[float] | FloatArray,

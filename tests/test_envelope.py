@@ -172,6 +172,9 @@ def test_a_current_below_the_margin_cannot_stop_the_decrease(seed):
     assert np.all(worst <= 1e-9 * np.abs(vdot))
     plain, _ = _vdot_parts(base, x)
     assert np.any(plain + delta * sigma * np.linalg.norm(grad[:, :2], axis=1) > 0)  # not vacuous
+    # the margin is met by moving, never by turning: the heading component is Sontag's alone
+    change = model.velocity(x) - base.velocity(x)
+    assert np.all(change[:, 2] == 0) and np.max(np.abs(change[:, :2])) > 0
     np.testing.assert_array_equal(model.velocity(np.zeros(3)), base.velocity(np.zeros(3)))  # m(0) = 0
     # near the target the margin changes u by (m/|b|) b_unit, i.e. at most
     # delta sigma(x) max(ps)/min(ps) in physical units: O(|x|^2), continuous
