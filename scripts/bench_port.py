@@ -196,7 +196,8 @@ def verdicts(m: dict[str, Any]) -> dict[str, bool]:
     return {
         "1": m["f0"] <= 1e-9 and m["f_at_0.1m"] <= 0.2 * m["f_at_1m"] and m["arrival_ratio"] <= 1.2
         and max(settle) <= 2 * min(settle) + 0.5,
-        "2": m["speed_ratio"] <= 1 and (m["yaw_ratio"] is None or m["yaw_ratio"] <= 1),
+        # the envelope's cap is met to the last bit far out (see docs/guide.md): allow rounding
+        "2": m["speed_ratio"] <= 1 + 1e-9 and (m["yaw_ratio"] is None or m["yaw_ratio"] <= 1 + 1e-9),
         "3": m["time_ratio"] <= 1.3 and min(m["random_fractions"]) == 1.0,
         "4": m["current_uncomp_end"] <= 10 and m["current_comp_end"] <= 5 and m["current_comp_corridor"] <= 20,
         "5": m["corridor_sea_ratio"] <= 2,
