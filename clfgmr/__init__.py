@@ -25,6 +25,7 @@ from .errors import (
     InputFileError,
     ModelFileError,
     OutputExistsError,
+    SimulationError,
     UsageError,
 )
 from .fit import FitOptions, FitProgress, fit
@@ -57,6 +58,7 @@ __all__ = [
     "GeoError",
     "ModelFileError",
     "ExportError",
+    "SimulationError",
     "FitError",
     "FitWarning",
     "__version__",

@@ -13,6 +13,7 @@ DemonstrationError     demonstrations (arrays) that cannot be learned from      
 GeoError               coordinates or a CRS that cannot be used                        2
 ModelFileError         a model file that is missing, corrupt, tampered with, invalid   2
 ExportError            C code that cannot be written (e.g. a bad C prefix)             2
+SimulationError        a rollout diverged (its state stopped being finite)             2
 FitError               the solver failed                                               3
 =====================  ==========================================================  ====
 
@@ -35,6 +36,7 @@ __all__ = [
     "GeoError",
     "ModelFileError",
     "ExportError",
+    "SimulationError",
     "FitError",
     "FitWarning",
 ]
@@ -80,6 +82,11 @@ class ModelFileError(ClfgmrError, ValueError):
 
 class ExportError(UsageError):
     """The C export cannot be written (bad prefix, an output folder that is a file, ...)."""
+
+
+class SimulationError(ClfgmrError, ArithmeticError):
+    """A rollout diverged: its state stopped being finite (a start far from the data, an absurd
+    disturbance or step). Nothing of it is reported as a result."""
 
 
 class FitError(ClfgmrError, RuntimeError):

@@ -86,7 +86,9 @@ class Rollout:
 
     ``distance`` is the distance to the target on the position part; ``settled_at`` the first
     time after the last disturbance event from which the run stays within ``tolerance`` of the
-    target (None if it never does).
+    target (None if it never does). A run whose state stops being finite (the field overflows far
+    from the data, or an absurd disturbance) ends at its last finite state: ``diverged_at`` is
+    the time of the first non-finite one (None if there was none), and such a run never settles.
     """
 
     label: str
@@ -96,6 +98,7 @@ class Rollout:
     tolerance: float
     settled_at: float | None
     guidance_on: BoolArray
+    diverged_at: float | None = None
 
     @property
     def final_distance(self) -> float:
@@ -156,17 +159,26 @@ def simulate(
     states[0] = x
     times: FloatArray = dt * np.arange(n_steps + 1, dtype=float)
     on = np.array([dist_fn.guidance_on(t) for t in times])
+    diverged_at = None
     for k in range(n_steps):
         mode = bool(on[k])
-        states[k + 1] = rk4_step(partial(rhs, on=mode), states[k], dt, times[k])
+        with np.errstate(over="ignore", invalid="ignore"):
+            step = rk4_step(partial(rhs, on=mode), states[k], dt, times[k])
+        if not np.all(np.isfinite(step)):
+            diverged_at = float(times[k + 1])
+            states, times, on = states[: k + 1], times[: k + 1], on[: k + 1]
+            break
+        states[k + 1] = step
     distance = distance_to_target(model, states)
     tol = tolerance if tolerance is not None else max(1e-9, 0.01 * float(distance[0]))
     last_event = dist_fn.engine_off[1] if dist_fn.engine_off is not None else 0.0
     outside = np.nonzero((distance > tol) | (times < last_event))[0]
-    if outside.size == 0:
-        settled: float | None = 0.0
+    if diverged_at is not None:
+        settled: float | None = None
+    elif outside.size == 0:
+        settled = 0.0
     elif outside[-1] == len(times) - 1:
         settled = None
     else:
         settled = float(times[outside[-1] + 1])
-    return Rollout(label, times, states, distance, float(tol), settled, on)
+    return Rollout(label, times, states, distance, float(tol), settled, on, diverged_at)

@@ -191,3 +191,11 @@ def test_a_missed_berth_warns_and_strict_fails_writing_nothing(small_log, tmp_pa
     strict = tmp_path / "strict.json"
     code, stdout, err = run_cli("fit", small_log, "-o", strict, "--strict")
     assert code == 3 and not strict.exists() and "misses the berth" in err and "Traceback" not in err
+
+
+def test_simulate_refuses_a_diverging_run_and_writes_nothing(small_model, tmp_path):
+    out = tmp_path / "traj.csv"
+    code, stdout, err = run_cli("simulate", small_model[0], "--start-xy", "290000,3973000", "--current", "1e300,0",
+                                "--duration", "50", "-o", out, "--json")
+    assert code == 2 and not out.exists() and stdout == ""
+    assert "run 'start' diverged at t = " in err and "Traceback" not in err

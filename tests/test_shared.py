@@ -19,6 +19,7 @@ from clfgmr import (
     InputFileError,
     ModelFileError,
     OutputExistsError,
+    SimulationError,
     UsageError,
 )
 from clfgmr._checks import Interval, Options, check_spd, validate
@@ -127,6 +128,7 @@ def test_jsonable_refuses_non_finite_numbers_and_names_them():
         (GeoError("g"), InputFileError, 2),
         (ModelFileError("m"), ValueError, 2),
         (ExportError("e"), UsageError, 2),
+        (SimulationError("s"), ArithmeticError, 2),
         (FitError("solver", "Restoration_Failed"), RuntimeError, 3),
     ],
 )

@@ -60,3 +60,16 @@ def test_slowly_varying_current_and_validation():
     polar = dataclasses.replace(toy.planted_model(), state=StateSpace.of_kind("polar"))
     with pytest.raises(ValueError, match="polar"):
         simulate(polar, [0.5, 0.1], 1.0, 0.1, Disturbance(current=(0.1, 0.0)))
+
+
+def test_a_diverging_run_stops_at_its_last_finite_state_and_never_settles():
+    """An absurd current overflows the state within a few steps: the run ends at its last finite
+    state, says when it diverged, and is not reported as settled (it used to say it settled)."""
+    model = _vessel_like(toy.planted_model())
+    run = simulate(model, [-1.0, 0.6], 5.0, 0.1, Disturbance(current=(1e306, 0.0)))
+    assert run.diverged_at is not None and 0 < run.diverged_at <= 5.0
+    assert np.all(np.isfinite(run.states)) and np.all(np.isfinite(run.distance))
+    assert run.t[-1] < run.diverged_at and len(run.t) == len(run.states) == len(run.guidance_on)
+    assert run.settled_at is None and not run.converged
+    calm = simulate(model, [-1.0, 0.6], 5.0, 0.1)
+    assert calm.diverged_at is None and len(calm.t) == 51

@@ -9,7 +9,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from .._files import check_writable, write_csv
-from ..errors import InputFileError, UsageError
+from ..errors import InputFileError, SimulationError, UsageError
 from ..modelfile import load_model
 from ..simulate import Disturbance, simulate
 from ..vessel import data_period, options_for_model, prepare_log, read_log, start_state, trajectory_table
@@ -83,6 +83,11 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         if isinstance(e, UsageError):
             raise
         raise InputFileError(f"{args.model}: {e}") from e
+    for run_ in runs:
+        if run_.diverged_at is not None:
+            raise SimulationError(f"{args.model}: run {run_.label!r} diverged at t = {run_.diverged_at:.1f} s (its state stopped "
+                                  f"being finite: a start far from the data, or a disturbance or step the model cannot "
+                                  f"take at dt = {dt:g} s); nothing was written")
     header, rows = trajectory_table(model, runs)
     write_csv(args.output, header, rows, force=args.force)
     report = [{"run": r.label, "duration_s": float(r.t[-1]), "final_distance_m": r.final_distance,
