@@ -120,6 +120,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
         "ipopt_status": r.status,
+        "stopped_by": "stall rule" if r.status == "Stalled" else "Ipopt",
         "ipopt_iterations": r.iterations,
         "fit_time_s": r.wall_time,
         "wall_time_s": wall,
@@ -148,7 +149,9 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
         out.write("guidance: " + ", ".join(e for e in extras if e) + "\n")
     out.write(f"J (internal units): GMR alone {s['J_gmr_alone']:.5g}, warm start {s['J_warm_start']:.5g}, "
               f"final {s['J_final']:.5g}\n")
-    out.write(f"Ipopt: {s['ipopt_status']} after {s['ipopt_iterations']} iterations, fit {s['fit_time_s']:.1f} s "
+    how = ("stopped by clfgmr's stall rule (J no longer improving), not by Ipopt's own test"
+           if s["stopped_by"] == "stall rule" else s["ipopt_status"])
+    out.write(f"Ipopt: {how} after {s['ipopt_iterations']} iterations, fit {s['fit_time_s']:.1f} s "
               f"(total {s['wall_time_s']:.1f} s)\n")
     out.write(f"model written to {s['model']} (sha256 {s['model_sha256'][:16]}...)\n")
 
