@@ -21,7 +21,8 @@ import numpy as np
 
 from ._typing import FloatArray
 
-__all__ = ["Interval", "Options", "validate", "validate_fields", "is_integer", "is_real", "check_spd"]
+__all__ = ["Interval", "Options", "validate", "validate_fields", "is_integer", "is_real", "check_spd", "index_groups",
+           "indices"]
 
 
 def is_integer(value: Any) -> bool:
@@ -113,6 +114,29 @@ def validate_fields(obj: Any, constraints: Mapping[str, tuple[Constraint, ...]])
     """:func:`validate` each attribute of ``obj`` named in ``constraints``."""
     for name, allowed in constraints.items():
         validate(name, getattr(obj, name), *allowed)
+
+
+def index_groups(name: str, value: Any) -> tuple[tuple[int, ...], ...]:
+    """``value`` as non-empty, non-overlapping groups of state component indices (integers >= 0);
+    ``ValueError`` naming ``name`` and the value otherwise."""
+    try:
+        groups = [list(g) for g in value]
+    except TypeError as err:
+        raise ValueError(f"{name} must be groups of component indices, got {value!r}") from err
+    flat = [i for g in groups for i in g]
+    if not groups or any(not g for g in groups) or not all(is_integer(i) and i >= 0 for i in flat) \
+            or len(set(flat)) != len(flat):
+        raise ValueError(f"{name} must be non-empty, non-overlapping groups of integer indices >= 0, got {value!r}")
+    return tuple(tuple(int(i) for i in g) for g in groups)
+
+
+def indices(name: str, value: Any) -> tuple[int, ...]:
+    """``value`` as distinct state component indices (integers >= 0), at least one."""
+    try:
+        items = list(value)
+    except TypeError as err:
+        raise ValueError(f"{name} must be component indices, got {value!r}") from err
+    return index_groups(name, [items])[0]
 
 
 def check_spd(name: str, matrix: Any) -> FloatArray:

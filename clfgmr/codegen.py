@@ -150,10 +150,8 @@ def export_c(
             "frame": jsonable(model.state.frame.to_dict()) if model.state.frame is not None else None,
             "model": {"n_gaussians": model.n_gaussians, "n_asym": model.n_asym, "rho0": model.rho0,
                       **({"decay_rate": model.decay_rate} if model.decay_rate is not None else {}),
-                      **({"margin": {"components": list(model.margin.components), "speed": model.margin.speed,
-                                     "radius": model.margin.radius}} if model.margin is not None else {}),
-                      **({"envelope": {"groups": [list(g) for g in model.envelope.groups],
-                                       "limits": list(model.envelope.limits)}} if model.envelope is not None else {})},
+                      **({"margin": model.margin.to_dict()} if model.margin is not None else {}),
+                      **({"envelope": model.envelope.to_dict()} if model.envelope is not None else {})},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}
                 for suffix, name, size, doc in FUNCTIONS

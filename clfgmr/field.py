@@ -169,14 +169,14 @@ def _margin_correction(x: Sym, grad: Sym, f: Sym, margin: Margin) -> Sym:
 
 
 def envelope_for(groups: Sequence[Sequence[int]], limits: Sequence[float], velocity_scale: Sequence[float] | FloatArray,
-                 n_dims: int) -> Envelope:
+                 n_dims: int, sharpness: int = 8) -> Envelope:
     """The internal-units :class:`Envelope` of physical speed ``limits`` (one per group) for a
     model whose internal velocity ``i`` is ``velocity_scale[i]`` physical units."""
     weights = [0.0] * n_dims
     for group, limit in zip(groups, limits):
         for i in group:
             weights[i] = float(velocity_scale[i]) / float(limit)
-    return Envelope(tuple(tuple(int(i) for i in g) for g in groups), tuple(weights))
+    return Envelope(tuple(tuple(int(i) for i in g) for g in groups), tuple(weights), sharpness)
 
 
 def energy_of(x: Sym, params: FieldParameters) -> Sym:

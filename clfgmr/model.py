@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._checks import Interval, check_spd, is_integer, validate
+from ._checks import Interval, check_spd, index_groups, indices, is_integer, validate
 from ._sym import Sym
 from ._typing import FloatArray
 from .demos import Scaling
@@ -50,19 +50,24 @@ class SpeedEnvelope:
     sharpness: int = 8
 
     def __post_init__(self) -> None:
-        groups = tuple(tuple(int(i) for i in g) for g in self.groups)
+        groups = index_groups("envelope groups", self.groups)
         limits = tuple(float(v) for v in self.limits)
-        if not groups or len(groups) != len(limits) or any(not g for g in groups):
-            raise ValueError(f"a speed envelope needs one limit per non-empty group, got {self.groups!r}, {self.limits!r}")
-        flat = [i for g in groups for i in g]
-        if len(set(flat)) != len(flat) or min(flat) < 0:
-            raise ValueError(f"envelope groups must not overlap and indices must be >= 0, got {groups!r}")
+        if len(groups) != len(limits):
+            raise ValueError(f"a speed envelope needs one limit per group, got {self.groups!r}, {self.limits!r}")
         for v in limits:
             validate("envelope limit", v, Interval(float, 0, None, closed="neither"))
         if not is_integer(self.sharpness) or self.sharpness < 2 or self.sharpness % 2:
             raise ValueError(f"envelope sharpness must be an even integer >= 2, got {self.sharpness!r}")
         object.__setattr__(self, "groups", groups)
         object.__setattr__(self, "limits", limits)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The model-file (and C manifest) form."""
+        return {"groups": [list(g) for g in self.groups], "limits": list(self.limits), "sharpness": self.sharpness}
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> SpeedEnvelope:
+        return cls(tuple(tuple(g) for g in doc["groups"]), tuple(doc["limits"]), int(doc.get("sharpness", 8)))
 
 
 @dataclass(frozen=True)
@@ -78,14 +83,20 @@ class DisturbanceMargin:
     radius: float = 5.0
 
     def __post_init__(self) -> None:
-        comps = tuple(int(i) for i in self.components)
-        if not comps or len(set(comps)) != len(comps) or min(comps) < 0:
-            raise ValueError(f"margin components must be distinct indices >= 0, got {self.components!r}")
+        comps = indices("margin components", self.components)
         validate("margin speed", self.speed, Interval(float, 0, None, closed="neither"))
         validate("margin radius", self.radius, Interval(float, 0, None, closed="neither"))
         object.__setattr__(self, "components", comps)
         object.__setattr__(self, "speed", float(self.speed))
         object.__setattr__(self, "radius", float(self.radius))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The model-file (and C manifest) form."""
+        return {"components": list(self.components), "speed": self.speed, "radius": self.radius}
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> DisturbanceMargin:
+        return cls(tuple(doc["components"]), float(doc["speed"]), float(doc["radius"]))
 
 
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
@@ -95,8 +106,8 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
     decay = None if decay_rate is None else decay_rate / scaling.time_scale
     internal = None
     if envelope is not None:
-        base = envelope_for(envelope.groups, envelope.limits, scaling.velocity_scale, scaling.n_dims)
-        internal = type(base)(base.groups, base.weights, envelope.sharpness)
+        internal = envelope_for(envelope.groups, envelope.limits, scaling.velocity_scale, scaling.n_dims,
+                                envelope.sharpness)
     internal_margin = None
     if margin is not None:
         internal_margin = Margin(margin.components, tuple(float(scaling.position_scale[i]) for i in margin.components),

@@ -146,12 +146,9 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
     if model.decay_rate is not None:
         content["decay_rate"] = model.decay_rate
     if model.envelope is not None:
-        env = model.envelope
-        content["envelope"] = {"groups": [list(g) for g in env.groups], "limits": list(env.limits),
-                               "sharpness": env.sharpness}
+        content["envelope"] = model.envelope.to_dict()
     if model.margin is not None:
-        content["margin"] = {"components": list(model.margin.components), "speed": model.margin.speed,
-                             "radius": model.margin.radius}
+        content["margin"] = model.margin.to_dict()
     out: dict[str, Any] = content
     return out
 
@@ -266,16 +263,9 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
         if version == 1 and any(k in content for k in _V2_KEYS):
             raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS)}")
         decay = content.get("decay_rate")
-        env_doc = content.get("envelope")
-        envelope = None
-        if env_doc is not None:
-            envelope = SpeedEnvelope(tuple(tuple(g) for g in env_doc["groups"]), tuple(env_doc["limits"]),
-                                     int(env_doc.get("sharpness", 8)))
-        margin_doc = content.get("margin")
-        margin = None
-        if margin_doc is not None:
-            margin = DisturbanceMargin(tuple(margin_doc["components"]), float(margin_doc["speed"]),
-                                       float(margin_doc["radius"]))
+        env_doc, margin_doc = content.get("envelope"), content.get("margin")
+        envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
+        margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
         return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                              decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin)
     except ModelFileError:

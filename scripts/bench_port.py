@@ -4,6 +4,7 @@
     python scripts/bench_port.py                          # both scenes, xy and xyh, writes docs/benchmarks.md
     python scripts/bench_port.py --scenes entry --states xy --starts 200 --no-write   # a quick look
     python scripts/bench_port.py --perturb                # + item 8 (target +1 cm, every 100th sample dropped, seed 1)
+    python scripts/bench_port.py --fit-only --set rest_at_target=true   # fit times: defaults vs the variant, alternately
 
 Scenes (problems/port/generator.py): ``entry``, the bundled log (Ceuta, 0.25 m/s current), and
 ``basin``, held out (another harbour shape, 0.34 m/s current, noisier sensors), generated here.
@@ -191,7 +192,10 @@ def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str,
 
 
 def verdicts(m: dict[str, Any]) -> dict[str, bool]:
-    """Which of items 1-6 hold (the requirements of the issue)."""
+    """Which of items 1-6 hold (the requirements of the issue). Two are read here as numbers:
+    "continuous at the berth, |f| <= c|x|" as max |f| at 0.1 m <= 0.2 x max |f| at 1 m, and "the
+    settling distance does not depend on the step" as the largest final distance at p, 2p, 4p
+    within twice the smallest plus 0.5 m."""
     settle = m["settle_p_2p_4p"]
     return {
         "1": m["f0"] <= 1e-9 and m["f_at_0.1m"] <= 0.2 * m["f_at_1m"] and m["arrival_ratio"] <= 1.2
@@ -260,6 +264,21 @@ def _option(item: str) -> tuple[str, Any]:
     return key, text
 
 
+def fit_times(scenes: list[str], states: list[str], overrides: dict[str, Any], repeat: int = 1) -> int:
+    """Wall time, iterations and J of the defaults and of ``overrides``, fitted alternately."""
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in scenes:
+            log = scene_log(scene, Path(tmp))
+            for state in states:
+                for _ in range(repeat):
+                    for name, over in (("defaults", {}), (" ".join(f"{k}={v}" for k, v in overrides.items()), overrides)):
+                        model, _, wall = fit_scene(log, state, **over)
+                        r = model.fit_result
+                        print(f"{scene:6s} {state:4s} {name:60s} wall {wall:6.1f} s  "
+                              f"iterations {r.iterations if r else 0:4d}  J {r.objective if r else math.nan:.5g}", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", choices=sorted(SCENES), default=["entry", "basin"])
@@ -267,10 +286,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--starts", type=int, default=1000, help="random starts for item 3 (default: 1000)")
     parser.add_argument("--perturb", action="store_true", help="also item 8 (three refits per scene and state)")
     parser.add_argument("--no-write", action="store_true", help="print only; do not update docs/benchmarks.md")
+    parser.add_argument("--fit-only", action="store_true",
+                        help="only time the fits: the defaults and the --set variant, alternately, side by side")
     parser.add_argument("--set", nargs="*", default=[], metavar="OPTION=VALUE",
                         help="FitOptions overrides, e.g. rest_at_target=true n_gaussians=8 (compare variants)")
     args = parser.parse_args(argv)
     overrides = dict(_option(item) for item in args.set)
+    if args.fit_only:
+        return fit_times(args.scenes, args.states, overrides)
     command = "python scripts/bench_port.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Command: `{command.strip()}` (2-core machine; a run takes several minutes per scene and state).", ""]
     with tempfile.TemporaryDirectory() as tmp:

@@ -120,6 +120,8 @@ def test_fit_sets_limits_from_the_demonstrations():
     ({"decay_rate": "fast"}, "decay_rate"),
     ({"speed_groups": ((0, 1), (1,))}, "speed_groups"),
     ({"speed_groups": ((),)}, "speed_groups"),
+    ({"speed_groups": ((0, 2.9),)}, "speed_groups"),  # not silently read as component 2
+    ({"margin_components": (0, 0)}, "margin_components"),
 ])
 def test_invalid_rate_and_envelope_options(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 import casadi as ca
 
-from .._checks import Interval, Options, validate, validate_fields
+from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
 
 __all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS"]
 
@@ -160,23 +160,9 @@ class FitOptions:
             object.__setattr__(self, "axis_weights", weights)
         validate_fields(self, _CONSTRAINTS)
         if self.speed_groups is not None:
-            try:
-                groups = tuple(tuple(int(i) for i in g) for g in self.speed_groups)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"speed_groups must be sequences of component indices, got {self.speed_groups!r}") from err
-            flat = [i for g in groups for i in g]
-            if not groups or any(not g for g in groups) or len(set(flat)) != len(flat) or min(flat) < 0:
-                raise ValueError(f"speed_groups must be non-empty, non-overlapping groups of indices >= 0, "
-                                 f"got {self.speed_groups!r}")
-            object.__setattr__(self, "speed_groups", groups)
+            object.__setattr__(self, "speed_groups", index_groups("speed_groups", self.speed_groups))
         if self.margin_components is not None:
-            try:
-                comps = tuple(int(i) for i in self.margin_components)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"margin_components must be component indices, got {self.margin_components!r}") from err
-            if not comps or len(set(comps)) != len(comps) or min(comps) < 0:
-                raise ValueError(f"margin_components must be distinct indices >= 0, got {self.margin_components!r}")
-            object.__setattr__(self, "margin_components", comps)
+            object.__setattr__(self, "margin_components", indices("margin_components", self.margin_components))
         if not isinstance(self.ipopt_options, Mapping):
             raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
         for key in self.ipopt_options:

@@ -279,6 +279,7 @@ def generate(directory: Path = DATA_DIR, scene: Scene = ENTRY) -> dict[str, Path
             scene.entry_file: {"demos": list(runs), "samples": {k: int(v["t"].size) for k, v in runs.items()},
                                "final_true_distance_m": {k: float(np.linalg.norm(v["true_en"][-1])) for k, v in runs.items()}},
             scene.engine_off_file: {"demos": labels, "samples": {k: int(v["t"].size) for k, v in drifts.items()},
+                                    # one drift: the plain list the bundled metadata.json has always had
                                     "engine_off_s": offs[labels[0]] if len(labels) == 1 else offs},
         },
         "columns": {"demo": "run label", "t": "seconds", "lat": "degrees (ETRS89)", "lon": "degrees (ETRS89)",
