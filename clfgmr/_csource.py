@@ -9,7 +9,7 @@ import casadi as ca
 
 from .model import GuidanceModel
 
-__all__ = ["ERROR_CODES", "FUNCTIONS", "state_layout", "header", "source", "main_c", "makefile"]
+__all__ = ["ERROR_CODES", "FUNCTIONS", "c_comment_text", "state_layout", "header", "source", "main_c", "makefile"]
 
 #: Return codes of the four C functions.
 ERROR_CODES = {"OK": 0, "ERR_NULL": 1, "ERR_NONFINITE_INPUT": 2, "ERR_NONFINITE_OUTPUT": 3, "ERR_EVAL": 4}
@@ -28,8 +28,18 @@ def state_layout(model: GuidanceModel) -> tuple[list[str], list[str]]:
     return names, units
 
 
-def _c_comment(text: str) -> str:
-    return text.replace("*/", "* /")
+def c_comment_text(text: str) -> str:
+    """``text`` made safe inside a C block comment, by a whitelist.
+
+    Printable ASCII except the backslash is kept; every other character (newlines, the backslash
+    that would splice lines, non-ASCII) is written as ``<U+XXXX>``. Then the sequences that mean
+    something inside a comment are broken: ``*/`` (end of comment), ``/*`` (a warning), ``??``
+    (trigraphs, which can produce a backslash). What comes out cannot end the comment.
+    """
+    out = "".join(ch if " " <= ch <= "~" and ch != "\\" else f"<U+{ord(ch):04X}>" for ch in str(text))
+    while "*/" in out or "/*" in out or "??" in out:
+        out = out.replace("*/", "* /").replace("/*", "/ *").replace("??", "? ?")
+    return out
 
 
 def _frame_lines(model: GuidanceModel) -> list[str]:
@@ -41,7 +51,7 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
     if frame is not None:
         if frame.crs:
             lines.append(f"Local frame: projected CRS {frame.crs} (east, north in metres), origin at the target.")
-        parts = ", ".join(f"{k} = {v!r}" for k, v in frame.target.to_dict().items())
+        parts = ", ".join(f"{k} = {v!r}" for k, v in frame.target.to_dict().items() if v is not None)
         lines.append(f"Target: {parts}")
         if frame.heading:
             lines.append(f"Heading: {frame.heading}")
@@ -56,12 +66,13 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
                      f"x[{', '.join(str(i) for i in m.components)}] cannot stop V from decreasing.")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
-    return [_c_comment(s) for s in lines]
+    return [c_comment_text(s) for s in lines]
 
 
 def header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:
     guard = f"{prefix.upper()}_H"
     up = prefix.upper()
+    alias = f"#define {up}_NX {prefix}_NX\n" if up != prefix else ""  # an all-caps prefix needs none
     frame = "\n".join(f" *   {s}" for s in _frame_lines(model))
     decls = []
     for suffix, _, size, doc in FUNCTIONS:
@@ -95,8 +106,7 @@ extern "C" {{
 #endif
 
 #define {prefix}_NX {model.n_dims}
-#define {up}_NX {prefix}_NX
-#define {prefix}_MODEL_SHA256 "{digest}"
+{alias}#define {prefix}_MODEL_SHA256 "{digest}"
 
 {codes}
 

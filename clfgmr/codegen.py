@@ -66,7 +66,7 @@ __all__ = [
 
 #: The flags the export is verified with (tests compile with exactly these).
 STRICT_CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic")
-_IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
+_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,40}")
 
 
 @dataclass(frozen=True)
@@ -113,7 +113,7 @@ def export_c(
     ExportError
         Invalid prefix, or files would be overwritten without ``force``.
     """
-    if not isinstance(prefix, str) or not _IDENTIFIER.match(prefix):
+    if not isinstance(prefix, str) or not _IDENTIFIER.fullmatch(prefix):
         raise ExportError(f"prefix must be a C identifier of at most 41 characters, got {prefix!r}")
     out = Path(directory)
     if out.exists() and not out.is_dir():

@@ -151,7 +151,7 @@ def test_export_refuses_to_overwrite_and_bad_prefixes(tmp_path):
     assert (tmp_path / "clfgmr_model.h").read_bytes() == before
     export_c(random_model(2, 3, 1), tmp_path, force=True)
     assert (tmp_path / "clfgmr_model.h").read_bytes() != before
-    for bad in ("2fast", "my-model", "a b", "", "x" * 60):
+    for bad in ("2fast", "my-model", "a b", "", "x" * 60, "abc\n", "abc\n#include <stdlib.h>"):
         with pytest.raises(ExportError, match="prefix"):
             export_c(model, tmp_path / "other", prefix=bad)
 
@@ -226,3 +226,49 @@ def test_example_program_under_address_and_undefined_behaviour_sanitizers(tmp_pa
     assert "runtime error" not in proc.stderr and "Sanitizer" not in proc.stderr, proc.stderr[:2000]
     assert proc.returncode == 1  # the three bad lines are reported, nothing crashes
     assert len(proc.stdout.strip().split("\n")) == 200
+
+
+HOSTILE_TEXT = (
+    "east */ int injected = 1; /*",
+    "north *\\\n/ int injected = 2; /*",          # backslash-newline splices '*' and '/'
+    "m ??/\n*/ int injected = 3;",                  # a trigraph for the backslash
+    "\u2028 \r\n#define clfgmr_model_NX 99 \x00 \x1b[2J \u00e9",
+)
+
+
+def _preprocessed(cc, header, tmp_path):
+    path = tmp_path / "probe.c"
+    path.write_text(f'#include "{header}"\n')
+    return subprocess.run([cc, "-E", "-P", "-trigraphs", str(path)], capture_output=True, text=True, check=True).stdout
+
+
+def test_hostile_model_text_cannot_reach_the_c_code(tmp_path):
+    """Names, units, CRS, heading text and target values of a model (all from files) go into the
+    header's comments only: with hostile strings (comment ends, line splices, trigraphs, control
+    and non-ASCII characters) the preprocessed header equals that of a benign model, every line
+    of the C text is printable ASCII, and the export still compiles under the strict flags."""
+    from clfgmr.state import Frame, StateSpace, Target
+
+    base = planted_model()
+    benign = dataclasses.replace(base, state=StateSpace(2, names=("east", "north"), units=("m", "m"),
+                                                        frame=Frame("EPSG:25830", Target(1.0, 2.0), "true")))
+    hostile = dataclasses.replace(base, state=StateSpace(
+        2, names=HOSTILE_TEXT[:2], units=HOSTILE_TEXT[2:], frame=Frame(HOSTILE_TEXT[0], Target(1.0, 2.0), HOSTILE_TEXT[1])))
+    cc = find_c_compiler()
+    outputs = []
+    for label, m in (("benign", benign), ("hostile", hostile)):
+        export_c(m, tmp_path / label)
+        for name in ("clfgmr_model.h", "clfgmr_model.c", "main.c"):
+            text = (tmp_path / label / name).read_text()
+            assert all(line.isascii() and line.isprintable() for line in text.split("\n")), name
+        compile_c([tmp_path / label / "clfgmr_model.c"], tmp_path / label / "lib.so", shared=True)
+        pre = _preprocessed(cc, tmp_path / label / "clfgmr_model.h", tmp_path / label)
+        outputs.append(pre.replace(model_hash(m), "HASH"))
+    assert "injected" not in outputs[1]
+    assert outputs[0] == outputs[1]
+
+
+def test_all_caps_prefix_compiles(tmp_path):
+    _, lib = _build(planted_model(), tmp_path, prefix="MODEL")
+    code, v = lib.call("velocity", np.array([0.3, -0.2]))
+    assert code == 0 and np.all(np.isfinite(v))
