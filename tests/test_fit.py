@@ -208,3 +208,33 @@ def test_rest_at_target_makes_the_target_an_equilibrium():
     assert np.all(model.velocity(np.zeros(2)) == v0 + model.control(np.zeros(2)))
     end = model.rollout(np.array([p[0] for p in demos.positions]), 0.04, 1500)[:, -1]
     assert np.all(np.linalg.norm(end, axis=1) < 1e-6)
+
+
+@pytest.mark.parametrize("rest", [False, True])
+def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
+    """The per-sample Jacobian (of the plain field, at the effective vector) times the chain of
+    the rest parametrisation equals the Jacobian of the whole residual by CasADi's MX AD, an
+    independent differentiation of the same expression."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+
+    rng = np.random.default_rng(0)
+    lay = Layout(2, 4, 1, rest)
+    n, p = 40, lay.size
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)
+    theta = 0.3 * rng.normal(size=p)
+    theta[lay.slices()["priors"]] = rng.uniform(0.1, 1, 4)
+    theta[lay.diagonal_mask()] = 1 + rng.uniform(size=int(lay.diagonal_mask().sum()))
+    factors = _nlp.residual_jacobian(lay, x, v, settings, None)
+    flat = np.asarray(factors.jacobian(theta))  # (d, P N): sample-major (d, P) blocks
+    per_sample = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n)])
+    assert (factors.chain is not None) == rest
+    g = np.eye(p)
+    if rest:
+        g[factors.rows] = np.asarray(factors.chain(theta))
+        assert not np.allclose(g, np.eye(p))
+    t = ca.MX.sym("t", p)
+    reference = ca.Function("J", [t], [ca.jacobian(_nlp.residual(lay, t, x, v, settings, None), t)])
+    np.testing.assert_allclose((per_sample @ g).reshape(2 * n, p), np.asarray(reference(theta)), atol=1e-12, rtol=1e-10)

@@ -20,7 +20,7 @@ import numpy as np
 
 from .._typing import FloatArray, IntArray
 from ..model import StageResult
-from ._nlp import StageProblem
+from ._nlp import ResidualJacobian, StageProblem
 from ._options import FitOptions, FitProgress
 
 __all__ = ["solve", "SUCCESS", "LIMIT", "MESSAGES", "MU_MAX"]
@@ -50,20 +50,24 @@ class _GaussNewtonHessian(ca.Callback):
     """Ipopt ``hess_lag`` for ``J = |r|^2 / (2 N)``: ``sigma (J_r^T J_r / N + damping D)``.
 
     ``J_r`` comes from :func:`clfgmr.fit._nlp.residual_jacobian` (evaluated straight into numpy memory); the
-    product is one BLAS call. The
+    product is one BLAS call. With the rest parametrisation ``J_r = J_phi G`` and the matrix is
+    ``G^T (J_phi^T J_phi) G`` (the second derivatives of ``phi(theta)`` are left out, as
+    Gauss-Newton leaves out those of the residual). The
     Gauss-Newton matrix is singular along redundant directions of the parametrisation (the
     mixture's gating has a few), so a Levenberg-Marquardt term ``D = diag(J_r^T J_r / N) +
     1e-6 mean(diag)`` is added. Constraint curvature: the simplex is linear; the scale constraint
     ``|R_0|_F^2 = d`` (row ``trace_index`` of the constraints) adds ``2 lam I`` on the entries of
-    ``R_0`` (``trace_rows``); the curvature of ``v_gmr(0) = 0`` is left out.
+    ``R_0`` (``trace_rows``).
     """
 
     def __init__(
-        self, jacobian: ca.Function, n_x: int, n_g: int, n_samples: int, damping: float, trace_rows: IntArray,
+        self, factors: ResidualJacobian, n_x: int, n_g: int, n_samples: int, damping: float, trace_rows: IntArray,
         trace_index: int,
     ) -> None:
         ca.Callback.__init__(self)
+        jacobian = factors.jacobian
         self._jacobian_fn, self.n_x, self.n_g = jacobian, n_x, n_g  # kept alive with the buffer
+        self._chain, self._chain_rows = factors.chain, factors.rows
         self.scale, self.damping = 1.0 / n_samples, damping
         self.trace_rows = trace_rows  # entries of R_0: the constraint |R_0|_F^2 = d has Hessian 2 I there
         self.trace_index = trace_index
@@ -101,6 +105,10 @@ class _GaussNewtonHessian(ca.Callback):
         self._x[:] = np.asarray(arg[0]).reshape(-1)
         self._trigger()
         h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
+        if self._chain is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
+            g = np.eye(self.n_x)
+            g[self._chain_rows] = np.asarray(self._chain(self._x))
+            h = g.T @ h @ g
         diag = np.diag(h).copy()
         h[np.diag_indices_from(h)] += self.damping * (diag + 1e-6 * max(float(diag.mean()), 1e-300))
         h *= float(arg[2])

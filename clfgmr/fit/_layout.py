@@ -143,30 +143,39 @@ class Layout:
         }
 
     # -- symbolic -----------------------------------------------------------------------------
-    def field_parameters(self, theta: Sym) -> FieldParameters:
-        """The closed loop's parameters as symbolic views of ``theta`` (``P_l = R_l R_l^T``).
+    @property
+    def plain(self) -> Layout:
+        """The same sizes without the rest parametrisation (the field of the effective vector)."""
+        return Layout(self.n_dims, self.n_gaussians, self.n_asym, False)
 
-        With ``rest_at_target`` the offsets enter the field through their minimum-norm
-        correction for the gating at the target, ``c_k' = c_k - gamma_k(0) r / |gamma(0)|^2``
-        with ``r = sum_j gamma_j(0) c_j``, so that ``v_gmr(0) = sum_k gamma_k(0) c_k' = 0`` for
-        every value of the parameters (the map is idempotent: :func:`clfgmr.fit._nlp.project`
-        applies the same correction to the numbers the model keeps).
-        """
+    def effective(self, theta: Sym) -> Sym:
+        """The vector the field is built from: ``theta`` itself, or with ``rest_at_target`` its
+        offsets replaced by their minimum-norm correction for the gating at the target,
+        ``c_k' = c_k - gamma_k(0) r / |gamma(0)|^2`` with ``r = sum_j gamma_j(0) c_j``, so that
+        ``v_gmr(0) = sum_k gamma_k(0) c_k' = 0`` for every value of the parameters (the map is
+        idempotent: :func:`clfgmr.fit._nlp.project` applies it to the numbers the model keeps)."""
+        if not self.rest_at_target:
+            return theta
         sym = self.unpack_sym(theta)
+        zero = ca.DM.zeros(self.n_dims, 1)
+        gamma = responsibilities(zero, sym["priors"], sym["mu_x"], sym["precision_chol"])  # (K, 1)
+        at_target = sum(gamma[k] * c for k, c in enumerate(sym["offsets"]))
+        norm2 = ca.sumsqr(gamma)
+        offsets = [c - at_target * (gamma[k] / norm2) for k, c in enumerate(sym["offsets"])]
+        sl = self.slices()["offsets"]
+        return ca.vertcat(theta[: sl.start], *offsets, theta[sl.stop :])
+
+    def field_parameters(self, theta: Sym) -> FieldParameters:
+        """The closed loop's parameters as symbolic views of ``theta`` (``P_l = R_l R_l^T``),
+        through :meth:`effective`."""
+        sym = self.unpack_sym(self.effective(theta))
         r0 = sym["p0_chol"]
-        offsets = sym["offsets"]
-        if self.rest_at_target:
-            zero = ca.DM.zeros(self.n_dims, 1)
-            gamma = responsibilities(zero, sym["priors"], sym["mu_x"], sym["precision_chol"])  # (K, 1)
-            at_target = sum(gamma[k] * c for k, c in enumerate(offsets))
-            norm2 = ca.sumsqr(gamma)
-            offsets = [c - at_target * (gamma[k] / norm2) for k, c in enumerate(offsets)]
         return FieldParameters(
             priors=sym["priors"],
             mu_x=sym["mu_x"],
             precision_chol=sym["precision_chol"],
             gains=sym["gains"],
-            offsets=offsets,
+            offsets=sym["offsets"],
             p0=ca.mtimes(r0, r0.T),
             p_asym=[ca.mtimes(r, r.T) for r in sym["p_chol"]],
             mu_asym=sym["mu_asym"],

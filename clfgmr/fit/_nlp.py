@@ -11,6 +11,7 @@ constraints); :func:`build` turns it into a :class:`StageProblem` for :mod:`._ip
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -24,7 +25,7 @@ from ..gmr import responsibilities
 from ._layout import Layout
 from ._options import FitOptions
 
-__all__ = ["Stage", "StageProblem", "build", "residuals", "objective_function", "axis_weights", "project",
+__all__ = ["Stage", "StageProblem", "ResidualJacobian", "build", "residuals", "objective_function", "axis_weights", "project",
            "bounds"]
 
 #: Lower bound of every diagonal entry of a triangular factor (W_k, R_0, R_l): SPD by construction.
@@ -73,26 +74,57 @@ def objective_function(layout: Layout, x: FloatArray, v: FloatArray, settings: L
                        ["theta"], ["J", "J_gmr"])
 
 
+@dataclass(frozen=True)
+class ResidualJacobian:
+    """The residual Jacobian for the Gauss-Newton Hessian, possibly in two factors.
+
+    ``jacobian``: ``theta -> J_phi`` laid out ``(d, P N)`` (sample-major blocks of ``(d, P)``),
+    the per-sample Jacobian with respect to the *effective* vector ``phi`` of
+    :meth:`Layout.effective`. ``chain``: None when ``phi = theta``; otherwise ``theta ->
+    d phi[rows] / d theta`` for the entries ``rows`` that differ (the offsets of the rest
+    parametrisation), so that ``J_theta = J_phi G`` with ``G`` the identity but for those rows.
+    """
+
+    jacobian: ca.Function
+    chain: ca.Function | None = None
+    rows: IntArray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
 def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings, weights: FloatArray | None,
-                      fixed_head: FloatArray | None = None) -> ca.Function:
-    """``theta -> J_r`` laid out ``(d, P N)`` (sample-major blocks of ``(d, P)``), for the
-    Gauss-Newton Hessian.
+                      fixed_head: FloatArray | None = None) -> ResidualJacobian:
+    """The residual Jacobian of the Gauss-Newton Hessian (see :class:`ResidualJacobian`).
 
     One SX function of a single sample, differentiated and ``map``-ped over the data: built in
     0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279), where the Jacobian of the MX
-    graph of all samples took 13.5 s to build and 0.42 s to evaluate. With ``fixed_head`` the
-    first parameters are constants and ``theta`` holds the rest (the CLF pre-fit).
+    graph of all samples took 13.5 s to build and 0.42 s to evaluate. The per-sample function
+    is always that of the plain field: the rest parametrisation's correction, which depends on
+    every gating parameter, is differentiated once per iteration (``chain``) instead of once per
+    sample (measured on the held-out xyh log, 13908 samples: 0.31 s per evaluation with the
+    correction inside, 0.22 s without). With ``fixed_head`` the first parameters are constants
+    and ``theta`` holds the rest (the CLF pre-fit).
     """
     d = layout.n_dims
+    plain = layout.plain
     n_free = layout.size - (0 if fixed_head is None else fixed_head.size)
     ts = ca.SX.sym("theta", n_free)
-    full = ts if fixed_head is None else ca.vertcat(ca.SX(ca.DM(fixed_head)), ts)
+    if fixed_head is None:
+        full = ts
+    else:
+        # the corrected offsets depend on the fixed head only: constants of this stage
+        head = np.array(layout.effective(ca.DM(np.r_[fixed_head, np.zeros(n_free)]))).reshape(-1)[: fixed_head.size]
+        full = ca.vertcat(ca.SX(ca.DM(head)), ts)
     xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
-    r, _ = residuals(layout.field_parameters(full), xi, vi, settings, weights)
+    r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights)
     one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
     many = one.map(x.shape[0], "serial")
     th = ca.MX.sym("theta", n_free)
-    return ca.Function("clfgmr_residual_jacobian", [th], [many(th, _columns(x), _columns(v))])
+    if fixed_head is not None or not layout.rest_at_target:
+        return ResidualJacobian(ca.Function("clfgmr_residual_jacobian", [th], [many(th, _columns(x), _columns(v))]))
+    phi = layout.effective(th)
+    rows = layout.block("offsets")
+    chain = ca.Function("clfgmr_rest_chain", [th], [ca.densify(ca.jacobian(phi[rows.tolist()], th))])
+    jac = ca.Function("clfgmr_residual_jacobian", [th], [many(phi, _columns(x), _columns(v))])
+    return ResidualJacobian(jac, chain, rows)
 
 
 def axis_weights(options: FitOptions, vs: FloatArray) -> FloatArray | None:
@@ -213,7 +245,7 @@ class StageProblem:
     lbx: FloatArray
     ubx: FloatArray
     project: Callable[[FloatArray], FloatArray]
-    jacobian: Callable[[], ca.Function]
+    jacobian: Callable[[], ResidualJacobian]
 
 
 def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSettings, weights: FloatArray | None) -> StageProblem:
@@ -233,7 +265,7 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSetting
         def project_free(x: FloatArray) -> FloatArray:
             return project(layout, np.r_[fixed, x])[head:]
 
-        def jacobian() -> ca.Function:
+        def jacobian() -> ResidualJacobian:
             return residual_jacobian(layout, stage.x, stage.v, settings, weights, fixed_head=fixed)
     else:
         free = ca.MX.sym("theta", layout.size)
@@ -244,7 +276,7 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSetting
         def project_free(x: FloatArray) -> FloatArray:
             return project(layout, x)
 
-        def jacobian() -> ca.Function:
+        def jacobian() -> ResidualJacobian:
             return residual_jacobian(layout, stage.x, stage.v, settings, weights)
 
     return StageProblem(stage, free, resid, stage.x.shape[0], constraints, int(constraints.shape[0]) - 1,
