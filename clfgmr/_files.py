@@ -27,7 +27,7 @@ __all__ = ["check_writable", "atomic_write", "write_csv", "write_json", "jsonabl
 
 def check_writable(path: str | os.PathLike[str], force: bool) -> Path:
     """Check, before any work, that ``path`` may be written: it must not exist unless
-    ``force``, must not be a directory, and its folder must exist."""
+    ``force``, must not be a directory, and its folder must exist and take a new file."""
     p = Path(path)
     if p.exists() and not force:
         raise OutputExistsError(f"{p}: already exists", [str(p)])
@@ -35,6 +35,14 @@ def check_writable(path: str | os.PathLike[str], force: bool) -> Path:
         raise UsageError(f"{p}: is a directory")
     if not p.parent.exists():
         raise UsageError(f"{p}: directory {p.parent} does not exist")
+    if not p.parent.is_dir():
+        raise UsageError(f"{p}: {p.parent} is not a directory")
+    try:  # the one sure test of writability: create (exclusively) and remove a file there
+        fd, probe = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise UsageError(f"{p}: cannot write in {p.parent} ({err.strerror or err})") from err
     return p
 
 
@@ -49,13 +57,18 @@ def atomic_write(path: str | os.PathLike[str], data: str | bytes, *, force: bool
     refuse to overwrite an existing file unless ``force``."""
     target = check_writable(path, force)
     payload = data.encode("utf-8") if isinstance(data, str) else data
-    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    try:
+        fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    except OSError as err:
+        raise UsageError(f"{target}: cannot write in {target.parent} ({err.strerror or err})") from err
     tmp = Path(tmp_name)
     try:
         with os.fdopen(fd, "wb") as fh:
             os.fchmod(fh.fileno(), 0o666 & ~_umask())
             fh.write(payload)
         os.replace(tmp, target)
+    except OSError as err:  # disk full, quota, the folder went away: nothing half-written is left
+        raise UsageError(f"{target}: cannot write ({err.strerror or err})") from err
     finally:
         if tmp.exists():
             tmp.unlink()

@@ -206,6 +206,10 @@ class ConvergenceReport:
     final_distances: FloatArray
 
 
+#: Most random starts of one convergence check.
+MAX_STARTS = 1_000_000
+
+
 def convergence_from_random_starts(
     model: GuidanceModel,
     demos: Demonstrations,
@@ -227,8 +231,8 @@ def convergence_from_random_starts(
     switches on, and a step 10x the demos' period trapped RK4 in a discrete-time cycle (LASA
     CShape: 0 % "converged" with 500 steps, 100 % with 2000).
     """
-    if n_starts < 1:
-        raise ValueError(f"n_starts must be >= 1, got {n_starts!r}")
+    if not 1 <= n_starts <= MAX_STARTS:
+        raise ValueError(f"n_starts must be within 1..{MAX_STARTS}, got {n_starts!r}")
     x, _ = demos.stacked()
     lo, hi = x.min(axis=0), x.max(axis=0)
     centre, half = (lo + hi) / 2, (hi - lo) / 2 * (1 + enlarge)
@@ -240,8 +244,10 @@ def convergence_from_random_starts(
     if n_steps is None:
         period = min(float(np.min(np.diff(t))) for t in demos.times)
         n_steps = int(min(20000, max(100, math.ceil(horizon / (2 * period)))))
+    chunk = max(1, 20_000_000 // ((n_steps + 1) * x.shape[1]))  # <= 160 MB of trajectory at a time
     with np.errstate(all="ignore"):
-        ends = model.rollout(starts, horizon / n_steps, n_steps, field=field)[:, -1]
+        ends = np.vstack([model.rollout(starts[i : i + chunk], horizon / n_steps, n_steps, field=field)[:, -1]
+                          for i in range(0, n_starts, chunk)])
     part = _position_part(model)
     if model.state.radial is not None:
         size = float(np.ptp(x[:, model.state.radial]))

@@ -153,6 +153,10 @@ class FitResult:
     stages: tuple[StageResult, ...] = ()
 
 
+#: Most numbers one :meth:`GuidanceModel.rollout` call returns (8 bytes each).
+MAX_ROLLOUT_VALUES = 250_000_000
+
+
 @dataclass(frozen=True, eq=False)
 class GuidanceModel:
     """A learned, globally convergent guidance field ``f(x) = v_gmr(x) + u(x)``.
@@ -378,5 +382,10 @@ class GuidanceModel:
             raise ValueError(f"field must be 'closed-loop' or 'gmr', got {field!r}")
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        size = starts.shape[0] * (int(n_steps) + 1) * self.n_dims
+        if size > MAX_ROLLOUT_VALUES:
+            raise ValueError(f"{starts.shape[0]} rollouts of {int(n_steps)} steps hold {size:.3g} numbers, more than "
+                             f"{MAX_ROLLOUT_VALUES:.0e} ({MAX_ROLLOUT_VALUES * 8 / 2**30:.0f} GiB): fewer starts, "
+                             f"fewer steps or a larger dt")
         out = rollout(self._step(field, method), starts, dt, int(n_steps))
         return out[0] if single else out

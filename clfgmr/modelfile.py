@@ -80,20 +80,27 @@ def _state_from_metadata(meta: dict[str, Any], n_dims: int, where: str) -> State
     names = meta.pop("state_names", None)
     units = meta.pop("state_units", None)
     frame_doc = meta.pop("frame", None)
+    for key, value in (("state_names", names), ("state_units", units)):
+        if value is not None and not (isinstance(value, list) and all(isinstance(v, str) for v in value)):
+            raise ModelFileError(f"{where}: metadata '{key}' must be a list of strings")
+    if kind is not None and not isinstance(kind, str):
+        raise ModelFileError(f"{where}: metadata 'state' must be a string")
+    if frame_doc is not None and not (isinstance(frame_doc, dict) and isinstance(frame_doc.get("target"), dict)):
+        raise ModelFileError(f"{where}: metadata 'frame' must be an object with a 'target' object")
     try:
         frame = Frame.from_dict(frame_doc) if frame_doc is not None else None
-        base = StateSpace.of_kind(str(kind), frame) if kind is not None else StateSpace.generic(n_dims)
+        base = StateSpace.of_kind(kind, frame) if kind is not None else StateSpace.generic(n_dims)
         return StateSpace(
             n_dims,
             base.kind,
-            tuple(str(n) for n in names) if names is not None else base.names,
-            tuple(str(u) for u in units) if units is not None else base.units,
+            tuple(names) if names is not None else base.names,
+            tuple(units) if units is not None else base.units,
             base.angles,
             base.position,
             base.radial,
             frame,
         )
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as err:
         raise ModelFileError(f"{where}: invalid state description in 'metadata': {err}") from err
 
 
@@ -101,9 +108,44 @@ def _stage_to_dict(s: StageResult) -> dict[str, Any]:
     return {"stage": s.stage, "f": s.objective, "status": s.status, "iterations": s.iterations, "time": s.time}
 
 
-def _stage_from_dict(doc: Any) -> StageResult:
-    return StageResult(str(doc["stage"]), float(doc["f"]), str(doc["status"]), int(doc["iterations"]),
-                       float(doc["time"]))
+def _typed(doc: Any, spec: dict[str, type | tuple[type, ...]], what: str, where: str) -> dict[str, Any]:
+    """``doc`` as an object with exactly the keys of ``spec``, each of its type (a float field
+    takes an integer; no field takes a bool unless it is one)."""
+    if not isinstance(doc, dict):
+        raise ModelFileError(f"{where}: {what} must be an object")
+    unknown, missing = sorted(set(doc) - set(spec)), sorted(set(spec) - set(doc))
+    if unknown or missing:
+        raise ModelFileError(f"{where}: {what}: " + "; ".join(
+            ([f"unknown keys {unknown}"] if unknown else []) + ([f"missing keys {missing}"] if missing else [])))
+    for key, kind in spec.items():
+        value = doc[key]
+        ok = isinstance(value, kind) and not (isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple)
+                                                                                         else (kind,)))
+        if not ok:
+            raise ModelFileError(f"{where}: {what}: '{key}' has the wrong type ({type(value).__name__})")
+    return dict(doc)
+
+
+_NUMBER = (int, float)
+_STAGE_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "stage": str, "f": _NUMBER, "status": str, "iterations": int, "time": _NUMBER}
+_RESULT_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "success": bool, "status": str, "message": str, "iterations": int, "objective_gmr": _NUMBER,
+    "objective_warm_start": _NUMBER, "objective_after_clf_prefit": _NUMBER, "objective": _NUMBER,
+    "wall_time": _NUMBER, "stages": list}
+
+
+def _stage_from_dict(doc: Any, where: str = "model file") -> StageResult:
+    d = _typed(doc, _STAGE_FIELDS, "a fit_result stage", where)
+    return StageResult(d["stage"], float(d["f"]), d["status"], d["iterations"], float(d["time"]))
+
+
+def _result_from_dict(doc: Any, where: str) -> FitResult:
+    d = _typed(doc, _RESULT_FIELDS, "'fit_result'", where)
+    stages = tuple(_stage_from_dict(x, where) for x in d.pop("stages"))
+    return FitResult(d["success"], d["status"], d["message"], d["iterations"], float(d["objective_gmr"]),
+                     float(d["objective_warm_start"]), float(d["objective_after_clf_prefit"]),
+                     float(d["objective"]), float(d["wall_time"]), stages)
 
 
 def _content(model: GuidanceModel) -> dict[str, Any]:
@@ -194,25 +236,72 @@ def _array(doc: dict[str, Any], key: str, shape: tuple[int, ...], where: str) ->
     return arr
 
 
+#: Largest model file read (bytes): a K = 1000, 3-D model is about 2 MB.
+MAX_MODEL_BYTES = 64 * 2**20
+#: Longest integer literal accepted (digits).
+MAX_INT_DIGITS = 18
+
+
+def _parse_json(text: str, where: str) -> Any:
+    """Strict JSON: no NaN/Infinity literals, no number that overflows a double, no integer
+    beyond ``MAX_INT_DIGITS`` digits; nesting deeper than the parser takes is an error too."""
+    def constant(name: str) -> Any:
+        raise ModelFileError(f"{where}: the JSON literal {name} is not allowed (numbers must be finite)")
+
+    def integer(digits: str) -> int:
+        if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+            raise ModelFileError(f"{where}: an integer of {len(digits.lstrip('-'))} digits")
+        return int(digits)
+
+    def number(digits: str) -> float:
+        value = float(digits)
+        if not math.isfinite(value):
+            raise ModelFileError(f"{where}: the number {digits[:40]} overflows a double")
+        return value
+
+    try:
+        return json.loads(text, parse_constant=constant, parse_int=integer, parse_float=number)
+    except json.JSONDecodeError as err:
+        raise ModelFileError(f"{where}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from err
+    except ModelFileError:
+        raise
+    except RecursionError as err:  # the C scanner's own depth guard (~1000 levels)
+        raise ModelFileError(f"{where}: JSON nested too deeply") from err
+    except ValueError as err:
+        raise ModelFileError(f"{where}: not valid JSON ({err})"[:300]) from err
+
+
+def _size(content: dict[str, Any], key: str, where: str) -> int:
+    value = content.get(key)
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ModelFileError(f"{where}: '{key}' must be an integer, got {value!r}"[:200])
+    return value
+
+
 def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
     """Read and validate a model file written by :func:`save_model`.
 
     Raises
     ------
     ModelFileError
-        With the file name and the reason.
+        With the file name and the reason; for any malformed content (it is the only
+        exception this raises for a file's content).
     """
     p = Path(path)
     try:
+        if p.is_file() and p.stat().st_size > MAX_MODEL_BYTES:
+            raise ModelFileError(f"{p}: {p.stat().st_size} bytes, larger than a model file can be "
+                                 f"({MAX_MODEL_BYTES} bytes)")
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError as err:
         raise ModelFileError(f"{p}: no such model file") from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise ModelFileError(f"{p}: cannot read ({err})") from err
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ModelFileError(f"{p}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from err
+    except IsADirectoryError as err:
+        raise ModelFileError(f"{p}: is a directory, not a model file") from err
+    except UnicodeDecodeError as err:
+        raise ModelFileError(f"{p}: not a UTF-8 text file ({err.reason} at byte {err.start})") from err
+    except OSError as err:
+        raise ModelFileError(f"{p}: cannot read ({err.strerror or err})") from err
+    doc = _parse_json(text, str(p))
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelFileError(f"{p}: not a clfgmr model file (no \"format\": \"{FORMAT}\")")
     version = doc.get("schema_version")
@@ -228,47 +317,50 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
 
     where = str(p)
     try:
-        d = int(content["n_dims"])
-        k = int(content["n_gaussians"])
-        l = int(content["n_asym"])
-        rho0 = float(content["rho0"])
-        sc = content["scaling"]
-        gmm_doc = content["gmm"]
-        clf_doc = content["clf"]
-    except (KeyError, TypeError, ValueError) as err:
-        raise ModelFileError(f"{where}: missing or malformed field {err}") from err
-    if d < 1 or k < 1 or l < 0:
-        raise ModelFileError(f"{where}: invalid sizes n_dims={d}, n_gaussians={k}, n_asym={l}")
-    try:
-        scaling = Scaling(_array(sc, "position_scale", (d,), where), float(sc["time_scale"]))
-        gmm = GMMParameters(
-            _array(gmm_doc, "priors", (k,), where),
-            _array(gmm_doc, "means", (k, 2 * d), where),
-            _array(gmm_doc, "covariances", (k, 2 * d, 2 * d), where),
-        )
-        p0 = _array(clf_doc, "p0", (d, d), where)
-        p_asym = _array(clf_doc, "p_asym", (l, d, d), where)
-        mu_asym = _array(clf_doc, "mu_asym", (l, d), where)
-        result_doc = content.get("fit_result")
-        result = None
-        if result_doc is not None:
-            fields = dict(result_doc)
-            stages = tuple(_stage_from_dict(s) for s in fields.pop("stages", ()))
-            result = FitResult(**fields, stages=stages)
-        metadata = content.get("metadata") or {}
-        if not isinstance(metadata, dict):
-            raise ModelFileError(f"{where}: 'metadata' must be an object")
-        metadata = dict(metadata)
-        state = _state_from_metadata(metadata, d, where)
-        if version == 1 and any(k in content for k in _V2_KEYS):
-            raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS)}")
-        decay = content.get("decay_rate")
-        env_doc, margin_doc = content.get("envelope"), content.get("margin")
-        envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
-        margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
-        return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
-                             decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin)
+        return _model_from_content(content, version, where)
     except ModelFileError:
         raise
-    except (KeyError, TypeError, ValueError) as err:
-        raise ModelFileError(f"{where}: invalid model: {err}") from err
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, np.linalg.LinAlgError) as err:
+        raise ModelFileError(f"{where}: invalid model: {err}"[:400]) from err
+
+
+def _model_from_content(content: dict[str, Any], version: int, where: str) -> GuidanceModel:
+    d, k, l = (_size(content, key, where) for key in ("n_dims", "n_gaussians", "n_asym"))
+    if d < 1 or k < 1 or l < 0:
+        raise ModelFileError(f"{where}: invalid sizes n_dims={d}, n_gaussians={k}, n_asym={l}")
+    for key in ("scaling", "gmm", "clf"):
+        if not isinstance(content.get(key), dict):
+            raise ModelFileError(f"{where}: '{key}' is missing or not an object")
+    if not isinstance(content.get("rho0"), (int, float)) or isinstance(content.get("rho0"), bool):
+        raise ModelFileError(f"{where}: 'rho0' must be a number")
+    rho0 = float(content["rho0"])
+    sc, gmm_doc, clf_doc = content["scaling"], content["gmm"], content["clf"]
+    scaling = Scaling(_array(sc, "position_scale", (d,), where), float(sc["time_scale"]))
+    gmm = GMMParameters(
+        _array(gmm_doc, "priors", (k,), where),
+        _array(gmm_doc, "means", (k, 2 * d), where),
+        _array(gmm_doc, "covariances", (k, 2 * d, 2 * d), where),
+    )
+    p0 = _array(clf_doc, "p0", (d, d), where)
+    p_asym = _array(clf_doc, "p_asym", (l, d, d), where)
+    mu_asym = _array(clf_doc, "mu_asym", (l, d), where)
+    result_doc = content.get("fit_result")
+    result = None if result_doc is None else _result_from_dict(result_doc, where)
+    metadata = content.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        raise ModelFileError(f"{where}: 'metadata' must be an object")
+    metadata = dict(metadata)
+    state = _state_from_metadata(metadata, d, where)
+    if version == 1 and any(k in content for k in _V2_KEYS):
+        raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS)}")
+    decay = content.get("decay_rate")
+    if decay is not None and (not isinstance(decay, (int, float)) or isinstance(decay, bool)):
+        raise ModelFileError(f"{where}: 'decay_rate' must be a number")
+    env_doc, margin_doc = content.get("envelope"), content.get("margin")
+    for key, value in (("envelope", env_doc), ("margin", margin_doc)):
+        if value is not None and not isinstance(value, dict):
+            raise ModelFileError(f"{where}: '{key}' must be an object")
+    envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
+    margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
+    return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
+                         decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin)

@@ -23,6 +23,9 @@ from .integrate import rk4_step
 from .metrics import distance_to_target
 from .model import GuidanceModel
 
+#: Most steps of one simulated run (a day at 0.1 s is 864 000).
+MAX_STEPS = 2_000_000
+
 __all__ = ["Disturbance", "Rollout", "simulate"]
 
 
@@ -145,6 +148,9 @@ def simulate(
         raise ValueError(f"x0 must be {model.n_dims} finite numbers, got {x0!r}")
     if not (math.isfinite(duration) and duration > 0 and math.isfinite(dt) and dt > 0):
         raise ValueError(f"duration and dt must be > 0, got {duration!r}, {dt!r}")
+    if duration / dt > MAX_STEPS:
+        raise ValueError(f"duration {duration:g} s at dt {dt:g} s is {duration / dt:.3g} steps, more than "
+                         f"{MAX_STEPS}: use a larger step or a shorter duration")
     pos = _position_index(model) if dist_fn.active else None
     n_steps = int(math.ceil(duration / dt - 1e-9))
 

@@ -9,7 +9,7 @@ from typing import Any, TextIO
 
 from ..demos import Demonstrations
 from ..errors import UsageError
-from ..metrics import convergence_from_random_starts, evaluate_demos
+from ..metrics import MAX_STARTS, convergence_from_random_starts, evaluate_demos
 from ..model import GuidanceModel
 from ..modelfile import load_model, model_hash
 from ..vessel import options_for_model, prepare_log, read_log
@@ -52,8 +52,8 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     model = load_model(args.model)
     prep = prepare_log(read_log(args.demos, columns(args)), options_for_model(model))
-    if args.starts < 1:
-        raise UsageError(f"--starts must be >= 1, got {args.starts}")
+    if not 1 <= args.starts <= MAX_STARTS:
+        raise UsageError(f"--starts must be within 1..{MAX_STARTS}, got {args.starts}")
     report = evaluation(model, prep.demos, args.starts, prep.local_frame is not None)
     if args.json:
         out.write(json.dumps(report, indent=1) + "\n")

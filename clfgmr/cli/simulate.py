@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from typing import Any, TextIO
 
 import numpy as np
@@ -70,12 +71,14 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         # where Sontag's term switches on (measured on LASA CShape; see docs/benchmarks.md)
         period = data_period(model)
         dt = 2.0 * period if period else 0.5
-    if dt <= 0:
-        raise UsageError(f"--dt must be > 0, got {dt}")
+    if not dt > 0 or not math.isfinite(dt):
+        raise UsageError(f"--dt must be a number > 0, got {dt:g}")
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UsageError(f"--duration must be a number > 0, got {args.duration:g}")
     try:
         runs = []
         for label, x0, demo_duration in starts:
-            duration = args.duration or (2.0 * demo_duration if demo_duration else None)
+            duration = args.duration if args.duration is not None else (2.0 * demo_duration if demo_duration else None)
             if duration is None:
                 raise UsageError("--duration is needed with --start/--start-xy")
             runs.append(simulate(model, x0, duration, dt, dist, tolerance=args.tolerance, label=label))

@@ -12,7 +12,7 @@ import numpy as np
 
 from .._typing import FloatArray
 from ..demos import Demonstrations
-from ..errors import FitError, FitWarning
+from ..errors import FitError, FitWarning, UsageError
 from ..gmr import RegressionGMM
 from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _nlp
@@ -56,6 +56,9 @@ def fit(
 
     Raises
     ------
+    UsageError
+        More Gaussians than the samples support (``n_gaussians * (1 + 2d + d(2d + 1))`` samples
+        are needed).
     FitError
         Ipopt failed (``err.status`` holds its status).
     """
@@ -66,6 +69,10 @@ def fit(
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be a Demonstrations, got {type(demos).__name__}")
 
+    per_gaussian = 1 + 2 * demos.n_dims + demos.n_dims * (2 * demos.n_dims + 1)  # prior, mean, covariance of [x, v]
+    if demos.n_samples < options.n_gaussians * per_gaussian:
+        raise UsageError(f"{demos.n_samples} samples cannot support {options.n_gaussians} Gaussians (each has "
+                         f"{per_gaussian} parameters in {demos.n_dims}-D: at most {demos.n_samples // per_gaussian})")
     start = time.perf_counter()
     warm = warm_start(demos, options.n_gaussians, options.random_state)
     xs, vs = warm.x, warm.v

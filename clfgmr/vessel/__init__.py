@@ -11,7 +11,7 @@ fit defaults per state (paper section 4).
 from ..state import STATE_KINDS
 from .defaults import ARRIVAL_TOLERANCE_M, STATE_DEFAULTS, fit_log, fit_options_for, missed_arrivals
 from .geo import GeoError, LocalFrame, utm_crs_for
-from .log import MIN_LOG_SAMPLES, LogColumns, LogTrack, VesselLog, read_log
+from .log import MIN_LOG_SAMPLES, LogColumns, LogLimits, LogTrack, VesselLog, read_log
 from .poses import local_frame, needs_heading, start_state, trajectory_table
 from .prep import PreparedLog, PrepOptions, data_period, options_for_model, prepare_log
 
@@ -27,6 +27,7 @@ __all__ = [
     "utm_crs_for",
     "MIN_LOG_SAMPLES",
     "LogColumns",
+    "LogLimits",
     "LogTrack",
     "VesselLog",
     "read_log",

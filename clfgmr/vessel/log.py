@@ -21,11 +21,32 @@ import numpy as np
 from .._typing import FloatArray, IntArray
 from ..errors import InputFileError
 
-__all__ = ["LogColumns", "LogTrack", "VesselLog", "read_log", "MIN_LOG_SAMPLES", "InputFileError"]
+__all__ = ["LogColumns", "LogLimits", "LogTrack", "VesselLog", "read_log", "MIN_LOG_SAMPLES", "InputFileError"]
 
 
 #: Fewest samples a demo in a log may have (read, and after resampling).
 MIN_LOG_SAMPLES = 10
+
+
+@dataclass(frozen=True)
+class LogLimits:
+    """Sanity limits of a log, checked before (or while) reading it; each is overridable.
+
+    The defaults take a day of 10 Hz logging with room to spare (864 000 rows, ~50 MB) and
+    refuse what no GNSS box writes: ``max_bytes`` per file, ``max_rows`` per file,
+    ``max_line`` characters per line, ``max_field`` characters per field, ``max_abs_time``
+    seconds (Unix times of this century are ~2e9), ``max_abs_xy`` metres for x/y logs (UTM
+    northings are below 1e7), ``max_gap`` seconds between consecutive samples of one demo
+    (interpolating across a longer gap would invent the track).
+    """
+
+    max_bytes: int = 512 * 2**20
+    max_rows: int = 5_000_000
+    max_line: int = 4096
+    max_field: int = 256
+    max_abs_time: float = 1e10
+    max_abs_xy: float = 2e7
+    max_gap: float = 300.0
 
 
 @dataclass(frozen=True)
@@ -89,12 +110,16 @@ def _closest(name: str, options: Sequence[str]) -> str:
     return f" (did you mean {match[0]!r}?)" if match else ""
 
 
-def _read_one(path: Path, columns: LogColumns) -> tuple[list[LogTrack], str]:
+def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[LogTrack], str]:
     if not path.exists():
         raise InputFileError(f"{path}: no such file")
     if path.is_dir():
         raise InputFileError(f"{path}: is a directory, not a CSV file")
     try:
+        size = path.stat().st_size
+        if size > limits.max_bytes:
+            raise InputFileError(f"{path}: {size} bytes, more than the {limits.max_bytes} a log may have "
+                                 f"(LogLimits.max_bytes)")
         raw = path.read_bytes()
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
@@ -102,7 +127,22 @@ def _read_one(path: Path, columns: LogColumns) -> tuple[list[LogTrack], str]:
     except OSError as err:
         raise InputFileError(f"{path}: cannot read ({err.strerror})") from err
     digest = hashlib.sha256(raw).hexdigest()
-    rows = list(csv.reader(text.splitlines()))
+    text_lines = text.splitlines()
+    if len(text_lines) > limits.max_rows + 1:
+        raise InputFileError(f"{path}: {len(text_lines)} lines, more than the {limits.max_rows} rows a log may have "
+                             f"(LogLimits.max_rows)")
+    long = next((i for i, ln in enumerate(text_lines) if len(ln) > limits.max_line), None)
+    if long is not None:
+        raise InputFileError(f"{path}: line {long + 1}: {len(text_lines[long])} characters, more than the "
+                             f"{limits.max_line} a log line may have (LogLimits.max_line)")
+    if "\x00" in text:
+        line = text[: text.index("\x00")].count("\n") + 1
+        raise InputFileError(f"{path}: line {line}: a NUL character (binary data in a text log)")
+    reader = csv.reader(text_lines)
+    try:
+        rows = list(reader)
+    except csv.Error as err:
+        raise InputFileError(f"{path}: line {reader.line_num}: not valid CSV ({err})") from err
     numbered = [(i + 1, r) for i, r in enumerate(rows) if any(cell.strip() for cell in r)]
     if not numbered:
         raise InputFileError(f"{path}: the file is empty (a header line and data rows are needed)")
@@ -144,6 +184,11 @@ def _read_one(path: Path, columns: LogColumns) -> tuple[list[LogTrack], str]:
         numeric.append((i_h, columns.heading))
 
     groups: dict[str, list[tuple[int, list[float]]]] = {}
+    for line, row in [(header_line, header), *data]:
+        wide = next((j for j, cell in enumerate(row) if len(cell) > limits.max_field), None)
+        if wide is not None:
+            raise InputFileError(f"{path}: line {line}, field {wide + 1}: {len(row[wide])} characters, more than the "
+                                 f"{limits.max_field} a field may have (LogLimits.max_field)")
     for line, row in data:
         if len(row) != len(header):
             raise InputFileError(f"{path}: line {line}: {len(row)} fields, the header has {len(header)}")
@@ -157,6 +202,14 @@ def _read_one(path: Path, columns: LogColumns) -> tuple[list[LogTrack], str]:
             if not math.isfinite(value):
                 raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a finite number")
             values.append(value)
+        if abs(values[0]) > limits.max_abs_time:
+            raise InputFileError(f"{path}: line {line}, column {columns.t!r}: time {values[0]:g} s is beyond "
+                                 f"+-{limits.max_abs_time:g} s (LogLimits.max_abs_time)")
+        if not geodetic:
+            for j, name in ((1, columns.x), (2, columns.y)):
+                if abs(values[j]) > limits.max_abs_xy:
+                    raise InputFileError(f"{path}: line {line}, column {name!r}: {values[j]:g} m is beyond "
+                                         f"+-{limits.max_abs_xy:g} m (LogLimits.max_abs_xy): not a position in metres")
         if geodetic:
             if not -90.0 <= values[1] <= 90.0:
                 raise InputFileError(f"{path}: line {line}, column {columns.lat!r}: latitude {values[1]!r} is outside [-90, 90]")
@@ -177,8 +230,14 @@ def _read_one(path: Path, columns: LogColumns) -> tuple[list[LogTrack], str]:
         if np.any(steps <= 0):
             k = int(np.argmax(steps <= 0)) + 1
             what = "repeats" if steps[k - 1] == 0 else "goes backwards from"
-            raise InputFileError(f"{path}: line {lines[k]}, column {columns.t!r}: demo {label!r}: time {t[k]!r} {what} "
-                             f"{t[k - 1]!r} (line {lines[k - 1]}); a demo's rows must be in increasing time order")
+            raise InputFileError(f"{path}: line {lines[k]}, column {columns.t!r}: demo {label!r}: time {float(t[k])!r} "
+                                 f"{what} {float(t[k - 1])!r} (line {lines[k - 1]}); a demo's rows must be in "
+                                 f"increasing time order")
+        if steps.size and float(np.max(steps)) > limits.max_gap:
+            k = int(np.argmax(steps)) + 1
+            raise InputFileError(f"{path}: lines {lines[k - 1]}-{lines[k]}, column {columns.t!r}: demo {label!r}: a gap of "
+                                 f"{float(steps[k - 1]):g} s between samples, more than {limits.max_gap:g} s "
+                                 f"(LogLimits.max_gap); split the demo there or fill the gap")
         if t.size < MIN_LOG_SAMPLES:
             raise InputFileError(f"{who}: {t.size} samples (lines {lines[0]}-{lines[-1]}); at least {MIN_LOG_SAMPLES} are needed")
         a, b = arr[:, 1], arr[:, 2]
@@ -224,8 +283,10 @@ def _check_heading_degrees(path: Path, label: str, column: str, lines: IntArray,
         )
 
 
-def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None = None) -> VesselLog:
-    """Read one or more CSV logs (see docs/usage.md for the format) and validate them.
+def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None = None,
+             limits: LogLimits | None = None) -> VesselLog:
+    """Read one or more CSV logs (see docs/usage.md for the format) and validate them against
+    ``limits`` (:class:`LogLimits`, defaults that take a day of 10 Hz logging).
 
     Raises
     ------
@@ -233,6 +294,7 @@ def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None
         With one line naming the file, the line/column and what is wrong.
     """
     columns = columns or LogColumns()
+    limits = limits or LogLimits()
     if not paths:
         raise InputFileError("no input file given")
     tracks: list[LogTrack] = []
@@ -240,7 +302,7 @@ def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None
     seen: dict[str, str] = {}
     for p in paths:
         path = Path(p)
-        file_tracks, digest = _read_one(path, columns)
+        file_tracks, digest = _read_one(path, columns, limits)
         sources.append((str(path), digest))
         for tr in file_tracks:
             if tracks and tr.geodetic != tracks[0].geodetic:

@@ -119,6 +119,12 @@ class PreparedLog:
         }
 
 
+#: Most samples one demo may have after resampling (a day at 50 Hz).
+MAX_RESAMPLED = 5_000_000
+#: A target farther than this from every sample of the demos is refused (metres).
+MAX_TARGET_OFFSET_M = 10_000.0
+
+
 def _odd_window(window_s: float, dt: float, n: int) -> int:
     w = int(round(window_s / dt))
     w = max(5, w | 1)
@@ -153,8 +159,8 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
     if use_heading and not log.has_heading:
         raise InputFileError(f"{log.tracks[0].source}: state {opts.state!r} needs a heading column; the log has none")
     if opts.target_latlon is not None and not log.geodetic:
-        raise InputFileError(f"{log.tracks[0].source}: a lat/lon target needs a lat/lon log; give the target in x/y "
-                             "for x/y logs")
+        raise InputFileError(f"{log.tracks[0].source}: the target is in lat/lon (given with --target, or the "
+                             "model's frame) but this log has x/y positions; give the target in x/y or use a lat/lon log")
     if opts.crs is not None and not log.geodetic:
         raise InputFileError(f"{log.tracks[0].source}: a CRS applies to lat/lon logs only")
     for tgt in (opts.target_latlon, opts.target_xy):
@@ -191,6 +197,10 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
     smoothed = []
     windows = []
     for tr, pos, heading in tracks_abs:
+        n_resampled = (float(tr.t[-1]) - float(tr.t[0])) / dt + 1
+        if n_resampled > MAX_RESAMPLED:
+            raise InputFileError(f"{tr.source}: demo {tr.label!r}: {n_resampled:.3g} samples at dt={dt:g} s over its "
+                                 f"{tr.t[-1] - tr.t[0]:g} s, more than {MAX_RESAMPLED}; use a larger dt")
         t_u = np.arange(tr.t[0], tr.t[-1] + 1e-9 * dt, dt)
         if t_u.size < MIN_LOG_SAMPLES:
             raise InputFileError(f"{tr.source}: demo {tr.label!r}: only {t_u.size} samples at dt={dt:g} s "
@@ -221,6 +231,11 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
             target_heading_true = float(opts.target_xy[2])
     else:
         target_xy = (float(ends[:, 0].mean()), float(ends[:, 1].mean()))
+    every = np.vstack([value[:, :2] for _, _, value, _ in smoothed])
+    nearest = float(np.min(np.hypot(every[:, 0] - target_xy[0], every[:, 1] - target_xy[1])))
+    if not nearest <= MAX_TARGET_OFFSET_M:
+        raise InputFileError(f"the target is {nearest:.4g} m from the nearest sample of the demos (more than "
+                             f"{MAX_TARGET_OFFSET_M:g} m): check its coordinates and frame")
     frame: LocalFrame | None = None
     if frame0 is not None:
         frame = LocalFrame.at_xy(frame0.crs, target_xy[0], target_xy[1])
