@@ -212,8 +212,9 @@ def main_c(prefix: str) -> str:
  * Input: one state per line, {prefix}_NX numbers separated by spaces or commas
  * (lines starting with '#' and blank lines are skipped).
  * Output: one line per state, the {prefix}_NX components of {prefix}_velocity(x) and V(x),
- * printed with 17 significant digits. A bad line is reported on stderr (with its line number)
- * and the program exits with status 1 at the end.
+ * printed with 17 significant digits. A bad line (or one longer than 4095 characters, which
+ * is skipped whole) is reported on stderr with its line number and the program exits with
+ * status 1 at the end.
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -229,7 +230,15 @@ int main(void)
         double x[{prefix}_NX], v[{prefix}_NX], V;
         char *p = line, *end;
         int i, status;
+        size_t len = strlen(line);
         ++lineno;
+        if (len == sizeof line - 1 && line[len - 1] != '\\n' && !feof(stdin)) {{
+            int c;
+            while ((c = getchar()) != EOF && c != '\\n') {{}}  /* drop the rest of the line */
+            fprintf(stderr, "line %ld: longer than %d characters\\n", lineno, (int)(sizeof line - 1));
+            failed = 1;
+            continue;
+        }}
         while (*p == ' ' || *p == '\\t') ++p;
         if (*p == '#' || *p == '\\n' || *p == '\\r' || *p == '\\0') continue;
         for (i = 0; i < {prefix}_NX; ++i) {{

@@ -29,10 +29,10 @@ def check_writable(path: str | os.PathLike[str], force: bool) -> Path:
     """Check, before any work, that ``path`` may be written: it must not exist unless
     ``force``, must not be a directory, and its folder must exist and take a new file."""
     p = Path(path)
-    if p.exists() and not force:
-        raise OutputExistsError(f"{p}: already exists", [str(p)])
     if p.is_dir():
         raise UsageError(f"{p}: is a directory")
+    if p.exists() and not force:
+        raise OutputExistsError(f"{p}: already exists", [str(p)])
     if not p.parent.exists():
         raise UsageError(f"{p}: directory {p.parent} does not exist")
     if not p.parent.is_dir():

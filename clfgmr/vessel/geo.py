@@ -166,8 +166,11 @@ def _transformer(crs: str, inverse: bool) -> Any:
 def _forward(crs: str, lat: FloatArray, lon: FloatArray) -> tuple[FloatArray, FloatArray]:
     east, north = _transformer(crs, False).transform(lon, lat)
     east, north = np.asarray(east, dtype=float), np.asarray(north, dtype=float)
-    if not (np.all(np.isfinite(east)) and np.all(np.isfinite(north))):
-        raise GeoError(f"coordinates cannot be projected to {crs} (outside its domain?)")
+    bad = ~(np.isfinite(east) & np.isfinite(north))
+    if np.any(bad):
+        i = int(np.argmax(bad.reshape(-1)))
+        raise GeoError(f"coordinates (lat {float(np.ravel(lat)[i]):g}, lon {float(np.ravel(lon)[i]):g}) cannot be "
+                       f"projected to {crs} (outside its domain?)")
     return east, north
 
 

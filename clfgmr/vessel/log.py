@@ -264,12 +264,22 @@ def _check_heading_degrees(path: Path, label: str, column: str, lines: IntArray,
     with the course over ground where the vessel moves (heading ~ course within the drift angle)."""
     if np.max(np.abs(heading)) > 2 * math.pi + 1e-9:
         return  # values beyond 2 pi cannot be radians of a compass heading
-    de, dn = np.gradient(east, t), np.gradient(north, t)
-    speed = np.hypot(de, dn)
-    moving = speed > max(0.2, 0.3 * float(np.median(speed)))
+    # course over ground from the displacement over ~3 s (GNSS noise makes a sample-to-sample
+    # course meaningless at 10 Hz), compared with the heading at the middle of each span
+    lag = max(1, int(round(3.0 / max(float(np.median(np.diff(t))), 1e-9))))
+    if t.size <= lag + 5:
+        return
+    de, dn, dt = east[lag:] - east[:-lag], north[lag:] - north[:-lag], t[lag:] - t[:-lag]
+    speed = np.hypot(de, dn) / dt
+    moving = np.zeros(t.size, dtype=bool)
+    middle = np.arange(t.size - lag) + lag // 2
+    fast = speed > max(0.2, 0.3 * float(np.median(speed)))
+    moving[middle[fast]] = True
     if np.count_nonzero(moving) < 5:
         return  # too little motion to compare the heading with a course
-    course = np.arctan2(de[moving], dn[moving])  # clockwise from north
+    course = np.full(t.size, np.nan)
+    course[middle] = np.arctan2(de, dn)  # clockwise from north
+    course = course[moving]
 
     def mismatch(h: FloatArray) -> float:
         return float(np.degrees(np.mean(np.abs(np.angle(np.exp(1j * (h[moving] - course)))))))

@@ -54,6 +54,8 @@ def start_state(model: GuidanceModel, values: Sequence[float], *, geodetic: bool
     if geodetic:
         if geo is None:
             raise UsageError("a lat/lon start needs a model fitted on a lat/lon log; give the start in x/y")
+        if not (-90.0 <= values[0] <= 90.0 and -180.0 <= values[1] <= 180.0):
+            raise UsageError(f"start latitude {values[0]:g}, longitude {values[1]:g}: outside [-90, 90] x [-180, 180]")
         xy: FloatArray = geo.to_local(np.array([values[0]]), np.array([values[1]]))[0]
     elif state.frame is not None:
         xy = np.array([values[0] - state.frame.target.east, values[1] - state.frame.target.north])
