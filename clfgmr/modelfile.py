@@ -8,6 +8,8 @@ Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s)
       "format": "clfgmr-model",
       "schema_version": 1,
       "sha256": "<hex digest of the canonical JSON of 'model'>",
+      "model_sha256": "<the same without the fit's wall times: model_hash()>",   # optional
+      "signature": {"algorithm": "HMAC-SHA256", "value": "<hex>"},            # optional
       "model": {
         "n_dims": d, "n_gaussians": K, "n_asym": L, "rho0": ...,
         "scaling": {"position_scale": [d], "time_scale": c},
@@ -21,16 +23,24 @@ Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s)
 The state description (:class:`clfgmr.state.StateSpace`) is stored inside ``metadata`` under
 ``state`` (the kind), ``state_names``, ``state_units`` and ``frame``; the fit record's stages
 as ``{stage, f, status, iterations, time}``. The canonical JSON (sorted keys, no spaces) is what
-the hash covers: it identifies a model file's content exactly (integrity against accidents, not
-authenticity).
+the hashes cover. ``sha256`` identifies a file's content exactly; ``model_sha256``
+(:func:`model_hash`) leaves out the wall times, so identical refits share it. Both are unkeyed:
+integrity against accidents, **not authenticity** (whoever edits a file can recompute them).
+For authenticity, sign with a secret key (``save_model(..., key=)``, ``clfgmr fit --key-file``
+or ``clfgmr sign``): ``signature`` is an HMAC-SHA256 of the content under the key, and
+``load_model(..., key=, require_signature=True)`` (``--require-signature``) refuses a file that is
+unsigned or was changed without the key. Files without the optional fields (older clfgmr)
+load as before.
 
-Loading checks the hash (a tampered or truncated file is refused), every shape, finiteness,
-symmetry and positive definiteness, and never imports or evaluates anything named in the file.
+Loading checks the hashes (a tampered or truncated file is refused), every shape, finiteness,
+symmetry and positive definiteness, types of every field, and never imports or evaluates
+anything named in the file; any malformed content is a :class:`~clfgmr.errors.ModelFileError`.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import math
 import os
@@ -42,12 +52,13 @@ import numpy as np
 from ._files import atomic_write, jsonable
 from ._typing import FloatArray
 from .demos import Scaling
-from .errors import ModelFileError
+from .errors import ModelFileError, UsageError
 from .gmr import GMMParameters
 from .model import STATE_KEYS, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .state import Frame, StateSpace
 
-__all__ = ["save_model", "load_model", "model_hash", "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
+__all__ = ["save_model", "load_model", "model_hash", "read_key", "sign_model_file", "SIGNATURE_ALGORITHM",
+           "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
 
 #: Written for models with a decay rate or a speed envelope (``"decay_rate"``, ``"envelope"``
 #: under ``"model"``); models without them are written as version 1, which every clfgmr reads.
@@ -195,24 +206,79 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
     return out
 
 
+#: The keyed signature's algorithm (the only one).
+SIGNATURE_ALGORITHM = "HMAC-SHA256"
+#: Shortest signing key accepted (bytes).
+MIN_KEY_BYTES = 16
+
+
+def _identity(content: dict[str, Any]) -> dict[str, Any]:
+    """The content without what varies between identical fits (the fit's wall times)."""
+    out = dict(content)
+    result = out.get("fit_result")
+    if isinstance(result, dict):
+        result = {k: v for k, v in result.items() if k != "wall_time"}
+        if isinstance(result.get("stages"), list):
+            result["stages"] = [{k: v for k, v in s.items() if k != "time"} if isinstance(s, dict) else s
+                                for s in result["stages"]]
+        out["fit_result"] = result
+    return out
+
+
+def _identity_hash(content: dict[str, Any]) -> str:
+    return hashlib.sha256(_canonical(_identity(content))).hexdigest()
+
+
 def model_hash(model: GuidanceModel) -> str:
-    """sha256 hex digest of the model's canonical content (the hash stored in its file)."""
-    return hashlib.sha256(_canonical(_content(model))).hexdigest()
+    """The model's identity: sha256 of its canonical content without the fit's wall times
+    (parameters, scaling, state description and frame, fit options and record, metadata), so
+    that identical refits have identical hashes. Stored in the file as ``model_sha256`` and in
+    the C export. Integrity against accidents, not authenticity: see :func:`save_model`'s
+    ``key`` for a keyed signature."""
+    return _identity_hash(_content(model))
 
 
-def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: bool = False) -> Path:
+def _signature(key: bytes, content: dict[str, Any]) -> str:
+    return hmac.new(key, _canonical(content), hashlib.sha256).hexdigest()
+
+
+def read_key(path: str | os.PathLike[str]) -> bytes:
+    """A signing key from a file (its bytes, surrounding whitespace stripped; at least
+    ``MIN_KEY_BYTES``). Raises :class:`~clfgmr.errors.UsageError`."""
+    p = Path(path)
+    try:
+        key = p.read_bytes().strip()
+    except OSError as err:
+        raise UsageError(f"{p}: cannot read the key file ({err.strerror or err})") from err
+    if len(key) < MIN_KEY_BYTES:
+        raise UsageError(f"{p}: a signing key needs at least {MIN_KEY_BYTES} bytes, the file has {len(key)}")
+    return key
+
+
+def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: bool = False,
+               key: bytes | None = None) -> Path:
     """Write ``model`` to ``path`` as JSON; refuse to overwrite unless ``force``.
 
     The file is written to a temporary name beside ``path`` and renamed, so a crash never leaves
     a half-written model behind. Raises ``ValueError`` (writing nothing) for non-finite content.
+
+    The file carries two unkeyed hashes (``sha256`` of the whole content: the file is intact;
+    ``model_sha256``: :func:`model_hash`), which anyone who edits the file can recompute. With
+    ``key`` (bytes, see :func:`read_key`) it also carries ``signature``, an HMAC-SHA256 of the
+    content under that key, which :func:`load_model` verifies when given the key.
     """
     content = _content(model)
-    doc = {
+    doc: dict[str, Any] = {
         "format": FORMAT,
         "schema_version": _version_of(content),
         "sha256": hashlib.sha256(_canonical(content)).hexdigest(),
+        "model_sha256": _identity_hash(content),
         "model": content,
     }
+    if key is not None:
+        if len(key) < MIN_KEY_BYTES:
+            raise UsageError(f"a signing key needs at least {MIN_KEY_BYTES} bytes, got {len(key)}")
+        doc["signature"] = {"algorithm": SIGNATURE_ALGORITHM, "value": _signature(key, content)}
     return atomic_write(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
 
 
@@ -278,15 +344,23 @@ def _size(content: dict[str, Any], key: str, where: str) -> int:
     return value
 
 
-def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
+def load_model(path: str | os.PathLike[str], *, key: bytes | None = None,
+               require_signature: bool = False) -> GuidanceModel:
     """Read and validate a model file written by :func:`save_model`.
+
+    With ``key``, a signed file's signature is verified (a file without one still loads unless
+    ``require_signature``); ``require_signature`` refuses a file that is not signed with ``key``.
 
     Raises
     ------
     ModelFileError
         With the file name and the reason; for any malformed content (it is the only
-        exception this raises for a file's content).
+        exception this raises for a file's content), and for a missing or wrong signature.
+    UsageError
+        ``require_signature`` without a key.
     """
+    if require_signature and key is None:
+        raise UsageError("a signature can only be required with a key")
     p = Path(path)
     try:
         if p.is_file() and p.stat().st_size > MAX_MODEL_BYTES:
@@ -314,6 +388,9 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
     digest = hashlib.sha256(_canonical(content)).hexdigest()
     if doc.get("sha256") != digest:
         raise ModelFileError(f"{p}: content hash mismatch: the file was modified or corrupted after it was saved")
+    if "model_sha256" in doc and doc["model_sha256"] != _identity_hash(content):
+        raise ModelFileError(f"{p}: model hash mismatch: the file was modified or corrupted after it was saved")
+    _check_signature(doc, content, key, require_signature, str(p))
 
     where = str(p)
     try:
@@ -322,6 +399,33 @@ def load_model(path: str | os.PathLike[str]) -> GuidanceModel:
         raise
     except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, np.linalg.LinAlgError) as err:
         raise ModelFileError(f"{where}: invalid model: {err}"[:400]) from err
+
+
+def sign_model_file(source: str | os.PathLike[str], target: str | os.PathLike[str], key: bytes, *,
+                    force: bool = False) -> Path:
+    """Write a signed copy of the model file ``source`` to ``target`` (the content is kept byte
+    for byte in meaning: only ``signature`` is added or replaced). ``source`` is fully validated
+    first (an existing signature is not checked: signing asserts the content, whoever made it)."""
+    if len(key) < MIN_KEY_BYTES:
+        raise UsageError(f"a signing key needs at least {MIN_KEY_BYTES} bytes, got {len(key)}")
+    load_model(source)
+    doc = _parse_json(Path(source).read_text(encoding="utf-8"), str(source))
+    doc["signature"] = {"algorithm": SIGNATURE_ALGORITHM, "value": _signature(key, doc["model"])}
+    return atomic_write(target, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
+
+
+def _check_signature(doc: dict[str, Any], content: dict[str, Any], key: bytes | None, required: bool,
+                     where: str) -> None:
+    sig = doc.get("signature")
+    if sig is None:
+        if required:
+            raise ModelFileError(f"{where}: the file is not signed, and a signature is required")
+        return
+    if not (isinstance(sig, dict) and sig.get("algorithm") == SIGNATURE_ALGORITHM and isinstance(sig.get("value"), str)):
+        raise ModelFileError(f"{where}: 'signature' must be {{\"algorithm\": \"{SIGNATURE_ALGORITHM}\", \"value\": hex}}")
+    if key is not None and not hmac.compare_digest(sig["value"], _signature(key, content)):
+        raise ModelFileError(f"{where}: the signature does not match this key: the file was changed by someone "
+                             "without the key, or it was signed with another key")
 
 
 def _model_from_content(content: dict[str, Any], version: int, where: str) -> GuidanceModel:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import casadi as ca
@@ -9,8 +10,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from clfgmr import ModelFileError, load_model, model_hash, save_model
+from clfgmr import ModelFileError, fit, load_model, model_hash, save_model
 from problems import toy
+
+from helpers import quick_options
 
 
 def test_linear_model_closed_form():
@@ -134,8 +137,11 @@ def test_save_refuses_to_overwrite(planted_fit, tmp_path):
 def _rehash(doc):
     import hashlib
 
+    from clfgmr.modelfile import _identity_hash
+
     canonical = json.dumps(doc["model"], sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
     doc["sha256"] = hashlib.sha256(canonical).hexdigest()
+    doc["model_sha256"] = _identity_hash(doc["model"])  # as anyone who edits a file can
     return doc
 
 
@@ -250,3 +256,81 @@ def test_state_keys_in_metadata_are_refused_and_layouts_checked():
         StateSpace(2, names=("a", "b", "c"))
     polar = StateSpace.of_kind("polar")
     assert polar.plane is None and polar.radial == 0 and polar.heading == 1
+
+
+def test_identical_refits_share_the_model_hash(tmp_path):
+    """model_hash leaves out the wall times: two fits of the same data and seed are one model."""
+    import warnings
+
+    demos = toy.planted_demos()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a, b = (fit(demos, quick_options(n_gaussians=3, max_iter=20)) for _ in range(2))
+    assert a.fit_result.wall_time != b.fit_result.wall_time
+    assert model_hash(a) == model_hash(b)
+    assert model_hash(a) != model_hash(dataclasses.replace(a, rho0=0.2))
+    save_model(a, tmp_path / "a.json")
+    doc = json.loads((tmp_path / "a.json").read_text())
+    assert doc["model_sha256"] == model_hash(a) == model_hash(load_model(tmp_path / "a.json"))
+
+
+def test_signed_files_verify_and_tampering_with_recomputed_hashes_is_caught(planted_fit, tmp_path):
+    import hashlib
+
+    from clfgmr.modelfile import _canonical, _identity_hash, sign_model_file
+
+    model = planted_fit[1]
+    key, other = b"k" * 32, b"o" * 32
+    save_model(model, tmp_path / "s.json", key=key)
+    assert model_hash(load_model(tmp_path / "s.json", key=key, require_signature=True)) == model_hash(model)
+    load_model(tmp_path / "s.json")  # without a key the hashes are checked, the signature is not
+    with pytest.raises(ModelFileError, match="signature does not match"):
+        load_model(tmp_path / "s.json", key=other)
+    # whoever edits the content can recompute both hashes, not the signature
+    doc = json.loads((tmp_path / "s.json").read_text())
+    doc["model"]["rho0"] = 0.2
+    doc["sha256"] = hashlib.sha256(_canonical(doc["model"])).hexdigest()
+    doc["model_sha256"] = _identity_hash(doc["model"])
+    (tmp_path / "t.json").write_text(json.dumps(doc))
+    assert load_model(tmp_path / "t.json").rho0 == 0.2
+    with pytest.raises(ModelFileError, match="signature does not match"):
+        load_model(tmp_path / "t.json", key=key)
+    # unsigned: loads, unless a signature is required
+    save_model(model, tmp_path / "u.json")
+    load_model(tmp_path / "u.json", key=key)
+    with pytest.raises(ModelFileError, match="not signed"):
+        load_model(tmp_path / "u.json", key=key, require_signature=True)
+    with pytest.raises(ValueError, match="with a key"):
+        load_model(tmp_path / "u.json", require_signature=True)
+    # signing an existing file keeps its content; a wrong model hash is refused
+    sign_model_file(tmp_path / "u.json", tmp_path / "v.json", other)
+    assert json.loads((tmp_path / "v.json").read_text())["model"] == json.loads((tmp_path / "u.json").read_text())["model"]
+    load_model(tmp_path / "v.json", key=other, require_signature=True)
+    doc = json.loads((tmp_path / "u.json").read_text())
+    doc["model_sha256"] = "0" * 64
+    (tmp_path / "w.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match="model hash mismatch"):
+        load_model(tmp_path / "w.json")
+    # a file of an older clfgmr (no model_sha256, no signature) still loads
+    del doc["model_sha256"]
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    assert model_hash(load_model(tmp_path / "old.json")) == model_hash(model)
+
+
+def test_cli_signs_and_requires_signatures(planted_fit, tmp_path, monkeypatch):
+    import io
+
+    from clfgmr.cli import main
+
+    def run(*argv):
+        err = io.StringIO()
+        return main(list(argv), stdout=io.StringIO(), stderr=err), err.getvalue()
+
+    save_model(planted_fit[1], tmp_path / "m.json")
+    (tmp_path / "key").write_bytes(b"0123456789abcdef0123456789abcdef\n")
+    assert run("sign", str(tmp_path / "m.json"), "-o", str(tmp_path / "s.json"), "--key-file", str(tmp_path / "key"))[0] == 0
+    code, err = run("export-c", str(tmp_path / "m.json"), "-o", str(tmp_path / "c"), "--require-signature",
+                    "--key-file", str(tmp_path / "key"))
+    assert code == 2 and "not signed" in err and not (tmp_path / "c").exists()
+    monkeypatch.setenv("CLFGMR_KEY_FILE", str(tmp_path / "key"))
+    assert run("export-c", str(tmp_path / "s.json"), "-o", str(tmp_path / "c"), "--require-signature", "--quiet")[0] == 0

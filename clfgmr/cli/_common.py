@@ -5,16 +5,19 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from typing import Any, NoReturn, TextIO
 
 from ..errors import ClfgmrError, FitError, OutputExistsError, UsageError
 from ..fit import FitProgress
+from ..model import GuidanceModel
+from ..modelfile import load_model, read_key
 from ..vessel import LogColumns
 
 __all__ = ["EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER", "Parser", "parents", "numbers", "interval", "columns",
-           "optional", "Progress", "exit_code", "error_message"]
+           "optional", "Progress", "exit_code", "error_message", "load", "key_from", "KEY_ENV"]
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
@@ -67,8 +70,38 @@ def _columns_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Environment variable naming the signing key file (instead of ``--key-file``).
+KEY_ENV = "CLFGMR_KEY_FILE"
+
+
+def _signature_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("model signature")
+    g.add_argument("--key-file", metavar="FILE", default=None,
+                   help=f"secret key to verify the model file's HMAC-SHA256 signature with (default: ${KEY_ENV})")
+    g.add_argument("--require-signature", action="store_true",
+                   help="refuse a model file that is not signed with the key")
+    return p
+
+
+def key_from(args: argparse.Namespace) -> bytes | None:
+    """The signing key of ``--key-file`` (or the file named by ``$CLFGMR_KEY_FILE``), or None."""
+    path = getattr(args, "key_file", None) or os.environ.get(KEY_ENV) or None
+    return None if path is None else read_key(path)
+
+
+def load(args: argparse.Namespace) -> GuidanceModel:
+    """``args.model`` loaded, its signature verified as the signature flags ask."""
+    key = key_from(args)
+    required = bool(getattr(args, "require_signature", False))
+    if required and key is None:
+        raise UsageError(f"--require-signature needs a key: --key-file FILE or ${KEY_ENV}")
+    return load_model(args.model, key=key, require_signature=required)
+
+
 #: Parent parsers of the shared flags (``argparse``'s ``parents=``).
 parents = {
+    "signature": _signature_parser(),
     "force": _flag_parser(("--force", "overwrite existing output files")),
     "quiet": _flag_parser(("--quiet", "print nothing but errors")),
     "json": _flag_parser(("--json", "print the result as JSON on stdout")),

@@ -11,16 +11,16 @@ from ..demos import Demonstrations
 from ..errors import UsageError
 from ..metrics import MAX_STARTS, convergence_from_random_starts, evaluate_demos
 from ..model import GuidanceModel
-from ..modelfile import load_model, model_hash
+from ..modelfile import model_hash
 from ..vessel import options_for_model, prepare_log, read_log
-from ._common import EXIT_OK, columns, parents
+from ._common import EXIT_OK, columns, load, parents
 
 __all__ = ["add", "run", "evaluation"]
 
 
 def add(sub: Any) -> None:
     p = sub.add_parser("evaluate", help="SEA, Vrms, DTW, final distances and random-start convergence",
-                       parents=[parents["json"], parents["columns"]])
+                       parents=[parents["json"], parents["columns"], parents["signature"]])
     p.add_argument("model", help="model file (JSON)")
     p.add_argument("demos", nargs="+", help="CSV log file(s) to evaluate on")
     p.add_argument("--starts", type=int, default=1000, help="random starts for the convergence check (default: 1000)")
@@ -50,7 +50,7 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
 
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    model = load_model(args.model)
+    model = load(args)
     prep = prepare_log(read_log(args.demos, columns(args)), options_for_model(model))
     if not 1 <= args.starts <= MAX_STARTS:
         raise UsageError(f"--starts must be within 1..{MAX_STARTS}, got {args.starts}")

@@ -6,15 +6,14 @@ import argparse
 from typing import Any, TextIO
 
 from ..codegen import export_c
-from ..modelfile import load_model
-from ._common import EXIT_OK, parents
+from ._common import EXIT_OK, load, parents
 
 __all__ = ["add", "run"]
 
 
 def add(sub: Any) -> None:
     p = sub.add_parser("export-c", help="write the model as standalone C with a manifest",
-                       parents=[parents["force"], parents["quiet"]])
+                       parents=[parents["force"], parents["quiet"], parents["signature"]])
     p.add_argument("model", help="model file (JSON)")
     p.add_argument("-o", "--output", required=True, help="directory")
     p.add_argument("--name", default="clfgmr_model", metavar="PREFIX", help="C prefix (default: clfgmr_model)")
@@ -22,7 +21,7 @@ def add(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    model = load_model(args.model)
+    model = load(args)
     result = export_c(model, args.output, prefix=args.name, force=args.force)
     if not args.quiet:
         out.write(f"C code for {args.name} written to {result.directory}:\n")

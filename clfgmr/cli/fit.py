@@ -17,7 +17,7 @@ from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
 from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, missed_arrivals, read_log
-from ._common import EXIT_OK, Progress, columns, numbers, optional, parents
+from ._common import EXIT_OK, KEY_ENV, Progress, columns, key_from, numbers, optional, parents
 
 __all__ = ["add", "run", "fit_and_save", "summary", "print_summary"]
 
@@ -28,6 +28,8 @@ def add(sub: Any) -> None:
                        parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
     p.add_argument("demos", nargs="+", help="CSV log file(s)")
     p.add_argument("-o", "--output", required=True, help="model file to write (JSON)")
+    p.add_argument("--key-file", metavar="FILE", default=None,
+                   help=f"sign the model file with this secret key (HMAC-SHA256; default: ${KEY_ENV} if set)")
     p.add_argument("--state", choices=STATE_KINDS, default="xy",
                    help="xy: east/north; xyh: + heading; polar: distance + heading (default: xy)")
     p.add_argument("--gaussians", type=int, default=None, metavar="K",
@@ -158,7 +160,7 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
 
 def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, output: Path, force: bool,
                  err: TextIO, show_progress: bool, quiet: bool,
-                 strict: bool = False) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
+                 strict: bool = False, key: bytes | None = None) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
     """Fit ``log``, check rollouts from the demo starts, save the model; returns (model,
     prepared log, summary). Warnings (e.g. large end-point corrections, rollouts that miss the
     berth) go into the summary and, unless ``quiet``, to ``err``: they do not stop the fit,
@@ -176,7 +178,7 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
     missed = missed_arrivals(prep.demos.labels, distances)
     if strict and missed:
         raise FitError("the model misses the berth: " + "; ".join(missed), "Missed_Berth")
-    save_model(model, output, force=force)
+    save_model(model, output, force=force, key=key)
     result = summary(model, prep, fit_opts, str(output), time.perf_counter() - t0, distances)
     result["warnings"] += [str(w.message) for w in caught] + missed
     if not quiet:
@@ -187,11 +189,13 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     check_writable(args.output, args.force)
+    key = key_from(args)
     prep_opts = _prep_options(args)
     fit_opts = _fit_options(args, prep_opts.state)
     log = read_log(args.demos, columns(args))
     _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
-                                show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict)
+                                show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict,
+                                key=key)
     if args.json:
         out.write(json.dumps(result, indent=1) + "\n")
     elif not args.quiet:

@@ -8,17 +8,16 @@ from typing import Any, TextIO
 
 from .._files import check_writable
 from ..errors import InputFileError, UsageError
-from ..modelfile import load_model
 from ..plot import FIGURE_KINDS, NEEDS_DEMOS, figure, save_figure
 from ..vessel import options_for_model, prepare_log, read_log
-from ._common import EXIT_OK, columns, parents
+from ._common import EXIT_OK, columns, load, parents
 
 __all__ = ["add", "run"]
 
 
 def add(sub: Any) -> None:
     p = sub.add_parser("plot", help="draw the field, control effort, SEA areas, ...",
-                       parents=[parents["force"], parents["quiet"], parents["columns"]])
+                       parents=[parents["force"], parents["quiet"], parents["columns"], parents["signature"]])
     p.add_argument("model", help="model file (JSON)")
     p.add_argument("--demos", nargs="+", default=None, help="CSV log file(s) to draw with the field")
     p.add_argument("--kind", choices=FIGURE_KINDS, default="overview", help="which figure (default: overview)")
@@ -32,7 +31,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         raise UsageError(f"{args.output}: use a .png, .svg or .pdf file name")
     if args.kind in NEEDS_DEMOS and not args.demos:
         raise UsageError(f"the {args.kind!r} figure needs demonstrations (--demos)")
-    model = load_model(args.model)
+    model = load(args)
     demos = None
     if args.demos:
         demos = prepare_log(read_log(args.demos, columns(args)), options_for_model(model)).demos

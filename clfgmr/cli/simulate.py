@@ -11,17 +11,16 @@ import numpy as np
 
 from .._files import check_writable, write_csv
 from ..errors import InputFileError, SimulationError, UsageError
-from ..modelfile import load_model
 from ..simulate import Disturbance, simulate
 from ..vessel import data_period, options_for_model, prepare_log, read_log, start_state, trajectory_table
-from ._common import EXIT_OK, columns, interval, numbers, parents
+from ._common import EXIT_OK, columns, interval, load, numbers, parents
 
 __all__ = ["add", "run"]
 
 
 def add(sub: Any) -> None:
     p = sub.add_parser("simulate", help="roll the closed loop out from starts, with currents and engine-off drift",
-                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
+                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"], parents["signature"]])
     p.add_argument("model", help="model file (JSON)")
     g = p.add_argument_group("starts (at least one)")
     g.add_argument("--start", metavar="LAT,LON[,HDG]", help="a start in degrees (true heading in degrees)")
@@ -45,7 +44,7 @@ def add(sub: Any) -> None:
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     check_writable(args.output, args.force)
-    model = load_model(args.model)
+    model = load(args)
     starts: list[tuple[str, np.ndarray, float | None]] = []
     if args.start:
         starts.append(("start", start_state(model, numbers(args.start, 2, 3, "--start"), geodetic=True), None))
