@@ -62,3 +62,14 @@ def test_bad_crs():
         LocalFrame.at("EPSG:99999999", 35.0, -5.0)
     with pytest.raises(GeoError, match="not a projected"):
         LocalFrame.at("EPSG:4326", 35.0, -5.0)
+
+
+def test_a_track_across_the_antimeridian_gets_its_own_utm_zone():
+    """Fiji-like data at +-180 deg: the arithmetic mean longitude (0 deg) would pick zone 31,
+    10 000 km away; the circular mean picks zone 60 (or 1), where the projection is sane."""
+    lat = np.full(4, -17.0)
+    crs = utm_crs_for(lat, [179.99, 179.995, -179.995, -179.99])
+    assert crs in ("EPSG:32760", "EPSG:32701")
+    frame = LocalFrame.at(crs, -17.0, 179.999)
+    e, n = frame.project(lat, np.array([179.99, 179.995, -179.995, -179.99]))
+    assert np.all(np.abs(np.diff(e)) < 1100) and np.ptp(e) < 2500  # 530 m and 1070 m apart, not a zone away

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from clfgmr import ModelFileError, load_model
 from clfgmr.cli import main
 from clfgmr.codegen import STRICT_CFLAGS, compile_c, export_c, find_c_compiler
-from clfgmr.modelfile import _canonical
+from clfgmr.modelfile import _canonical, _identity_hash
 
 HOSTILE = Path(__file__).resolve().parent / "hostile"
 LOGS, MODELS = HOSTILE / "logs", HOSTILE / "models"
@@ -52,6 +52,7 @@ LOG_CASES = {
     "heading_text": "'north' is not a number",
     "heading_radians": "looks like radians",
     "xy_1e308": "not a position in metres",
+    "latlon_swapped": "latitude and longitude look swapped",
     "no_position_columns": "no position columns",
     "both_position_kinds": "keep one pair",
     "duplicate_column": "appears twice",
@@ -210,6 +211,7 @@ def test_load_model_raises_only_model_file_errors(tmp_path, data):
     else:
         parent.append(data.draw(_JSON_VALUES))
     doc["sha256"] = hashlib.sha256(_canonical(doc["model"])).hexdigest()
+    doc["model_sha256"] = _identity_hash(doc["model"])
     text = json.dumps(doc)
     if data.draw(st.booleans()):
         text = text[: data.draw(st.integers(0, len(text)))]

@@ -162,3 +162,16 @@ def test_mixed_position_kinds_and_bad_flags(tmp_path):
     assert_bad(tmp_path, p, "heading", extra=("--state", "xyh", "--col-heading", "nothere"))
     code, _, err = run_cli("fit", str(p), "-o", str(tmp_path / "m.json"), "--state", "sideways")
     assert code == 2 and "invalid choice" in err
+
+
+def test_a_steady_heading_offset_is_a_warning_and_a_true_heading_is_not(tmp_path):
+    from clfgmr.data import example_path
+
+    lines = example_path("entry").read_text().splitlines()
+    rows = lines[1:400]
+    assert read_log([example_path("entry")]).warnings == ()
+    magnetic = [",".join([*r.split(",")[:4], f"{(float(r.split(',')[4]) + 35.0) % 360:.2f}"]) for r in rows]
+    log = read_log([write(tmp_path, "magnetic.csv", magnetic, header=lines[0])])
+    assert len(log.warnings) == 1 and "magnetic.csv" in log.warnings[0]
+    offset = int(log.warnings[0].split("steady ")[1].split(" deg")[0])
+    assert 25 <= offset <= 45  # 35 deg, plus or minus the drift angle of this stretch

@@ -39,7 +39,8 @@ def _utm_zone(lon: float) -> int:
 def utm_crs_for(lat: ArrayLike, lon: ArrayLike) -> str:
     """The projected CRS for data at these latitudes/longitudes (degrees), as ``"EPSG:nnnnn"``.
 
-    UTM zone of the mean longitude; ETRS89 / UTM (EPSG:258zz) when the data lie inside that CRS's
+    UTM zone of the mean longitude (on the circle: a track across +-180 deg is handled);
+    ETRS89 / UTM (EPSG:258zz) when the data lie inside that CRS's
     area of use (Europe, including Ceuta and Melilla), else WGS 84 / UTM north or south.
     """
     from pyproj.aoi import AreaOfInterest
@@ -49,9 +50,13 @@ def utm_crs_for(lat: ArrayLike, lon: ArrayLike) -> str:
     lon_a = np.asarray(lon, dtype=float).ravel()
     if lat_a.size == 0:
         raise GeoError("no coordinates to choose a CRS from")
-    zone = _utm_zone(float(np.mean(lon_a)))
+    # the mean longitude on the circle: a track across +-180 deg has its centre there, not at 0
+    centre = float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians(lon_a))))))
+    rel = (lon_a - centre + 180.0) % 360.0 - 180.0
+    zone = _utm_zone(centre)
     north = float(np.mean(lat_a)) >= 0
-    aoi = AreaOfInterest(float(lon_a.min()), float(lat_a.min()), float(lon_a.max()), float(lat_a.max()))
+    west, east = ((centre + float(rel.min()) + 180.0) % 360.0 - 180.0, (centre + float(rel.max()) + 180.0) % 360.0 - 180.0)
+    aoi = AreaOfInterest(west, float(lat_a.min()), east, float(lat_a.max()))
     if north:
         etrs = {c.code for c in query_utm_crs_info(datum_name="ETRS89", area_of_interest=aoi, contains=True)}
         if str(25800 + zone) in etrs:

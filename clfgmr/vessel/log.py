@@ -91,10 +91,12 @@ class LogTrack:
 
 @dataclass(frozen=True)
 class VesselLog:
-    """Every track of one or more log files, with the files' sha256 (provenance)."""
+    """Every track of one or more log files, with the files' sha256 (provenance) and warnings
+    about likely unit mistakes that are not errors (e.g. a steady heading offset)."""
 
     tracks: tuple[LogTrack, ...]
     sources: tuple[tuple[str, str], ...]
+    warnings: tuple[str, ...] = ()
 
     @property
     def geodetic(self) -> bool:
@@ -110,7 +112,7 @@ def _closest(name: str, options: Sequence[str]) -> str:
     return f" (did you mean {match[0]!r}?)" if match else ""
 
 
-def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[LogTrack], str]:
+def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[LogTrack], str, list[str]]:
     if not path.exists():
         raise InputFileError(f"{path}: no such file")
     if path.is_dir():
@@ -221,6 +223,7 @@ def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[
         groups.setdefault(label, []).append((line, values))
 
     tracks = []
+    notes: list[str] = []
     for label, items in groups.items():
         lines = np.array([ln for ln, _ in items], dtype=np.int64)
         arr = np.array([v for _, v in items], dtype=float)
@@ -252,45 +255,66 @@ def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[
                              f"(lines {lines[0]}-{lines[-1]}): no motion to learn")
         heading = arr[:, 3] if i_h is not None else None
         if heading is not None:
-            _check_heading_degrees(path, label, columns.heading, lines, t, east, north, heading)
+            note = _check_heading_degrees(path, label, columns.heading, lines, t, east, north, heading, geodetic)
+            if note is not None:
+                notes.append(note)
         kwargs: dict[str, Any] = {"lat": a, "lon": b} if geodetic else {"x": a, "y": b}
         tracks.append(LogTrack(label, str(path), lines, t, heading_deg=heading, **kwargs))
-    return tracks, digest
+    return tracks, digest, notes
 
 
 def _check_heading_degrees(path: Path, label: str, column: str, lines: IntArray, t: FloatArray,
-                           east: FloatArray, north: FloatArray, heading: FloatArray) -> None:
-    """Refuse a heading column that holds radians: compare it, read as degrees and as radians,
-    with the course over ground where the vessel moves (heading ~ course within the drift angle)."""
-    if np.max(np.abs(heading)) > 2 * math.pi + 1e-9:
-        return  # values beyond 2 pi cannot be radians of a compass heading
+                           east: FloatArray, north: FloatArray, heading: FloatArray, geodetic: bool) -> str | None:
+    """Compare the heading column with the course over ground where the vessel moves (a heading
+    follows the course within the drift angle) to catch unit mistakes: refuse a heading in
+    radians and (lat/lon logs) swapped latitude and longitude columns; return a warning for a
+    heading off the course by a steady offset (magnetic instead of true, a mounting offset)."""
     # course over ground from the displacement over ~3 s (GNSS noise makes a sample-to-sample
     # course meaningless at 10 Hz), compared with the heading at the middle of each span
     lag = max(1, int(round(3.0 / max(float(np.median(np.diff(t))), 1e-9))))
     if t.size <= lag + 5:
-        return
+        return None
     de, dn, dt = east[lag:] - east[:-lag], north[lag:] - north[:-lag], t[lag:] - t[:-lag]
     speed = np.hypot(de, dn) / dt
-    moving = np.zeros(t.size, dtype=bool)
-    middle = np.arange(t.size - lag) + lag // 2
     fast = speed > max(0.2, 0.3 * float(np.median(speed)))
-    moving[middle[fast]] = True
-    if np.count_nonzero(moving) < 5:
-        return  # too little motion to compare the heading with a course
-    course = np.full(t.size, np.nan)
-    course[middle] = np.arctan2(de, dn)  # clockwise from north
-    course = course[moving]
+    if np.count_nonzero(fast) < 5:
+        return None  # too little motion to compare the heading with a course
+    middle = (np.arange(t.size - lag) + lag // 2)[fast]
+    course = np.arctan2(de[fast], dn[fast])  # clockwise from north
+    swapped_course = np.arctan2(dn[fast], de[fast])  # the course if the position columns are swapped
+    where = f"{path}: lines {lines[0]}-{lines[-1]}, column {column!r}: demo {label!r}"
 
-    def mismatch(h: FloatArray) -> float:
-        return float(np.degrees(np.mean(np.abs(np.angle(np.exp(1j * (h[moving] - course)))))))
+    def mismatch(h: FloatArray, c: FloatArray = course) -> float:
+        return float(np.degrees(np.mean(np.abs(np.angle(np.exp(1j * (h[middle] - c)))))))
 
-    as_degrees, as_radians = mismatch(np.radians(heading)), mismatch(heading)
-    if as_radians < 30.0 and as_degrees > 2 * as_radians:
-        raise InputFileError(
-            f"{path}: lines {lines[0]}-{lines[-1]}, column {column!r}: demo {label!r}: the heading looks like radians "
-            f"(all values within +-2 pi; read as radians it follows the track within {as_radians:.0f} deg on average, "
-            f"read as degrees it is off by {as_degrees:.0f} deg); convert it to degrees"
-        )
+    as_degrees = mismatch(np.radians(heading))
+    if np.max(np.abs(heading)) <= 2 * math.pi + 1e-9:  # beyond 2 pi the values cannot be radians
+        as_radians = mismatch(heading)
+        if as_radians < 30.0 and as_degrees > 2 * as_radians:
+            raise InputFileError(
+                f"{where}: the heading looks like radians (all values within +-2 pi; read as radians it follows the "
+                f"track within {as_radians:.0f} deg on average, read as degrees it is off by {as_degrees:.0f} deg); "
+                "convert it to degrees")
+    if geodetic:
+        # exchanging east and north mirrors the course (c -> 90 deg - c): the heading then turns
+        # against the course. Only a track that turns tells a mirror from an offset.
+        turn_course = np.unwrap(course)
+        turn_heading = np.unwrap(np.radians(heading[middle]))
+        if np.ptp(turn_course) > math.radians(30.0) and np.std(turn_heading) > 0:
+            r = float(np.corrcoef(turn_course, turn_heading)[0, 1])
+            as_swapped = mismatch(np.radians(heading), swapped_course)
+            if r < -0.8 and as_swapped < 30.0:
+                raise InputFileError(
+                    f"{where}: latitude and longitude look swapped (the heading turns against the course over "
+                    f"ground, correlation {r:.2f}; with the columns exchanged it follows the track within "
+                    f"{as_swapped:.0f} deg); check which column is which (--col-lat, --col-lon)")
+    diff = np.exp(1j * (np.radians(heading[middle]) - course))
+    offset, spread = float(np.degrees(np.angle(diff.mean()))), float(np.abs(diff.mean()))
+    if abs(offset) > 20.0 and spread > 0.9:  # a steady offset, not a drift angle that varies along the track
+        return (f"{where}: the heading differs from the course over ground by a steady {offset:+.0f} deg on "
+                "average (a magnetic heading, or a compass mounting offset?); the heading must be true, degrees "
+                "clockwise from north")
+    return None
 
 
 def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None = None,
@@ -309,10 +333,12 @@ def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None
         raise InputFileError("no input file given")
     tracks: list[LogTrack] = []
     sources: list[tuple[str, str]] = []
+    notes: list[str] = []
     seen: dict[str, str] = {}
     for p in paths:
         path = Path(p)
-        file_tracks, digest = _read_one(path, columns, limits)
+        file_tracks, digest, file_notes = _read_one(path, columns, limits)
+        notes += file_notes
         sources.append((str(path), digest))
         for tr in file_tracks:
             if tracks and tr.geodetic != tracks[0].geodetic:
@@ -328,4 +354,4 @@ def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None
                               tr.heading_deg)
             seen[tr.label] = tr.source
             tracks.append(tr)
-    return VesselLog(tuple(tracks), tuple(sources))
+    return VesselLog(tuple(tracks), tuple(sources), tuple(notes))

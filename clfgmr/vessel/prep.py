@@ -257,7 +257,7 @@ def prepare_log(log: VesselLog, options: PrepOptions | None = None) -> PreparedL
     states, velocities, times, labels = [], [], [], []
     corrections: dict[str, float] = {}
     heading_corr: dict[str, float] = {}
-    warn: list[str] = []
+    warn: list[str] = list(log.warnings)
     for tr, t_u, value, rate in smoothed:
         rel = value[:, :2] - np.array(target_xy)
         vel = rate[:, :2].copy()

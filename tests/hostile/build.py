@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from clfgmr.data import example_path
-from clfgmr.modelfile import _canonical
+from clfgmr.modelfile import _canonical, _identity_hash
 
 HERE = Path(__file__).resolve().parent
 LOGS, MODELS = HERE / "logs", HERE / "models"
@@ -71,6 +71,8 @@ def log_cases() -> dict[str, str | bytes]:
         "lon_200": text(_with(small, 5, 3, "200.0")),
         "heading_text": text(_with(small, 7, 4, "north")),
         "heading_radians": text([",".join([*_cells(r)[:4], f"{float(_cells(r)[4]) * 3.14159265 / 180:.5f}"]) for r in small]),
+        "latlon_swapped": text([",".join([_cells(r)[0], _cells(r)[1], _cells(r)[3], _cells(r)[2], _cells(r)[4]])
+                                for r in rows[: 3646 : 10]]),  # all of run1 at 1 s: it turns
         "xy_1e308": "demo,t,x,y\n" + "".join(f"a,{0.1 * i:.1f},{1e308 if i % 2 else 0.0},{float(i)}\n" for i in range(150)),
         "no_position_columns": text([",".join(_cells(r)[:2] + _cells(r)[4:]) for r in small], "demo,t,heading_deg"),
         "both_position_kinds": text([r + ",1,2" for r in small], head + ",x,y"),
@@ -101,6 +103,8 @@ def _valid_model() -> dict[str, Any]:
 
 def _rehash(doc: dict[str, Any]) -> dict[str, Any]:
     doc["sha256"] = hashlib.sha256(_canonical(doc["model"])).hexdigest()
+    if "model_sha256" in doc:
+        doc["model_sha256"] = _identity_hash(doc["model"])
     return doc
 
 
