@@ -115,6 +115,10 @@ def export_c(
     """
     if not isinstance(prefix, str) or not _IDENTIFIER.fullmatch(prefix):
         raise ExportError(f"prefix must be a C identifier of at most 41 characters, got {prefix!r}")
+    if prefix.startswith("_") or prefix.lower().startswith("casadi"):
+        # identifiers starting with '_' + capital or '__' are the C implementation's; CasADi's
+        # generated code owns the casadi_ names
+        raise ExportError(f"prefix must not start with '_' or 'casadi' (reserved names), got {prefix!r}")
     out = Path(directory)
     if out.exists() and not out.is_dir():
         raise ExportError(f"{out}: exists and is not a directory")

@@ -107,6 +107,8 @@ CASES: dict[str, tuple[tuple[str, ...], int, tuple[str, ...]]] = {
     "arg/output_under_file": ((FIT[0], VALID_LOG, "-o", f"{VALID_LOG}/model.json"), 2, ("is not a directory",)),
     "arg/output_is_dir": ((FIT[0], VALID_LOG, "-o", "{out}"), 2, ("is a directory",)),
     "arg/name_newline": (("export-c", VALID_MODEL, "-o", "{out}/c", "--name", "abc\n"), 2, ("C identifier",)),
+    "arg/name_casadi": (("export-c", VALID_MODEL, "-o", "{out}/c", "--name", "casadi_law"), 2, ("reserved names",)),
+    "arg/name_underscore": (("export-c", VALID_MODEL, "-o", "{out}/c", "--name", "_Model"), 2, ("reserved names",)),
     "arg/name_dash": (("export-c", VALID_MODEL, "-o", "{out}/c", "--name", "a-b"), 2, ("C identifier",)),
     "arg/dt_1e-9": (("simulate", VALID_MODEL, *START, "--dt", "1e-9", "-o", "{out}/r.csv"), 2, ("valid.json", "steps")),
     "arg/duration_1e12": (("simulate", VALID_MODEL, "--start", "35.8978,-5.3066", "--duration", "1e12", "-o",
