@@ -238,3 +238,23 @@ def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
     t = ca.MX.sym("t", p)
     reference = ca.Function("J", [t], [ca.jacobian(_nlp.residual(lay, t, x, v, settings, None), t)])
     np.testing.assert_allclose((per_sample @ g).reshape(2 * n, p), np.asarray(reference(theta)), atol=1e-12, rtol=1e-10)
+
+
+def test_corridor_samples_sit_beside_the_path_and_point_back_to_it():
+    """A straight demonstration along -x toward the target: the corrective samples sit at
+    y = +-delta (tapered within 3 delta of the target) and their y-velocity returns at 1/time."""
+    from clfgmr.fit._corridor import corridor_samples
+
+    x = np.column_stack([np.linspace(-100.0, 0.0, 501), np.zeros(501)])
+    v = np.tile([2.0, 0.0], (501, 1))
+    demos = Demonstrations.from_arrays([x], dt=0.1, velocities=[v])
+    cx, cv = corridor_samples(demos, 10.0, 20.0, (0, 1))
+    assert cx.shape == cv.shape and cx.shape[0] == 2 * 150
+    far = np.abs(cx[:, 0]) >= 30.0
+    np.testing.assert_allclose(np.abs(cx[far, 1]), 10.0)
+    np.testing.assert_allclose(np.abs(cx[~far, 1]), np.abs(cx[~far, 0]) / 3.0, atol=1e-12)
+    np.testing.assert_allclose(cv[:, 1], -cx[:, 1] / 20.0)  # back toward y = 0
+    np.testing.assert_allclose(cv[:, 0], 2.0)
+    assert np.all(np.isin(cx[:, 0], x[:, 0]))  # anchors are demo samples
+    with pytest.raises(ValueError, match="two components"):
+        FitOptions(corridor_offset=5.0, corridor_components=(0,))

@@ -94,7 +94,8 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
                       fixed_head: FloatArray | None = None) -> ResidualJacobian:
     """The residual Jacobian of the Gauss-Newton Hessian (see :class:`ResidualJacobian`).
 
-    One SX function of a single sample, differentiated and ``map``-ped over the data: built in
+    One SX function of a single sample, differentiated and ``map``-ped over the data (on two
+    threads: the samples are independent, so the result is the same bit for bit): built in
     0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279), where the Jacobian of the MX
     graph of all samples took 13.5 s to build and 0.42 s to evaluate. The per-sample function
     is always that of the plain field: the rest parametrisation's correction, which depends on
@@ -116,7 +117,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
     r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights)
     one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
-    many = one.map(x.shape[0], "serial")
+    many = one.map(x.shape[0], "thread", 2)
     th = ca.MX.sym("theta", n_free)
     if fixed_head is not None or not layout.rest_at_target:
         return ResidualJacobian(ca.Function("clfgmr_residual_jacobian", [th], [many(th, _columns(x), _columns(v))]))

@@ -41,6 +41,8 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "speed_envelope": (Interval(float, 1, None), None),
     "disturbance_margin": (Interval(float, 0, None, closed="neither"), None),
     "margin_radius": (Interval(float, 0, None, closed="neither"),),
+    "corridor_offset": (Interval(float, 0, None, closed="neither"), None),
+    "corridor_time": (Interval(float, 0, None, closed="neither"),),
 }
 
 
@@ -111,6 +113,14 @@ class FitOptions:
         Where the disturbance acts (None: every component).
     margin_radius : float
         Radius (units of those components) within which the margin fades (default 5).
+    corridor_offset : float or None
+        Add corrective samples this far (units of ``corridor_components``) to either side of
+        each demonstration whose velocity returns toward the path within about
+        ``corridor_time`` seconds (see :mod:`clfgmr.fit._corridor`). None (default): none.
+    corridor_components : pair of int or None
+        The plane of the corrective displacement (None: the first two components).
+    corridor_time : float
+        The return time constant of the corrective samples, seconds (default 20).
     axis_weights : "uniform", "balanced" or sequence of float
         Weights ``w_i`` of the state components in ``J = 1/(2N) sum_i w_i sum (v_i - f_i)^2``
         (internal units). ``"uniform"`` (default) is the paper's J. ``"balanced"`` sets
@@ -143,6 +153,9 @@ class FitOptions:
     disturbance_margin: float | None = None
     margin_components: tuple[int, ...] | None = None
     margin_radius: float = 5.0
+    corridor_offset: float | None = None
+    corridor_components: tuple[int, ...] | None = None
+    corridor_time: float = 20.0
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
@@ -163,6 +176,11 @@ class FitOptions:
             object.__setattr__(self, "speed_groups", index_groups("speed_groups", self.speed_groups))
         if self.margin_components is not None:
             object.__setattr__(self, "margin_components", indices("margin_components", self.margin_components))
+        if self.corridor_components is not None:
+            comps = indices("corridor_components", self.corridor_components)
+            if len(comps) != 2:
+                raise ValueError(f"corridor_components must be two components (a plane), got {comps!r}")
+            object.__setattr__(self, "corridor_components", comps)
         if not isinstance(self.ipopt_options, Mapping):
             raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
         for key in self.ipopt_options:
@@ -189,6 +207,9 @@ class FitOptions:
             "disturbance_margin": self.disturbance_margin,
             "margin_components": self.margin_components,
             "margin_radius": self.margin_radius,
+            "corridor_offset": self.corridor_offset,
+            "corridor_components": self.corridor_components,
+            "corridor_time": self.corridor_time,
         }
 
 

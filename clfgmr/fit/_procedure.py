@@ -16,6 +16,7 @@ from ..errors import FitError, FitWarning, UsageError
 from ..gmr import RegressionGMM
 from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _nlp
+from ._corridor import corridor_samples
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
 from ._warm_start import WarmStart, initial_theta, refit_experts, warm_start
@@ -76,8 +77,16 @@ def fit(
     start = time.perf_counter()
     warm = warm_start(demos, options.n_gaussians, options.random_state)
     xs, vs = warm.x, warm.v
+    extra: tuple[FloatArray, FloatArray] | None = None
+    if options.corridor_offset is not None:
+        comps = options.corridor_components or (0, 1)
+        if demos.n_dims < 2 or max(comps) >= demos.n_dims:
+            raise ValueError(f"corridor_components {comps!r} need a plane of the {demos.n_dims}-dimensional state")
+        cx, cv = corridor_samples(demos, options.corridor_offset, options.corridor_time, comps)
+        extra = (cx / warm.scaling.position_scale, cv / warm.scaling.velocity_scale)
+        xs, vs = np.vstack([xs, extra[0]]), np.vstack([vs, extra[1]])
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target)
-    weights = _nlp.axis_weights(options, vs)
+    weights = _nlp.axis_weights(options, warm.v)
     decay_rate, envelope = _rate_and_envelope(demos, options)
     margin = None
     if options.disturbance_margin is not None:
@@ -100,7 +109,10 @@ def fit(
     step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / AUTO_SUBSAMPLE))
     if step > 1:
         xsub, vsub = demos.subsample(step).stacked()
-        datasets.insert(0, (xsub / warm.scaling.position_scale, vsub / warm.scaling.velocity_scale))
+        xsub, vsub = xsub / warm.scaling.position_scale, vsub / warm.scaling.velocity_scale
+        if extra is not None:  # the same share of corrective samples as in the full data
+            xsub, vsub = np.vstack([xsub, extra[0][::step]]), np.vstack([vsub, extra[1][::step]])
+        datasets.insert(0, (xsub, vsub))
 
     records: list[StageResult] = []
     if options.clf_prefit and layout.size > layout.gmr_size:

@@ -44,6 +44,7 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     layout = StateSpace.of_kind(state)
     chosen = {**STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
               "margin_components": speed_groups(layout)[0],
+              **({"corridor_components": tuple(layout.position)} if len(layout.position) == 2 else {}),
               **{k: v for k, v in overrides.items() if v is not None}}
     try:
         return FitOptions(**chosen)

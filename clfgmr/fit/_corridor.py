@@ -1,0 +1,51 @@
+"""Corrective samples beside the demonstrations: where a displaced boat should go.
+
+A demonstration says what to do *on* its path; a boat pushed off it by a current or a late
+start needs the field to bring it back. For anchors along each demonstration (about
+``ANCHORS_PER_DEMO`` of them, evenly spaced) two samples are added at a distance ``delta`` to
+either side of the path (in the plane of ``components``, across the demonstrated velocity), with
+the demonstrated velocity plus a return toward the path at the rate ``1 / time``::
+
+    x' = x + s delta_i n,   v' = v - s delta_i n / time,   s = +-1,
+    delta_i = delta min(1, |x|_p / (3 delta))      (tapered near the target, where the paths meet)
+
+They only add data to the least-squares fit: the convergence guarantee is structural and does
+not depend on them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._typing import FloatArray
+from ..demos import Demonstrations
+
+__all__ = ["corridor_samples", "ANCHORS_PER_DEMO"]
+
+#: Anchors per demonstration (each gives two samples).
+ANCHORS_PER_DEMO = 150
+
+
+def corridor_samples(demos: Demonstrations, delta: float, time: float,
+                     components: tuple[int, ...]) -> tuple[FloatArray, FloatArray]:
+    """The corrective samples (x, v), physical units, ``(2 * anchors, d)`` each."""
+    if len(components) != 2:
+        raise ValueError(f"corridor samples need a plane of two components, got {components!r}")
+    i, j = components
+    xs, vs = [], []
+    for x, v in zip(demos.positions, demos.velocities):
+        idx = np.unique(np.linspace(0, x.shape[0] - 1, min(ANCHORS_PER_DEMO, x.shape[0])).round().astype(int))
+        xa, va = x[idx], v[idx]
+        plane = va[:, [i, j]]
+        speed = np.linalg.norm(plane, axis=1)
+        ok = speed > 1e-9 * max(float(speed.max()), 1e-300)
+        xa, va, plane, speed = xa[ok], va[ok], plane[ok], speed[ok]
+        normal = np.column_stack([-plane[:, 1], plane[:, 0]]) / speed[:, None]
+        dist = np.linalg.norm(xa[:, [i, j]], axis=1)
+        size = delta * np.minimum(1.0, dist / (3.0 * delta))
+        for side in (1.0, -1.0):
+            shift = np.zeros_like(xa)
+            shift[:, i], shift[:, j] = side * size * normal[:, 0], side * size * normal[:, 1]
+            xs.append(xa + shift)
+            vs.append(va - shift / time)
+    return np.vstack(xs), np.vstack(vs)
