@@ -21,3 +21,13 @@ def random_box(demos, n, factor=3.0, seed=0):
     centre, half = (lo + hi) / 2, (hi - lo) / 2 * factor
     rng = np.random.default_rng(seed)
     return centre + rng.uniform(-1, 1, size=(n, x.shape[1])) * half
+
+
+def strict_json(text):
+    """``json.loads`` that refuses NaN/Infinity (not JSON; Python's parser accepts them)."""
+    import json
+
+    def refuse(name):
+        raise ValueError(f"{name} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import subprocess
 import sys
 
@@ -14,6 +13,8 @@ import pytest
 from clfgmr import load_model, model_hash
 from clfgmr.cli import main
 from clfgmr.data import example_path
+
+from helpers import strict_json
 
 
 def run_cli(*argv):
@@ -36,7 +37,7 @@ def small_model(small_log, tmp_path_factory):
     out = tmp_path_factory.mktemp("model") / "m.json"
     code, stdout, err = run_cli("fit", small_log, "-o", out, "--json")
     assert code == 0, err
-    return out, json.loads(stdout)
+    return out, strict_json(stdout)
 
 
 def test_fit_writes_a_model_and_a_summary(small_model):
@@ -65,7 +66,7 @@ def test_simulate_from_demos_with_current_and_engine_off(small_model, small_log,
     code, out, err = run_cli("simulate", path, "--from-demos", small_log, "--current", "0.1,-0.05",
                              "--engine-off", "60:80", "--compensate-current", "--dt", "1.0", "-o", traj, "--json")
     assert code == 0, err
-    report = json.loads(out)
+    report = strict_json(out)
     assert [r["run"] for r in report["runs"]] == ["run1", "run2", "run3"]
     rows = list(csv.DictReader(traj.open()))
     assert set(rows[0]) == {"demo", "t", "x", "y", "guidance_on", "lat", "lon"}
@@ -87,7 +88,7 @@ def test_evaluate_json_and_text(small_model, small_log):
     path, _ = small_model
     code, out, err = run_cli("evaluate", path, small_log, "--json", "--starts", "100")
     assert code == 0, err
-    rep = json.loads(out)
+    rep = strict_json(out)
     assert len(rep["demos"]) == 3
     for d in rep["demos"]:
         assert d["sea"] > 0 and d["sea_km2"] == pytest.approx(d["sea"] / 1e6)
@@ -107,7 +108,7 @@ def test_plot_and_export_c(small_model, small_log, tmp_path):
     assert code == 2 and "heading" in err
     code, out, err = run_cli("export-c", path, "-o", tmp_path / "c", "--name", "harbour")
     assert code == 0, err
-    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    manifest = strict_json((tmp_path / "c" / "manifest.json").read_text())
     assert manifest["model_sha256"] == model_hash(load_model(path))
     header = (tmp_path / "c" / "harbour.h").read_text()
     assert "EPSG:25830" in header and "#define harbour_NX 2" in header
@@ -136,7 +137,7 @@ def test_full_size_log_rollouts_end_near_the_target(state, tmp_path):
     GNSS noise, current): rollouts from every demo's start end within a few metres."""
     code, out, err = run_cli("fit", example_path("entry"), "-o", tmp_path / "m.json", "--state", state, "--json")
     assert code == 0, err
-    summary = json.loads(out)
+    summary = strict_json(out)
     assert all(d["points"] > 3000 for d in summary["demos"])
     assert all(d["rollout_final_distance_m"] < 3.0 for d in summary["demos"]), summary["demos"]
 
@@ -146,7 +147,7 @@ def test_demo_command(tmp_path):
     code, out, err = run_cli("demo", "-o", folder)
     assert code == 0, err
     assert (folder / "model.json").exists() and (folder / "overview.png").stat().st_size > 50_000
-    summary = json.loads((folder / "summary.json").read_text())
+    summary = strict_json((folder / "summary.json").read_text())
     assert summary["evaluation"]["convergence"]["n_starts"] == 300
     assert "SIMULATED" in out
     code, out, err = run_cli("demo", "-o", folder)
@@ -186,7 +187,7 @@ def test_a_missed_berth_warns_and_strict_fails_writing_nothing(small_log, tmp_pa
     out = tmp_path / "m.json"
     code, stdout, err = run_cli("fit", small_log, "-o", out, "--json")
     assert code == 0 and out.exists()
-    assert any("80.0 m from the berth" in w for w in json.loads(stdout)["warnings"])
+    assert any("80.0 m from the berth" in w for w in strict_json(stdout)["warnings"])
     assert "clfgmr: warning: demo 'run1': the rollout from its start ends 80.0 m" in err
     strict = tmp_path / "strict.json"
     code, stdout, err = run_cli("fit", small_log, "-o", strict, "--strict")

@@ -117,3 +117,41 @@ def test_the_held_out_scene_is_deterministic_and_different(tmp_path):
     assert [t.label for t in drift.tracks] == ["drift1", "drift2"]
     entry = read_log([a["entry"]])
     assert len(entry.tracks) == 3 and all(t.n_samples > 1000 for t in entry.tracks)
+
+
+def test_vessel_defaults_turn_the_guidance_terms_on_and_off_turns_each_off():
+    from clfgmr import UsageError
+    from clfgmr.vessel import GUIDANCE_DEFAULTS, OFF, fit_options_for
+
+    on = fit_options_for("xyh")
+    assert on.rest_at_target and on.decay_rate == "auto" and on.speed_envelope == 1.25
+    assert on.disturbance_margin == 0.4 and on.corridor_offset == 30.0 and on.corridor_time == 10.0
+    assert on.corridor_components == (0, 1) and on.speed_groups == ((0, 1), (2,)) and on.margin_components == (0, 1)
+    assert {k: getattr(on, k) for k in GUIDANCE_DEFAULTS} == dict(GUIDANCE_DEFAULTS)
+    off = fit_options_for("xy", rest_at_target=OFF, decay_rate=OFF, speed_envelope=OFF, disturbance_margin=OFF,
+                          corridor_offset=OFF)
+    assert (off.rest_at_target, off.decay_rate, off.speed_envelope, off.disturbance_margin, off.corridor_offset) == (
+        False, None, None, None, None)
+    assert fit_options_for("xy", rest_at_target=False, speed_envelope=2.0).speed_envelope == 2.0
+    assert fit_options_for("polar").corridor_offset is None  # no east/north plane
+    with pytest.raises(UsageError, match="speed_envelope"):
+        fit_options_for("xy", speed_envelope="fast")
+
+
+def test_cli_guidance_flags_take_off_and_refuse_junk():
+    import argparse
+
+    from clfgmr import UsageError
+    from clfgmr.cli import build_parser
+    from clfgmr.cli.fit import _fit_options
+
+    parser = build_parser()
+    args = parser.parse_args(["fit", "log.csv", "-o", "m.json", "--envelope", "off", "--decay", "0.01", "--margin",
+                              "off", "--corridor", "12", "--corridor-time", "5", "--no-rest"])
+    opts = _fit_options(args, "xy")
+    assert (opts.speed_envelope, opts.decay_rate, opts.disturbance_margin, opts.corridor_offset, opts.corridor_time,
+            opts.rest_at_target) == (None, 0.01, None, 12.0, 5.0, False)
+    bad = parser.parse_args(["fit", "log.csv", "-o", "m.json", "--envelope", "fast"])
+    with pytest.raises(UsageError, match="--envelope: 'fast' is not a factor or 'off'"):
+        _fit_options(bad, "xy")
+    assert isinstance(args, argparse.Namespace)

@@ -17,6 +17,7 @@ from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
 from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, missed_arrivals, read_log
+from ..vessel.defaults import GUIDANCE_DEFAULTS, OFF
 from ._common import EXIT_OK, KEY_ENV, Progress, columns, key_from, numbers, optional, parents
 
 __all__ = ["add", "run", "fit_and_save", "summary", "print_summary"]
@@ -37,17 +38,24 @@ def add(sub: Any) -> None:
     p.add_argument("--asym", type=int, default=None, metavar="L",
                    help=f"asymmetric terms of the Lyapunov function (default: {fit_defaults.n_asym})")
     p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {fit_defaults.rho0:g})")
+    g = GUIDANCE_DEFAULTS
     p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
-                   help="constrain the learned field to rest at the target, v_gmr(0) = 0 (default: "
-                        f"{'on' if fit_defaults.rest_at_target else 'off'})")
-    p.add_argument("--envelope", type=float, default=None, metavar="FACTOR",
-                   help="bound the speed (and yaw rate) by FACTOR times the demos' largest, e.g. 1.25 (default: off)")
-    p.add_argument("--decay", default=None, metavar="auto|RATE",
-                   help="require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: off)")
+                   help="make the learned field rest at the berth, v_gmr(0) = 0, by construction "
+                        f"(default: {'on' if g['rest_at_target'] else 'off'})")
+    p.add_argument("--envelope", default=None, metavar="FACTOR|off",
+                   help="bound the speed (and yaw rate) by FACTOR times the demos' largest "
+                        f"(default: {g['speed_envelope']:g})")
+    p.add_argument("--decay", default=None, metavar="auto|RATE|off",
+                   help=f"require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: {g['decay_rate']})")
     p.add_argument("--strict", action="store_true",
                    help="fail (exit 3, nothing written) if a rollout from a demo's start misses the berth by more than 5 m")
-    p.add_argument("--margin", type=float, default=None, metavar="M_S",
-                   help="robustness to a current of up to M_S m/s outside ~5 m of the berth (default: off)")
+    p.add_argument("--margin", default=None, metavar="M_S|off",
+                   help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
+    p.add_argument("--corridor", default=None, metavar="METRES|off",
+                   help="corrective samples this far beside the demos, returning within --corridor-time "
+                        f"(default: {g['corridor_offset']:g}; xy and xyh states)")
+    p.add_argument("--corridor-time", type=float, default=None, metavar="S",
+                   help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
     p.add_argument("--seed", type=int, default=None,
                    help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
     p.add_argument("--max-iter", type=int, default=None,
@@ -65,17 +73,25 @@ def add(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
+def _number_or_off(text: str | None, flag: str, what: str, words: tuple[str, ...] = ()) -> float | str | None:
+    """A flag's value: None (not given), OFF, one of ``words``, or a number."""
+    if text is None or text in (OFF, *words):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"{flag}: {text!r} is not {what}" + "".join(f", '{w}'" for w in words) + " or 'off'") from None
+
+
 def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
-    decay: float | str | None = args.decay
-    if isinstance(decay, str) and decay != "auto":
-        try:
-            decay = float(decay)
-        except ValueError:
-            raise UsageError(f"--decay: {args.decay!r} is neither 'auto' nor a rate in 1/s") from None
     return fit_options_for(state, n_gaussians=args.gaussians, n_asym=args.asym, rho0=args.rho0,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
-                           max_iter=args.max_iter, speed_envelope=args.envelope, decay_rate=decay,
-                           disturbance_margin=args.margin)
+                           max_iter=args.max_iter,
+                           speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
+                           decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
+                           disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
+                           corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
+                           corridor_time=args.corridor_time)
 
 
 def _prep_options(args: argparse.Namespace) -> PrepOptions:
@@ -118,6 +134,8 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,
         "disturbance_margin_m_s": model.margin.speed if model.margin is not None else None,
+        "corridor_offset_m": options.corridor_offset,
+        "corridor_time_s": options.corridor_time if options.corridor_offset is not None else None,
         "J_gmr_alone": r.objective_gmr,
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
@@ -146,9 +164,13 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
               f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",
-              f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else ""]
+              f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else "",
+              f"corrective samples {s['corridor_offset_m']:g} m beside the demos, back within {s['corridor_time_s']:g} s"
+              if s["corridor_offset_m"] else ""]
     if any(extras):
         out.write("guidance: " + ", ".join(e for e in extras if e) + "\n")
+    if s["corridor_offset_m"]:
+        out.write("  (J below includes the corrective samples)\n")
     out.write(f"J (internal units): GMR alone {s['J_gmr_alone']:.5g}, warm start {s['J_warm_start']:.5g}, "
               f"final {s['J_final']:.5g}\n")
     how = ("stopped by clfgmr's stall rule (J no longer improving), not by Ipopt's own test"

@@ -13,7 +13,8 @@ from ..state import STATE_KINDS, StateSpace
 from .log import VesselLog
 from .prep import PreparedLog, PrepOptions, prepare_log
 
-__all__ = ["STATE_DEFAULTS", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log", "speed_groups", "missed_arrivals"]
+__all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log",
+           "speed_groups", "missed_arrivals"]
 
 #: A rollout from a demo's start "arrives" when it ends this close to the berth (metres).
 ARRIVAL_TOLERANCE_M = 5.0
@@ -29,10 +30,29 @@ STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
     "polar": {"axis_weights": "balanced"},
 }
 
+#: What makes the learned law one a boat can follow, on by default for vessel logs (each can be
+#: turned off with :data:`OFF`): rest at the berth, a rate (1 / the longest demo), a speed
+#: envelope of 1.25x the demos' largest speed and yaw rate, a margin against a current of
+#: 0.4 m/s, and corrective samples 30 m beside the demos that return within 10 s. Measured on
+#: the bundled log and the held-out basin scene, xy and xyh (docs/benchmarks.md, "Port
+#: benchmark"): they are what holds a 0.3 m/s current within 10 m of the berth.
+GUIDANCE_DEFAULTS: Mapping[str, Any] = {
+    "rest_at_target": True,
+    "decay_rate": "auto",
+    "speed_envelope": 1.25,
+    "disturbance_margin": 0.4,
+    "corridor_offset": 30.0,
+    "corridor_time": 10.0,
+}
+
+#: An override value that turns an optional term off (``fit_options_for("xy", speed_envelope=OFF)``).
+OFF = "off"
+
 
 def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     """:class:`FitOptions` for a vessel state: the library's defaults, then
-    :data:`STATE_DEFAULTS`, then ``overrides`` (entries that are None are left at the default).
+    :data:`GUIDANCE_DEFAULTS` and :data:`STATE_DEFAULTS`, then ``overrides`` (entries that are
+    None are left at the default; :data:`OFF` turns an optional term off).
 
     Raises
     ------
@@ -42,10 +62,19 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     if state not in STATE_KINDS:
         raise UsageError(f"state must be one of {', '.join(STATE_KINDS)}, got {state!r}")
     layout = StateSpace.of_kind(state)
-    chosen = {**STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
+    if layout.radial is not None:  # no east/north plane for the corrective samples
+        base: dict[str, Any] = {k: v for k, v in GUIDANCE_DEFAULTS.items() if not k.startswith("corridor")}
+    else:
+        base = dict(GUIDANCE_DEFAULTS)
+    picked = {k: v for k, v in overrides.items() if v is not None}
+    off = {k for k, v in picked.items() if isinstance(v, str) and v == OFF}
+    if "rest_at_target" in off:
+        picked["rest_at_target"] = False
+        off.discard("rest_at_target")
+    chosen = {**base, **STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
               "margin_components": speed_groups(layout)[0],
               **({"corridor_components": tuple(layout.position)} if len(layout.position) == 2 else {}),
-              **{k: v for k, v in overrides.items() if v is not None}}
+              **{k: (None if k in off else v) for k, v in picked.items()}}
     try:
         return FitOptions(**chosen)
     except (TypeError, ValueError) as err:

@@ -32,7 +32,8 @@ MIN_LOG_SAMPLES = 10
 class LogLimits:
     """Sanity limits of a log, checked before (or while) reading it; each is overridable.
 
-    The defaults take a day of 10 Hz logging with room to spare (864 000 rows, ~50 MB) and
+    The defaults take a day of 10 Hz logging with room to spare (864 000 rows, ~43 MB, read in
+    ~8 s with ~1 GB of memory here) and
     refuse what no GNSS box writes: ``max_bytes`` per file, ``max_rows`` per file,
     ``max_line`` characters per line, ``max_field`` characters per field, ``max_abs_time``
     seconds (Unix times of this century are ~2e9), ``max_abs_xy`` metres for x/y logs (UTM
@@ -40,8 +41,8 @@ class LogLimits:
     (interpolating across a longer gap would invent the track).
     """
 
-    max_bytes: int = 512 * 2**20
-    max_rows: int = 5_000_000
+    max_bytes: int = 128 * 2**20
+    max_rows: int = 2_000_000
     max_line: int = 4096
     max_field: int = 256
     max_abs_time: float = 1e10
