@@ -186,6 +186,13 @@ class Demonstrations:
             t_out.append(_frozen(t))
         return cls(tuple(pos_out), tuple(vel_out), tuple(t_out), tuple(label_list))
 
+    def __repr__(self) -> str:
+        """One line: how many demos, their sizes and durations (not the arrays)."""
+        parts = ", ".join(f"{lab!r}: {p.shape[0]} samples / {float(t[-1] - t[0]):.4g} s"
+                          for lab, p, t in zip(self.labels[:6], self.positions, self.times))
+        more = f", ... {self.n_demos - 6} more" if self.n_demos > 6 else ""
+        return f"Demonstrations({self.n_demos} demos, d={self.n_dims}: {parts}{more})"
+
     # -- views --------------------------------------------------------------------------------
     @property
     def n_demos(self) -> int:

@@ -231,6 +231,21 @@ class GuidanceModel:
         object.__setattr__(self, "state", state)
         object.__setattr__(self, "metadata", MappingProxyType(dict(self.metadata)))
 
+    def __repr__(self) -> str:
+        """One line: sizes, state, the guidance terms and the fit (not the parameters)."""
+        state = self.state.kind or f"generic {self.n_dims}-D"
+        if self.state.frame is not None and self.state.frame.crs:
+            state += f" in {self.state.frame.crs}"
+        terms = [f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
+                 "speed envelope" if self.envelope is not None else "",
+                 f"margin {self.margin.speed:g}" if self.margin is not None else ""]
+        fit = ""
+        if self.fit_result is not None:
+            fit = f", fit J={self.fit_result.objective:.4g} ({self.fit_result.status}, {self.fit_result.iterations} it)"
+        extra = "".join(f", {t}" for t in terms if t)
+        return (f"GuidanceModel(d={self.n_dims}, K={self.n_gaussians}, L={self.n_asym}, rho0={self.rho0:g}, "
+                f"state={state}{extra}{fit})")
+
     # -- sizes --------------------------------------------------------------------------------
     @property
     def n_dims(self) -> int:

@@ -334,3 +334,11 @@ def test_cli_signs_and_requires_signatures(planted_fit, tmp_path, monkeypatch):
     assert code == 2 and "not signed" in err and not (tmp_path / "c").exists()
     monkeypatch.setenv("CLFGMR_KEY_FILE", str(tmp_path / "key"))
     assert run("export-c", str(tmp_path / "s.json"), "-o", str(tmp_path / "c"), "--require-signature", "--quiet")[0] == 0
+
+
+def test_repr_is_one_short_line(planted_fit):
+    demos, model = planted_fit
+    for obj, words in ((model, ("GuidanceModel(d=2, K=3, L=1", "fit J=")), (demos, ("Demonstrations(3 demos, d=2",))):
+        text = repr(obj)
+        assert "\n" not in text and len(text) < 300 and "array" not in text, text
+        assert all(w in text for w in words), text

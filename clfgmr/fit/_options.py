@@ -28,6 +28,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "max_iter": (Interval(int, 1, None),),
     "stall_iter": (Interval(int, 1, None),),
     "subsample": (Interval(int, 1, None), None),
+    "subsample_size": (Interval(int, 1, None),),
     "rho0": (Interval(float, 0, 1, closed="neither"),),
     "tol": (Interval(float, 0, None, closed="neither"),),
     "stall_tol": (Interval(float, 0, None),),
@@ -89,9 +90,11 @@ class FitOptions:
         loop discontinuous at the target and the final approach slow and step-dependent.
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo, then refine on all data
-        (1 = off). ``None`` (default) picks the step that leaves about 300 samples: consecutive
-        samples of a demonstration are nearly identical, so the bulk of the iterations runs 10x
-        cheaper and the full-data stage only polishes (see docs/benchmarks.md).
+        (1 = off). ``None`` (default) picks the step that leaves about ``subsample_size``
+        samples: consecutive samples of a demonstration are nearly identical, so the bulk of the
+        iterations runs 10x cheaper and the full-data stage only polishes (see docs/benchmarks.md).
+    subsample_size : int
+        About how many samples the automatic subsample keeps (default 300).
     decay_rate : None, "auto" or float
         Ask Sontag's switch for an exponential rate, ``dV/dt < -lambda V`` (1/s): ``"auto"``
         takes ``lambda = 1 / T`` with ``T`` the longest demonstration's duration (a decrease the
@@ -147,6 +150,7 @@ class FitOptions:
     refit_experts: bool = True
     rest_at_target: bool = False
     subsample: int | None = None
+    subsample_size: int = 300
     decay_rate: float | str | None = None
     speed_envelope: float | None = None
     speed_groups: tuple[tuple[int, ...], ...] | None = None

@@ -25,8 +25,6 @@ __all__ = ["fit"]
 
 logger = logging.getLogger("clfgmr.fit")
 
-#: The automatic subsample step leaves about this many samples for the bulk of the iterations.
-AUTO_SUBSAMPLE = 300
 #: Iteration limit of the CLF pre-fit.
 CLF_PREFIT_MAX_ITER = 200
 
@@ -106,7 +104,7 @@ def fit(
     logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
 
     datasets = [(xs, vs)]
-    step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / AUTO_SUBSAMPLE))
+    step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / options.subsample_size))
     if step > 1:
         xsub, vsub = demos.subsample(step).stacked()
         xsub, vsub = xsub / warm.scaling.position_scale, vsub / warm.scaling.velocity_scale
