@@ -39,8 +39,6 @@ anything named in the file; any malformed content is a :class:`~clfgmr.errors.Mo
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import json
 import math
 import os
@@ -50,6 +48,17 @@ from typing import Any
 import numpy as np
 
 from ._files import atomic_write, jsonable
+from ._integrity import (
+    SIGNATURE_ALGORITHM,
+    check_hashes,
+    check_key,
+    check_signature,
+    content_hash,
+    identity_hash,
+    parse_json,
+    read_key,
+    signature_field,
+)
 from ._typing import FloatArray
 from .demos import Scaling
 from .errors import ModelFileError, UsageError
@@ -66,10 +75,6 @@ SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 _V2_KEYS = ("decay_rate", "envelope", "margin")
 FORMAT = "clfgmr-model"
-
-
-def _canonical(obj: Any) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
 def _state_metadata(state: StateSpace) -> dict[str, Any]:
@@ -206,53 +211,13 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
     return out
 
 
-#: The keyed signature's algorithm (the only one).
-SIGNATURE_ALGORITHM = "HMAC-SHA256"
-#: Shortest signing key accepted (bytes).
-MIN_KEY_BYTES = 16
-
-
-def _identity(content: dict[str, Any]) -> dict[str, Any]:
-    """The content without what varies between identical fits (the fit's wall times)."""
-    out = dict(content)
-    result = out.get("fit_result")
-    if isinstance(result, dict):
-        result = {k: v for k, v in result.items() if k != "wall_time"}
-        if isinstance(result.get("stages"), list):
-            result["stages"] = [{k: v for k, v in s.items() if k != "time"} if isinstance(s, dict) else s
-                                for s in result["stages"]]
-        out["fit_result"] = result
-    return out
-
-
-def _identity_hash(content: dict[str, Any]) -> str:
-    return hashlib.sha256(_canonical(_identity(content))).hexdigest()
-
-
 def model_hash(model: GuidanceModel) -> str:
     """The model's identity: sha256 of its canonical content without the fit's wall times
     (parameters, scaling, state description and frame, fit options and record, metadata), so
     that identical refits have identical hashes. Stored in the file as ``model_sha256`` and in
     the C export. Integrity against accidents, not authenticity: see :func:`save_model`'s
     ``key`` for a keyed signature."""
-    return _identity_hash(_content(model))
-
-
-def _signature(key: bytes, content: dict[str, Any]) -> str:
-    return hmac.new(key, _canonical(content), hashlib.sha256).hexdigest()
-
-
-def read_key(path: str | os.PathLike[str]) -> bytes:
-    """A signing key from a file (its bytes, surrounding whitespace stripped; at least
-    ``MIN_KEY_BYTES``). Raises :class:`~clfgmr.errors.UsageError`."""
-    p = Path(path)
-    try:
-        key = p.read_bytes().strip()
-    except OSError as err:
-        raise UsageError(f"{p}: cannot read the key file ({err.strerror or err})") from err
-    if len(key) < MIN_KEY_BYTES:
-        raise UsageError(f"{p}: a signing key needs at least {MIN_KEY_BYTES} bytes, the file has {len(key)}")
-    return key
+    return identity_hash(_content(model))
 
 
 def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: bool = False,
@@ -271,14 +236,12 @@ def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: boo
     doc: dict[str, Any] = {
         "format": FORMAT,
         "schema_version": _version_of(content),
-        "sha256": hashlib.sha256(_canonical(content)).hexdigest(),
-        "model_sha256": _identity_hash(content),
+        "sha256": content_hash(content),
+        "model_sha256": identity_hash(content),
         "model": content,
     }
     if key is not None:
-        if len(key) < MIN_KEY_BYTES:
-            raise UsageError(f"a signing key needs at least {MIN_KEY_BYTES} bytes, got {len(key)}")
-        doc["signature"] = {"algorithm": SIGNATURE_ALGORITHM, "value": _signature(key, content)}
+        doc["signature"] = signature_field(key, content)
     return atomic_write(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
 
 
@@ -304,39 +267,6 @@ def _array(doc: dict[str, Any], key: str, shape: tuple[int, ...], where: str) ->
 
 #: Largest model file read (bytes): a K = 1000, 3-D model is about 2 MB.
 MAX_MODEL_BYTES = 64 * 2**20
-#: Longest integer literal accepted (digits).
-MAX_INT_DIGITS = 18
-
-
-def _parse_json(text: str, where: str) -> Any:
-    """Strict JSON: no NaN/Infinity literals, no number that overflows a double, no integer
-    beyond ``MAX_INT_DIGITS`` digits; nesting deeper than the parser takes is an error too."""
-    def constant(name: str) -> Any:
-        raise ModelFileError(f"{where}: the JSON literal {name} is not allowed (numbers must be finite)")
-
-    def integer(digits: str) -> int:
-        if len(digits.lstrip("-")) > MAX_INT_DIGITS:
-            raise ModelFileError(f"{where}: an integer of {len(digits.lstrip('-'))} digits")
-        return int(digits)
-
-    def number(digits: str) -> float:
-        value = float(digits)
-        if not math.isfinite(value):
-            raise ModelFileError(f"{where}: the number {digits[:40]} overflows a double")
-        return value
-
-    try:
-        return json.loads(text, parse_constant=constant, parse_int=integer, parse_float=number)
-    except json.JSONDecodeError as err:
-        raise ModelFileError(f"{where}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from err
-    except ModelFileError:
-        raise
-    except RecursionError as err:  # the C scanner's own depth guard (~1000 levels)
-        raise ModelFileError(f"{where}: JSON nested too deeply") from err
-    except ValueError as err:
-        raise ModelFileError(f"{where}: not valid JSON ({err})"[:300]) from err
-
-
 def _size(content: dict[str, Any], key: str, where: str) -> int:
     value = content.get(key)
     if not isinstance(value, int) or isinstance(value, bool):
@@ -375,7 +305,7 @@ def load_model(path: str | os.PathLike[str], *, key: bytes | None = None,
         raise ModelFileError(f"{p}: not a UTF-8 text file ({err.reason} at byte {err.start})") from err
     except OSError as err:
         raise ModelFileError(f"{p}: cannot read ({err.strerror or err})") from err
-    doc = _parse_json(text, str(p))
+    doc = parse_json(text, str(p))
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelFileError(f"{p}: not a clfgmr model file (no \"format\": \"{FORMAT}\")")
     version = doc.get("schema_version")
@@ -385,12 +315,8 @@ def load_model(path: str | os.PathLike[str], *, key: bytes | None = None,
     content = doc.get("model")
     if not isinstance(content, dict):
         raise ModelFileError(f"{p}: 'model' is missing or not an object")
-    digest = hashlib.sha256(_canonical(content)).hexdigest()
-    if doc.get("sha256") != digest:
-        raise ModelFileError(f"{p}: content hash mismatch: the file was modified or corrupted after it was saved")
-    if "model_sha256" in doc and doc["model_sha256"] != _identity_hash(content):
-        raise ModelFileError(f"{p}: model hash mismatch: the file was modified or corrupted after it was saved")
-    _check_signature(doc, content, key, require_signature, str(p))
+    check_hashes(doc, content, str(p))
+    check_signature(doc, content, key, require_signature, str(p))
 
     where = str(p)
     try:
@@ -406,26 +332,11 @@ def sign_model_file(source: str | os.PathLike[str], target: str | os.PathLike[st
     """Write a signed copy of the model file ``source`` to ``target`` (the content is kept byte
     for byte in meaning: only ``signature`` is added or replaced). ``source`` is fully validated
     first (an existing signature is not checked: signing asserts the content, whoever made it)."""
-    if len(key) < MIN_KEY_BYTES:
-        raise UsageError(f"a signing key needs at least {MIN_KEY_BYTES} bytes, got {len(key)}")
+    check_key(key)
     load_model(source)
-    doc = _parse_json(Path(source).read_text(encoding="utf-8"), str(source))
-    doc["signature"] = {"algorithm": SIGNATURE_ALGORITHM, "value": _signature(key, doc["model"])}
+    doc = parse_json(Path(source).read_text(encoding="utf-8"), str(source))
+    doc["signature"] = signature_field(key, doc["model"])
     return atomic_write(target, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
-
-
-def _check_signature(doc: dict[str, Any], content: dict[str, Any], key: bytes | None, required: bool,
-                     where: str) -> None:
-    sig = doc.get("signature")
-    if sig is None:
-        if required:
-            raise ModelFileError(f"{where}: the file is not signed, and a signature is required")
-        return
-    if not (isinstance(sig, dict) and sig.get("algorithm") == SIGNATURE_ALGORITHM and isinstance(sig.get("value"), str)):
-        raise ModelFileError(f"{where}: 'signature' must be {{\"algorithm\": \"{SIGNATURE_ALGORITHM}\", \"value\": hex}}")
-    if key is not None and not hmac.compare_digest(sig["value"], _signature(key, content)):
-        raise ModelFileError(f"{where}: the signature does not match this key: the file was changed by someone "
-                             "without the key, or it was signed with another key")
 
 
 def _model_from_content(content: dict[str, Any], version: int, where: str) -> GuidanceModel:

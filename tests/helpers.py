@@ -31,3 +31,13 @@ def strict_json(text):
         raise ValueError(f"{name} is not JSON")
 
     return json.loads(text, parse_constant=refuse)
+
+
+def rehash(doc):
+    """Recompute a model file document's unkeyed hashes, as anyone who edits a file can."""
+    from clfgmr._integrity import content_hash, identity_hash
+
+    doc["sha256"] = content_hash(doc["model"])
+    if "model_sha256" in doc:
+        doc["model_sha256"] = identity_hash(doc["model"])
+    return doc

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import io
 import json
 import subprocess
@@ -22,7 +21,8 @@ from hypothesis import strategies as st
 from clfgmr import ModelFileError, load_model
 from clfgmr.cli import main
 from clfgmr.codegen import STRICT_CFLAGS, compile_c, export_c, find_c_compiler
-from clfgmr.modelfile import _canonical, _identity_hash
+
+from helpers import rehash
 
 HOSTILE = Path(__file__).resolve().parent / "hostile"
 LOGS, MODELS = HOSTILE / "logs", HOSTILE / "models"
@@ -212,9 +212,7 @@ def test_load_model_raises_only_model_file_errors(tmp_path, data):
         parent[data.draw(st.text(max_size=8))] = data.draw(_JSON_VALUES)
     else:
         parent.append(data.draw(_JSON_VALUES))
-    doc["sha256"] = hashlib.sha256(_canonical(doc["model"])).hexdigest()
-    doc["model_sha256"] = _identity_hash(doc["model"])
-    text = json.dumps(doc)
+    text = json.dumps(rehash(doc))
     if data.draw(st.booleans()):
         text = text[: data.draw(st.integers(0, len(text)))]
     target = tmp_path / "m.json"

@@ -13,7 +13,7 @@ from scipy.linalg import expm
 from clfgmr import ModelFileError, fit, load_model, model_hash, save_model
 from problems import toy
 
-from helpers import quick_options
+from helpers import quick_options, rehash
 
 
 def test_linear_model_closed_form():
@@ -134,15 +134,7 @@ def test_save_refuses_to_overwrite(planted_fit, tmp_path):
     assert load_model(path).n_gaussians == model.n_gaussians
 
 
-def _rehash(doc):
-    import hashlib
-
-    from clfgmr.modelfile import _identity_hash
-
-    canonical = json.dumps(doc["model"], sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
-    doc["sha256"] = hashlib.sha256(canonical).hexdigest()
-    doc["model_sha256"] = _identity_hash(doc["model"])  # as anyone who edits a file can
-    return doc
+_rehash = rehash
 
 
 def test_tampered_and_corrupt_files_are_rejected(planted_fit, tmp_path):
@@ -272,12 +264,14 @@ def test_identical_refits_share_the_model_hash(tmp_path):
     save_model(a, tmp_path / "a.json")
     doc = json.loads((tmp_path / "a.json").read_text())
     assert doc["model_sha256"] == model_hash(a) == model_hash(load_model(tmp_path / "a.json"))
+    import hashlib  # the file's sha256, recomputed independently: sha256 of the sorted, compact JSON
+
+    compact = json.dumps(doc["model"], sort_keys=True, separators=(",", ":")).encode()
+    assert doc["sha256"] == hashlib.sha256(compact).hexdigest() != doc["model_sha256"]
 
 
 def test_signed_files_verify_and_tampering_with_recomputed_hashes_is_caught(planted_fit, tmp_path):
-    import hashlib
-
-    from clfgmr.modelfile import _canonical, _identity_hash, sign_model_file
+    from clfgmr.modelfile import sign_model_file
 
     model = planted_fit[1]
     key, other = b"k" * 32, b"o" * 32
@@ -289,9 +283,7 @@ def test_signed_files_verify_and_tampering_with_recomputed_hashes_is_caught(plan
     # whoever edits the content can recompute both hashes, not the signature
     doc = json.loads((tmp_path / "s.json").read_text())
     doc["model"]["rho0"] = 0.2
-    doc["sha256"] = hashlib.sha256(_canonical(doc["model"])).hexdigest()
-    doc["model_sha256"] = _identity_hash(doc["model"])
-    (tmp_path / "t.json").write_text(json.dumps(doc))
+    (tmp_path / "t.json").write_text(json.dumps(rehash(doc)))
     assert load_model(tmp_path / "t.json").rho0 == 0.2
     with pytest.raises(ModelFileError, match="signature does not match"):
         load_model(tmp_path / "t.json", key=key)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import hashlib
 import json
 import os
 import warnings
@@ -21,8 +20,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from clfgmr._integrity import content_hash, identity_hash
 from clfgmr.data import example_path
-from clfgmr.modelfile import _canonical, _identity_hash
 
 HERE = Path(__file__).resolve().parent
 LOGS, MODELS = HERE / "logs", HERE / "models"
@@ -102,9 +101,9 @@ def _valid_model() -> dict[str, Any]:
 
 
 def _rehash(doc: dict[str, Any]) -> dict[str, Any]:
-    doc["sha256"] = hashlib.sha256(_canonical(doc["model"])).hexdigest()
+    doc["sha256"] = content_hash(doc["model"])
     if "model_sha256" in doc:
-        doc["model_sha256"] = _identity_hash(doc["model"])
+        doc["model_sha256"] = identity_hash(doc["model"])
     return doc
 
 
@@ -158,7 +157,8 @@ def model_cases() -> dict[str, str | bytes]:
         "p0_not_spd": _mutated(_set("clf", "p0", [[1.0, 0.0], [0.0, -1.0]])),
         "scale_zero": _mutated(_set("scaling", "position_scale", [0.0, 0.0])),
         "rho0_above_one": _mutated(_set("rho0", 5.0)),
-        "v1_with_envelope": _mutated(lambda m: m.update(envelope={"groups": [[0, 1]], "limits": [1.0]})),
+        "v1_with_envelope": json.dumps(_rehash({**copy.deepcopy(_valid_model()), "schema_version": 1, "model": {
+            **_valid_model()["model"], "envelope": {"groups": [[0, 1]], "limits": [1.0]}}})),
     }
 
 
@@ -175,7 +175,7 @@ def _write(folder: Path, suffix: str, cases: dict[str, str | bytes]) -> None:
 def build_valid_model() -> None:
     """models/valid.json: a short real fit of logs/valid.csv (a vessel model with a frame)."""
     from clfgmr import save_model
-    from clfgmr.vessel import fit_log, fit_options_for, read_log
+    from clfgmr.vessel import OFF, fit_log, fit_options_for, read_log
 
     MODELS.mkdir(parents=True, exist_ok=True)
     here = os.getcwd()
@@ -183,7 +183,10 @@ def build_valid_model() -> None:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            model, _ = fit_log(read_log(["logs/valid.csv"]), None, fit_options_for("xy", max_iter=5))
+            # the paper's plain method: a schema-1 file, the oldest form a reader must take
+            plain = fit_options_for("xy", max_iter=5, rest_at_target=OFF, decay_rate=OFF, speed_envelope=OFF,
+                                    disturbance_margin=OFF, corridor_offset=OFF)
+            model, _ = fit_log(read_log(["logs/valid.csv"]), None, plain)
         save_model(model, MODELS / "valid.json", force=True)
     finally:
         os.chdir(here)
