@@ -7,6 +7,7 @@ arrays (the disturbed rollouts of :mod:`clfgmr.simulate`, the toy problems).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -15,12 +16,16 @@ import numpy as np
 
 from ._typing import FloatArray
 
-__all__ = ["rk4_step", "rk4_function", "euler_function", "step_function", "rollout", "METHODS"]
+__all__ = ["rk4_step", "rk4_function", "euler_function", "step_function", "rollout", "advance", "METHODS", "THREADS"]
 
 #: The fixed-step integrators a rollout can use.
 METHODS = ("rk4", "euler")
 
 X = TypeVar("X")
+
+#: Threads a mapped rollout runs on: the cores this process may use (the starts are independent,
+#: so the result is the same bit for bit on any number of threads).
+THREADS = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
 def rk4_step(rhs: Callable[[Any, X], X], x: X, h: Any, t: Any = 0.0) -> X:
@@ -57,14 +62,30 @@ def step_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str, metho
     raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
 
 
+def _mapped(fn: ca.Function, m: int) -> ca.Function:
+    return fn.map(m, "thread", min(THREADS, m)) if m > 1 and THREADS > 1 else fn.map(m)
+
+
 def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int) -> FloatArray:
     """``n_steps`` steps of ``step`` (from :func:`rk4_function`) from each row of ``starts``
-    (m, d), evaluated as one mapped CasADi call. Returns (m, n_steps + 1, d)."""
+    (m, d), evaluated as one mapped CasADi call on :data:`THREADS` threads. Returns (m, n_steps + 1, d)."""
     m, d = starts.shape
     out = np.zeros((m, n_steps + 1, d))
     out[:, 0] = starts
-    if n_steps:
-        many = step.mapaccum(n_steps).map(m)
+    if n_steps and m:
+        many = _mapped(step.mapaccum(n_steps), m)
         traj = np.array(many(ca.DM(np.ascontiguousarray(starts.T)), ca.DM.ones(1, n_steps * m) * dt))
         out[:, 1:] = traj.T.reshape(m, n_steps, d)
     return out
+
+
+def advance(step: ca.Function, states: FloatArray, dt: float, n_steps: int) -> FloatArray:
+    """The states (m, d) after ``n_steps`` steps of ``step`` from each row of ``states``: the same
+    arithmetic as :func:`rollout` (equal to its last sample bit for bit) without storing the path
+    (CasADi ``fold``), on :data:`THREADS` threads."""
+    m, d = states.shape
+    if not n_steps or not m:
+        return np.array(states, dtype=float, copy=True)
+    many = _mapped(step.fold(n_steps), m)
+    end = np.array(many(ca.DM(np.ascontiguousarray(states.T)), dt))
+    return np.ascontiguousarray(end.T.reshape(m, d))

@@ -12,6 +12,8 @@ Arrays are ``(n_samples, n_dims)``; nothing here prints or plots.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +34,7 @@ __all__ = [
     "evaluate_demos",
     "ConvergenceReport",
     "convergence_from_random_starts",
+    "settled_level",
 ]
 
 
@@ -88,13 +91,17 @@ def swept_error_area(demo: ArrayLike, reproduction: ArrayLike) -> float:
     return float(np.sum(quadrilateral_areas(x[:-1], x[1:], xh[1:], xh[:-1])))
 
 
-def velocity_rms(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop") -> float:
-    """``sqrt(mean_t |v_demo(t) - f(x_demo(t))|^2)`` over every sample (physical units);
-    ``field="gmr"`` scores the GMR field alone."""
+def velocity_rms(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop",
+                 components: list[int] | None = None) -> float:
+    """``sqrt(mean_t |v_demo(t) - f(x_demo(t))|^2)`` over every sample (physical units), over
+    the state ``components`` given (all by default: give the components of one unit to get a
+    figure in that unit); ``field="gmr"`` scores the GMR field alone."""
     x, v = demos.stacked()
     if field not in ("closed-loop", "gmr"):
         raise ValueError(f"field must be 'closed-loop' or 'gmr', got {field!r}")
     err = v - (model.velocity(x) if field == "closed-loop" else model.gmr_velocity(x))
+    if components is not None:
+        err = err[:, components]
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
@@ -171,8 +178,10 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
     """SEA, Vrms, DTW and final distances for every demo (see the module docstring).
 
     ``field="gmr"`` scores the GMR field alone (a reproduction that diverges gives inf/NaN
-    figures)."""
+    figures). DTW is measured on the components :func:`distance_to_target` uses (the plane, the
+    distance of a polar state), so that it is in one unit."""
     part = _position_part(model)
+    dist_part = _distance_components(model)
     long = reproduce(model, demos, horizon=5.0, field=field)
     scores = []
     for i, label in enumerate(demos.labels):
@@ -181,7 +190,7 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
         rep = long[i][:n]
         one = demos.select([i])
         sea = swept_error_area(p[:, part], rep[:, part]) if part is not None else None
-        d = dtw_distance(rep if part is None else rep[:, part], p if part is None else p[:, part])
+        d = dtw_distance(rep[:, dist_part], p[:, dist_part])
         scores.append(DemoScore(
             label=label,
             n_samples=n,
@@ -197,6 +206,8 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
 
 @dataclass(frozen=True)
 class ConvergenceReport:
+    """Outcome of :func:`convergence_from_random_starts` (physical units of the model)."""
+
     n_starts: int
     fraction: float
     tolerance: float
@@ -204,10 +215,33 @@ class ConvergenceReport:
     worst_distance: float
     starts: FloatArray
     final_distances: FloatArray
+    wall_time: float = 0.0  # seconds
+    settled_early: int = 0  # starts stopped once inside the certified level set (see settled_level)
 
 
 #: Most random starts of one convergence check.
 MAX_STARTS = 1_000_000
+
+
+def _distance_components(model: GuidanceModel) -> list[int]:
+    if model.state.radial is not None:
+        return [model.state.radial]
+    part = _position_part(model)
+    return part if part is not None else list(range(model.n_dims))
+
+
+def settled_level(model: GuidanceModel, tolerance: float) -> float:
+    """A level ``c`` of the closed loop's energy with ``V(x) < c  =>  distance_to_target(x) < tolerance``.
+
+    ``c = lambda_min(P_0) (tolerance / s)^2`` with ``s`` the largest position scale of the
+    components the distance is measured on: in internal units ``z = x / scale``,
+    ``V(z) >= z^T P_0 z >= lambda_min(P_0) |z|^2`` (the asymmetric terms are squares), and that
+    distance is at most ``s |z|``. ``dV/dt < 0`` along every trajectory of the closed loop, so a
+    state below ``c`` stays within ``tolerance`` of the target for ever.
+    """
+    lam = float(np.linalg.eigvalsh(np.asarray(model.p0, dtype=float))[0])
+    s = float(np.max(np.asarray(model.scaling.position_scale, dtype=float)[_distance_components(model)]))
+    return max(lam, 0.0) * (tolerance / s) ** 2
 
 
 def convergence_from_random_starts(
@@ -221,18 +255,28 @@ def convergence_from_random_starts(
     n_steps: int | None = None,
     seed: int = 0,
     field: str = "closed-loop",
+    method: str = "rk4",
+    stop_when_settled: bool = True,
+    progress: Callable[[int, int], None] | None = None,
 ) -> ConvergenceReport:
     """Fraction of uniform random starts in the data's bounding box (enlarged by ``enlarge`` on
     each side, 20 % by default) that end within ``tolerance_fraction`` of the workspace size
     (bounding-box diagonal) from the target after ``horizon_factor`` x the longest demo duration.
 
-    ``n_steps`` RK4 steps (default: a step of twice the demos' shortest sample period, at most
-    20000 steps). The step matters: the closed loop is continuous but steep where Sontag's term
-    switches on, and a step 10x the demos' period trapped RK4 in a discrete-time cycle (LASA
-    CShape: 0 % "converged" with 500 steps, 100 % with 2000).
+    ``n_steps`` steps of ``method`` (default: a step of twice the demos' shortest sample period,
+    at most 20000 steps). The step matters: the closed loop is continuous but steep where
+    Sontag's term switches on, and a step 10x the demos' period trapped RK4 in a discrete-time
+    cycle (LASA CShape: 0 % "converged" with 500 steps, 100 % with 2000).
+
+    All starts are integrated together (one mapped CasADi call per segment of 256 steps, on every
+    core). With ``stop_when_settled`` (closed loop only) a start is no longer integrated once its
+    energy is below :func:`settled_level` of the tolerance, a set the continuous closed loop
+    never leaves; its final distance is then the one at that moment (below the tolerance).
+    ``progress(steps_done, n_steps)`` is called after each segment.
     """
     if not 1 <= n_starts <= MAX_STARTS:
         raise ValueError(f"n_starts must be within 1..{MAX_STARTS}, got {n_starts!r}")
+    t0 = time.perf_counter()
     x, _ = demos.stacked()
     lo, hi = x.min(axis=0), x.max(axis=0)
     centre, half = (lo + hi) / 2, (hi - lo) / 2 * (1 + enlarge)
@@ -244,18 +288,33 @@ def convergence_from_random_starts(
     if n_steps is None:
         period = min(float(np.min(np.diff(t))) for t in demos.times)
         n_steps = int(min(20000, max(100, math.ceil(horizon / (2 * period)))))
-    chunk = max(1, 20_000_000 // ((n_steps + 1) * x.shape[1]))  # <= 160 MB of trajectory at a time
-    with np.errstate(all="ignore"):
-        ends = np.vstack([model.rollout(starts[i : i + chunk], horizon / n_steps, n_steps, field=field)[:, -1]
-                          for i in range(0, n_starts, chunk)])
-    part = _position_part(model)
     if model.state.radial is not None:
         size = float(np.ptp(x[:, model.state.radial]))
     else:
+        part = _position_part(model)
         xp = x[:, part] if part is not None else x
         size = float(np.linalg.norm(xp.max(axis=0) - xp.min(axis=0)))
-    dist = distance_to_target(model, ends)
-    dist = np.where(np.isfinite(dist), dist, np.inf)
     tol = tolerance_fraction * size
-    return ConvergenceReport(n_starts, float(np.mean(dist <= tol)), tol, horizon, float(np.max(dist)), starts, dist)
-
+    level = settled_level(model, tol) if stop_when_settled and field == "closed-loop" else 0.0
+    h = horizon / n_steps
+    states = starts.copy()
+    active = np.arange(n_starts)
+    done, settled = 0, 0
+    segment = 256
+    with np.errstate(all="ignore"):
+        while done < n_steps and active.size:
+            k = min(segment, n_steps - done)
+            states[active] = model.advance(states[active], h, k, field=field, method=method)
+            done += k
+            keep = np.all(np.isfinite(states[active]), axis=1)  # a diverged start stays non-finite
+            if level > 0:
+                below = model.energy(np.where(keep[:, None], states[active], 0.0)) < level
+                settled += int(np.sum(below & keep))
+                keep &= ~below
+            active = active[keep]
+            if progress is not None:
+                progress(done if active.size else n_steps, n_steps)
+    dist = distance_to_target(model, states)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    return ConvergenceReport(n_starts, float(np.mean(dist <= tol)), tol, horizon, float(np.max(dist)), starts, dist,
+                             time.perf_counter() - t0, settled)

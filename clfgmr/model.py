@@ -24,7 +24,7 @@ from ._typing import FloatArray
 from .demos import Scaling
 from .field import FieldParameters, LoopSettings, Margin, closed_loop, envelope_for
 from .gmr import GMMParameters
-from .integrate import METHODS, rollout, step_function
+from .integrate import METHODS, advance, rollout, step_function
 from .state import StateSpace
 
 __all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "FitResult", "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
@@ -384,6 +384,24 @@ class GuidanceModel:
         -------
         ndarray, (n_steps + 1, d) or (m, n_steps + 1, d)
         """
+        starts, single = self._starts(x0, dt, n_steps, field, method)
+        size = starts.shape[0] * (int(n_steps) + 1) * self.n_dims
+        if size > MAX_ROLLOUT_VALUES:
+            raise ValueError(f"{starts.shape[0]} rollouts of {int(n_steps)} steps hold {size:.3g} numbers, more than "
+                             f"{MAX_ROLLOUT_VALUES:.0e} ({MAX_ROLLOUT_VALUES * 8 / 2**30:.0f} GiB): fewer starts, "
+                             f"fewer steps or a larger dt (or advance(), which keeps only the end)")
+        out = rollout(self._step(field, method), starts, dt, int(n_steps))
+        return out[0] if single else out
+
+    def advance(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop",
+                method: str = "rk4") -> FloatArray:
+        """The end of :meth:`rollout` (equal to its last sample bit for bit) without storing the
+        path: (d,) -> (d,) or (m, d) -> (m, d). Use it for many starts or long horizons."""
+        starts, single = self._starts(x0, dt, n_steps, field, method)
+        end = advance(self._step(field, method), starts, dt, int(n_steps))
+        return end[0] if single else end
+
+    def _starts(self, x0: ArrayLike, dt: float, n_steps: int, field: str, method: str) -> tuple[FloatArray, bool]:
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be > 0, got {dt!r}")
         if not is_integer(n_steps) or n_steps < 0:
@@ -397,10 +415,4 @@ class GuidanceModel:
             raise ValueError(f"field must be 'closed-loop' or 'gmr', got {field!r}")
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-        size = starts.shape[0] * (int(n_steps) + 1) * self.n_dims
-        if size > MAX_ROLLOUT_VALUES:
-            raise ValueError(f"{starts.shape[0]} rollouts of {int(n_steps)} steps hold {size:.3g} numbers, more than "
-                             f"{MAX_ROLLOUT_VALUES:.0e} ({MAX_ROLLOUT_VALUES * 8 / 2**30:.0f} GiB): fewer starts, "
-                             f"fewer steps or a larger dt")
-        out = rollout(self._step(field, method), starts, dt, int(n_steps))
-        return out[0] if single else out
+        return starts, single

@@ -120,7 +120,7 @@ def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str,
     out["arrival_ratio"] = max(arrival)
     settle = []
     for k in (1, 2, 4):
-        ends = model.rollout(starts, k * p, int(round(3 * longest / (k * p))))[:, -1]
+        ends = model.advance(starts, k * p, int(round(3 * longest / (k * p))))
         settle.append(float(np.max(distance_to_target(model, ends))))
     out["settle_p_2p_4p"] = settle
 
@@ -148,7 +148,7 @@ def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str,
     for method in ("rk4", "euler"):
         for k in (1, 2):
             with np.errstate(all="ignore"):
-                ends = model.rollout(random_starts, k * p, int(round(3 * longest / (k * p))), method=method)[:, -1]
+                ends = model.advance(random_starts, k * p, int(round(3 * longest / (k * p))), method=method)
             dist = np.where(np.isfinite(distance_to_target(model, ends)), distance_to_target(model, ends), np.inf)
             fractions.append(float(np.mean(dist <= ARRIVAL_M)))
     out["random_fractions"] = fractions

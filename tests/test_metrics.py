@@ -83,3 +83,49 @@ def test_random_start_convergence_of_a_known_stable_model():
     report = convergence_from_random_starts(model, demos, n_starts=1000, horizon_factor=5.0)
     assert report.n_starts == 1000 and report.fraction == 1.0
     assert report.worst_distance <= report.tolerance
+
+
+def test_settled_level_is_inside_the_tolerance_on_samples():
+    """V(x) < settled_level(tol) => distance < tol, checked on states packed around the level set."""
+    from clfgmr.metrics import distance_to_target, settled_level
+    from problems.toy import random_model
+
+    for d, seed in ((2, 1), (3, 2)):
+        model = random_model(d, 4, 2, seed=seed)
+        tol = 2.0
+        level = settled_level(model, tol)
+        rng = np.random.default_rng(seed)
+        z = rng.normal(size=(50000, d)) * np.geomspace(1e-3, 0.3, 50000)[:, None]
+        x = z * model.scaling.position_scale
+        inside = model.energy(x) < level
+        assert inside.sum() > 100 and (~inside).sum() > 100  # the check is not vacuous
+        assert np.all(distance_to_target(model, x[inside]) < tol)
+
+
+def test_convergence_stopped_when_settled_agrees_with_the_full_horizon():
+    from problems import toy as _toy
+
+    demos, a_mat = _toy.linear_spiral()
+    model = _toy.linear_spiral_model(a_mat)
+    fast = convergence_from_random_starts(model, demos, n_starts=300, seed=3)
+    full = convergence_from_random_starts(model, demos, n_starts=300, seed=3, stop_when_settled=False)
+    assert fast.fraction == full.fraction == 1.0
+    assert fast.settled_early == 300 and full.settled_early == 0
+    assert np.all(fast.final_distances < fast.tolerance)
+    # the starts that were stopped early are, at the full horizon, still within the tolerance
+    assert np.all(full.final_distances <= fast.tolerance)
+    calls = []
+    convergence_from_random_starts(model, demos, n_starts=20, progress=lambda done, total: calls.append((done, total)))
+    assert calls and calls[-1][0] == calls[-1][1] and all(b == calls[0][1] for _, b in calls)
+
+
+def test_advance_is_the_end_of_the_rollout_bit_for_bit():
+    from problems.toy import random_model
+
+    model = random_model(3, 5, 1, seed=7)
+    starts = np.random.default_rng(0).normal(size=(7, 3))
+    for method in ("rk4", "euler"):
+        path = model.rollout(starts, 0.05, 123, method=method)
+        np.testing.assert_array_equal(model.advance(starts, 0.05, 123, method=method), path[:, -1])
+        np.testing.assert_array_equal(model.advance(starts[0], 0.05, 123, method=method), path[0, -1])
+    np.testing.assert_array_equal(model.advance(starts, 0.05, 0), starts)
