@@ -85,7 +85,28 @@ def _finish_plane(ax: Axes, model: GuidanceModel, title: str | None = None, *,
         ax.set_aspect("equal", adjustable=adjustable)
     if title is not None:
         ax.set_title(title)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax)
+
+
+def _legend(ax: Axes) -> None:
+    """Every figure's legend: below its axes, in one row or two (never over the data; and
+    matplotlib's ``loc="best"`` search cost seconds per figure)."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=min(len(handles), 4),
+                  fontsize=8, frameon=False)
+
+
+def _area_text(model: GuidanceModel, area: float) -> str:
+    """An area in the plane's units: m² below 0.1 km², km² above, ``m·deg``-style for mixed axes."""
+    state = model.state
+    if state.units is None:
+        return f"{area:.3g} units²"
+    if not _same_units(model):
+        return f"{area:.3g} {state.unit(0)}·{'deg' if 1 in state.angles else state.unit(1)}"
+    if state.unit(0) == "m" and area >= 1e5:
+        return f"{area / 1e6:.3g} km²"
+    return f"{area:.0f} {state.unit(0)}²" if area >= 100 else f"{area:.3g} {state.unit(0)}²"
 
 
 def _plane_box(model: GuidanceModel, demos: Demonstrations | None, margin: float = 0.25) -> tuple[FloatArray, FloatArray]:
@@ -97,7 +118,10 @@ def _plane_box(model: GuidanceModel, demos: Demonstrations | None, margin: float
         lo, hi = -s, s
     lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
     span = np.where(hi - lo > 0, hi - lo, 1.0)
-    return lo - margin * span, hi + margin * span
+    lo, hi = lo - margin * span, hi + margin * span
+    if model.state.radial == 0:  # a distance is never negative
+        lo[0] = 0.0
+    return lo, hi
 
 
 def _grid_states(model: GuidanceModel, lo: FloatArray, hi: FloatArray, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -159,19 +183,27 @@ def _slice_note(model: GuidanceModel) -> str:
     return f" (slice at target {', '.join(state.names[2:])})"
 
 
-def field_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, field: str = "closed-loop",
-                 n_grid: int = 70, reproductions: bool = True) -> Figure:
-    """Streamlines of the field over energy levels, demos, reproductions and the target."""
+def _axes(ax: Axes | None) -> tuple[Figure, Axes]:
+    """``ax`` and its figure, or a new single-axes figure (matplotlib's ``ax=`` convention)."""
+    if ax is not None:
+        return ax.get_figure(root=True), ax  # type: ignore[return-value]
     fig = _figure(7.5, 6.5)
-    ax = fig.add_subplot()
+    return fig, fig.add_subplot()
+
+
+def field_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, field: str = "closed-loop",
+                 n_grid: int = 70, reproductions: bool = True, ax: Axes | None = None) -> Figure:
+    """Streamlines of the field over energy levels, demos, reproductions and the target (drawn
+    into ``ax`` if given; returns its figure)."""
+    fig, ax = _axes(ax)
     _draw_field(ax, model, demos, field=field, n_grid=n_grid, reproductions=reproductions)
     return fig
 
 
-def control_effort_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, n_grid: int = 120) -> Figure:
-    """|u| over the plane: where Sontag's correction works hard (paper Fig. 9)."""
-    fig = _figure(7.5, 6.5)
-    ax = fig.add_subplot()
+def control_effort_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, n_grid: int = 120,
+                          ax: Axes | None = None) -> Figure:
+    """|u| over the plane: where Sontag's correction works hard (paper Fig. 9; into ``ax`` if given)."""
+    fig, ax = _axes(ax)
     _draw_effort(ax, model, demos, n_grid)
     return fig
 
@@ -183,11 +215,16 @@ def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n
     u = model.control(states)
     mag = np.linalg.norm(u[:, :2], axis=1).reshape(a.shape)
     unit = f"{model.state.unit(0)}/s" if model.state.units is not None else "units/s"
-    # colour scale capped at the 98th percentile: |u| jumps near the target (where Sontag's term
-    # cancels the GMR's residual velocity) and would otherwise wash out the rest
-    vmax = float(np.nanpercentile(mag, 98)) or None
-    im = ax.pcolormesh(a * scale[0], b * scale[1], mag, cmap="magma", shading="auto", vmin=0, vmax=vmax)
-    ax.figure.colorbar(im, ax=ax, label=f"|u| on the plane [{unit}] (capped at the 98th percentile)", shrink=0.8,
+    # colour scale capped at the 98th percentile, and at twice the demos' largest speed: |u| jumps
+    # near the target and grows off the data, and would otherwise wash out the rest
+    vmax = float(np.nanpercentile(mag, 98))
+    cap = "98th percentile"
+    if demos is not None:
+        top = 2.0 * float(np.max(np.linalg.norm(demos.stacked()[1][:, :2], axis=1)))
+        if 0 < top < vmax:
+            vmax, cap = top, "2x the demos' top speed"
+    im = ax.pcolormesh(a * scale[0], b * scale[1], mag, cmap="magma", shading="gouraud", vmin=0, vmax=vmax or None)
+    ax.figure.colorbar(im, ax=ax, label=f"|u| on the plane [{unit}] (colours capped at {cap})", shrink=0.8,
                        extend="max")
     if demos is not None:
         for i, p in enumerate(demos.positions):
@@ -195,10 +232,9 @@ def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n
     _finish_plane(ax, model, f"Control effort |u|{_slice_note(model)}")
 
 
-def sea_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
-    """The swept error areas between each demo and its reproduction (paper Fig. 12)."""
-    fig = _figure(7.5, 6.5)
-    ax = fig.add_subplot()
+def sea_figure(model: GuidanceModel, demos: Demonstrations, *, ax: Axes | None = None) -> Figure:
+    """The swept error areas between each demo and its reproduction (paper Fig. 12; into ``ax`` if given)."""
+    fig, ax = _axes(ax)
     _draw_sea(ax, model, demos)
     return fig
 
@@ -208,7 +244,6 @@ def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
 
     scale = _plane_scale(model)
     reps = reproduce(model, demos)
-    area_unit = f"{model.state.unit(0)}²" if _same_units(model) else "units²"
     for i, (p, r) in enumerate(zip(demos.positions, reps)):
         x, xh = p[:, :2] * scale, r[:, :2] * scale
         quads = np.stack([x[:-1], x[1:], xh[1:], xh[:-1]], axis=1)
@@ -217,7 +252,7 @@ def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
         sea = swept_error_area(p[:, :2], r[:, :2])
         ax.plot(x[:, 0], x[:, 1], color=_DEMO_COLOUR, lw=1.6, label="demonstrations" if i == 0 else None)
         ax.plot(xh[:, 0], xh[:, 1], "--", color=_REPRO_COLOUR, lw=1.3, label="reproductions" if i == 0 else None)
-        ax.annotate(f"{demos.labels[i]}: SEA {sea:.3g} {area_unit}", x[0], fontsize=8, xytext=(4, 4), textcoords="offset points")
+        ax.annotate(f"{demos.labels[i]}: SEA {_area_text(model, sea)}", x[0], fontsize=8, xytext=(4, 4), textcoords="offset points")
     ax.autoscale()
     _finish_plane(ax, model, "Swept error area (demo vs reproduction over the demo's duration)", adjustable="datalim")
 
@@ -239,10 +274,10 @@ def heading_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
     xl, yl = _labels(model)
     ax_track.set(xlabel=xl, ylabel=yl, title="Track")
     ax_track.set_aspect("equal", adjustable="datalim")
-    ax_track.legend(fontsize=8)
+    _legend(ax_track)
     ax_head.axhline(0, color="0.5", lw=0.8)
     ax_head.set(xlabel="time [s]", ylabel="heading relative to the target [deg]", title="Heading")
-    ax_head.legend(fontsize=8)
+    _legend(ax_head)
     return fig
 
 

@@ -56,3 +56,29 @@ def test_plotting_never_imports_pyplot():
             "m = toy.planted_model(); figure('field', m, toy.planted_demos(m, n_samples=30));"
             "sys.exit(1 if 'matplotlib.pyplot' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_single_panel_figures_draw_into_a_given_axes(model_and_demos):
+    from matplotlib.figure import Figure
+
+    from clfgmr.plot import control_effort_figure, field_figure, sea_figure
+
+    model, demos = model_and_demos
+    page = Figure(figsize=(12, 4))
+    axes = page.subplots(1, 3)
+    for ax, draw in zip(axes, (field_figure, control_effort_figure, sea_figure)):
+        assert draw(model, demos, ax=ax) is page
+        assert ax.has_data() and ax.get_legend() is not None
+    assert len(page.axes) > 3  # the colour bars joined the same page
+
+
+def test_polar_planes_never_show_negative_distances(model_and_demos):
+    from matplotlib.figure import Figure
+
+    from clfgmr.plot import field_figure
+
+    model, demos = model_and_demos
+    polar = dataclasses.replace(model, state=StateSpace.of_kind("polar"))
+    ax = Figure().subplots()
+    field_figure(polar, demos, ax=ax, reproductions=False)
+    assert ax.get_xlim()[0] == 0.0
