@@ -69,7 +69,7 @@ def test_simulate_from_demos_with_current_and_engine_off(small_model, small_log,
     report = strict_json(out)
     assert [r["run"] for r in report["runs"]] == ["run1", "run2", "run3"]
     rows = list(csv.DictReader(traj.open()))
-    assert set(rows[0]) == {"demo", "t", "x", "y", "guidance_on", "lat", "lon"}
+    assert set(rows[0]) == {"demo", "t", "east_m", "north_m", "guidance_on", "lat", "lon"}
     off = [r for r in rows if r["demo"] == "run1" and r["guidance_on"] == "0"]
     assert off and 60 <= float(off[0]["t"]) < 61 and float(off[-1]["t"]) < 90
     lat = np.array([float(r["lat"]) for r in rows])
@@ -91,9 +91,10 @@ def test_evaluate_json_and_text(small_model, small_log):
     rep = strict_json(out)
     assert len(rep["demos"]) == 3
     for d in rep["demos"]:
-        assert d["sea"] > 0 and d["sea_km2"] == pytest.approx(d["sea"] / 1e6)
-        assert d["vrms"] > 0 and d["dtw"] > 0
-    assert 0 <= rep["convergence"]["fraction"] <= 1 and rep["convergence"]["n_starts"] == 100
+        assert d["sea_m2"] > 0 and d["sea_km2"] == pytest.approx(d["sea_m2"] / 1e6, rel=1e-5)
+        assert d["vrms_mps"] > 0 and d["dtw_m"] > 0 and d["final_distance_m"] >= 0
+    c = rep["convergence"]
+    assert 0 <= c["fraction"] <= 1 and c["n_starts"] == 100 and c["tolerance_m"] > 0 and c["wall_time_s"] > 0
     code, out, err = run_cli("evaluate", path, small_log, "--starts", "50")
     assert code == 0 and "SEA" in out and "random starts" in out
 
@@ -196,7 +197,83 @@ def test_a_missed_berth_warns_and_strict_fails_writing_nothing(small_log, tmp_pa
 
 def test_simulate_refuses_a_diverging_run_and_writes_nothing(small_model, tmp_path):
     out = tmp_path / "traj.csv"
-    code, stdout, err = run_cli("simulate", small_model[0], "--start-xy", "290000,3973000", "--current", "1e300,0",
+    code, stdout, err = run_cli("simulate", small_model[0], "--start-local=-1000,-1000", "--current", "1e300,0",
                                 "--duration", "50", "-o", out, "--json")
     assert code == 2 and not out.exists() and stdout == ""
     assert "run 'start' diverged at t = " in err and "Traceback" not in err
+
+
+def test_the_fit_column_mapping_is_stored_and_reused(small_log, tmp_path):
+    """A log with its own column names: named once (--columns FILE) at the fit, then every other
+    command reads logs of that kind with no flag; an explicit flag still wins; errors name the flag."""
+    lines = small_log.read_text().splitlines()
+    renamed = tmp_path / "renamed.csv"
+    renamed.write_text("\n".join([lines[0].replace("lat", "Latitude").replace("lon", "Longitude").replace("demo", "run")]
+                                 + lines[1:]) + "\n")
+    code, out, err = run_cli("fit", renamed, "-o", tmp_path / "m.json", "--max-iter", "10", "--quiet")
+    assert code == 2 and "'lat'" in err and "--col-lat" in err
+    mapping = tmp_path / "cols.json"
+    mapping.write_text('{"lat": "Latitude", "lon": "Longitude", "demo": "run"}')
+    code, out, err = run_cli("fit", renamed, "-o", tmp_path / "m.json", "--max-iter", "10", "--quiet", "--columns", mapping)
+    assert code == 0, err
+    assert load_model(tmp_path / "m.json").metadata["columns"]["lat"] == "Latitude"
+    code, out, err = run_cli("evaluate", tmp_path / "m.json", renamed, "--starts", "0", "--json")
+    assert code == 0, err
+    assert [d["label"] for d in strict_json(out)["demos"]] == ["run1", "run2", "run3"]
+    # simulate writes the log's own names, so its output reads back the same way
+    code, out, err = run_cli("simulate", tmp_path / "m.json", "--from-demos", renamed, "-o", tmp_path / "t.csv", "--quiet")
+    assert code == 0, err
+    assert (tmp_path / "t.csv").read_text().splitlines()[0].split(",")[:2] == ["run", "t"]
+    assert {"Latitude", "Longitude"} <= set((tmp_path / "t.csv").read_text().splitlines()[0].split(","))
+    code, out, err = run_cli("plot", tmp_path / "m.json", "--demos", tmp_path / "t.csv", "-o", tmp_path / "f.png", "--quiet")
+    assert code == 0, err
+    # the original default names need the flag now (it overrides the model's mapping)
+    code, out, err = run_cli("evaluate", tmp_path / "m.json", small_log, "--starts", "0")
+    assert code == 2 and "'Latitude'" in err and "--col-lat" in err
+    code, out, err = run_cli("evaluate", tmp_path / "m.json", small_log, "--starts", "0", "--col-lat", "lat",
+                             "--col-lon", "lon", "--col-demo", "demo")
+    assert code == 0, err
+    # a bad mapping file is an error naming the file and the problem
+    mapping.write_text('{"latitude": "Latitude"}')
+    code, out, err = run_cli("evaluate", tmp_path / "m.json", renamed, "--columns", mapping)
+    assert code == 2 and str(mapping) in err and "unknown role 'latitude'" in err
+    mapping.write_text('{"lat": ')
+    code, out, err = run_cli("evaluate", tmp_path / "m.json", renamed, "--columns", mapping)
+    assert code == 2 and "line 1, column" in err
+
+
+def test_simulate_starts_in_one_frame(small_model, tmp_path):
+    path, _ = small_model
+    model = load_model(path)
+    code, out, err = run_cli("simulate", path, "--start-local", "300,200", "--duration", "20", "-o", tmp_path / "a.csv", "--json")
+    assert code == 0, err
+    rows = list(csv.DictReader((tmp_path / "a.csv").open()))
+    assert float(rows[0]["east_m"]) == 300.0 and float(rows[0]["north_m"]) == 200.0
+    # the lat/lon it wrote is the same start, given geodetically
+    lat, lon = rows[0]["lat"], rows[0]["lon"]
+    code, out, err = run_cli("simulate", path, "--start", f"{lat},{lon}", "--duration", "20", "-o", tmp_path / "b.csv", "--quiet")
+    assert code == 0, err
+    first = next(csv.DictReader((tmp_path / "b.csv").open()))
+    assert abs(float(first["east_m"]) - 300.0) < 2e-3 and abs(float(first["north_m"]) - 200.0) < 2e-3
+    code, out, err = run_cli("simulate", path, "--start-xy", "1,2", "--duration", "20", "-o", tmp_path / "c.csv")
+    assert code == 2 and "--start-local" in err and not (tmp_path / "c.csv").exists()
+    assert model.state.frame is not None
+
+
+def test_json_is_rounded_and_progress_only_on_a_terminal():
+    from clfgmr.cli._common import rounded
+    from clfgmr.cli._progress import Reporter
+
+    doc = rounded({"dt_s": 0.09999999999999432, "lat": 35.897797981234567, "target_lon": -5.306624631234, "n": 3,
+                   "x": [float("inf"), 1 / 3], "sha": "abc"})
+    assert doc == {"dt_s": 0.1, "lat": 35.897797981, "target_lon": -5.306624631, "n": 3, "x": [None, 0.333333], "sha": "abc"}
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    for stream, enabled, shows in ((Tty(), True, True), (Tty(), False, False), (io.StringIO(), True, False)):
+        with Reporter(stream, enabled).steps("random starts") as tick:
+            tick(5, 10)
+            tick(10, 10)
+        assert ("random starts" in stream.getvalue()) == shows

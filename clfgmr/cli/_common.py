@@ -1,23 +1,25 @@
 """What every subcommand shares: the parser class, parent parsers for the shared flags, value
-parsing, the live fit progress line, and the one place that maps error kinds to exit codes."""
+parsing, and the one place that maps error kinds to exit codes."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 import os
 import sys
-import time
-from typing import Any, NoReturn, TextIO
+from pathlib import Path
+from typing import Any, NoReturn
 
-from ..errors import ClfgmrError, FitError, OutputExistsError, UsageError
-from ..fit import FitProgress
+from ..errors import ClfgmrError, FitError, InputFileError, OutputExistsError, UsageError
 from ..model import GuidanceModel
 from ..modelfile import load_model, read_key
-from ..vessel import LogColumns
+from ..vessel import LogColumns, model_columns
 
-__all__ = ["EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER", "Parser", "parents", "numbers", "interval", "columns",
-           "optional", "Progress", "exit_code", "error_message", "load", "key_from", "KEY_ENV"]
+__all__ = ["EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER", "Parser", "parents", "numbers", "interval", "log_columns",
+           "optional", "exit_code", "error_message", "load", "key_from", "KEY_ENV",
+           "unit_slug", "rounded", "dumps"]
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
@@ -52,22 +54,61 @@ def _flag_parser(*flags: tuple[str, str]) -> argparse.ArgumentParser:
     return p
 
 
+_COLUMN_ROLES = (
+    ("demo", "demo label (optional: without it, each file is one demo)"),
+    ("t", "time in seconds"),
+    ("lat", "latitude, degrees"),
+    ("lon", "longitude, degrees"),
+    ("x", "east, metres (instead of lat/lon)"),
+    ("y", "north, metres"),
+    ("heading", "true heading, degrees clockwise from north (optional)"),
+)
+
+
 def _columns_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
-    g = p.add_argument_group("column names of the CSV logs")
+    g = p.add_argument_group("column names of the CSV logs (default: the mapping the model was fitted with, "
+                             "else the names below)")
+    g.add_argument("--columns", metavar="FILE", default=None,
+                   help='JSON file mapping roles to column names, e.g. {"lat": "Latitude", "t": "time_s"}')
     defaults = LogColumns()
-    for name, helptext in (
-        ("demo", "demo label (optional: without it, each file is one demo)"),
-        ("t", "time in seconds"),
-        ("lat", "latitude, degrees"),
-        ("lon", "longitude, degrees"),
-        ("x", "east, metres (instead of lat/lon)"),
-        ("y", "north, metres"),
-        ("heading", "true heading, degrees clockwise from north (optional)"),
-    ):
-        default = getattr(defaults, name)
-        g.add_argument(f"--col-{name}", default=default, metavar="NAME", help=f"{helptext} (default: {default})")
+    for name, helptext in _COLUMN_ROLES:
+        g.add_argument(f"--col-{name}", default=None, metavar="NAME", help=f"{helptext} (default: {getattr(defaults, name)})")
     return p
+
+
+def _columns_file(path: str) -> dict[str, str]:
+    roles = [r for r, _ in _COLUMN_ROLES]
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputFileError(f"{path}: cannot read the column mapping ({e})") from e
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputFileError(f"{path}: line {e.lineno}, column {e.colno}: not valid JSON ({e.msg})") from e
+    if not isinstance(doc, dict):
+        raise InputFileError(f"{path}: a column mapping is a JSON object of role: column name ({', '.join(roles)})")
+    for k, v in doc.items():
+        if k not in roles:
+            raise InputFileError(f"{path}: unknown role {k!r}; the roles are {', '.join(roles)}")
+        if not (isinstance(v, str) and v.strip()):
+            raise InputFileError(f"{path}: role {k!r}: the column name must be a non-empty string, got {v!r:.60}")
+    return {k: v.strip() for k, v in doc.items()}
+
+
+def log_columns(args: argparse.Namespace, model: GuidanceModel | None = None) -> LogColumns:
+    """The column mapping of a command: its ``--col-*`` flags over its ``--columns FILE`` over the
+    mapping stored in ``model`` (the one it was fitted with) over the defaults."""
+    base = model_columns(model) if model is not None else None
+    values = dataclasses.asdict(base or LogColumns())
+    if getattr(args, "columns", None):
+        values.update(_columns_file(args.columns))
+    for role, _ in _COLUMN_ROLES:
+        flag = getattr(args, f"col_{role}", None)
+        if flag is not None:
+            values[role] = flag
+    return LogColumns(**values)
 
 
 #: Environment variable naming the signing key file (instead of ``--key-file``).
@@ -109,12 +150,6 @@ parents = {
 }
 
 
-def columns(args: argparse.Namespace) -> LogColumns:
-    """The column mapping given by the ``--col-*`` flags."""
-    return LogColumns(demo=args.col_demo, t=args.col_t, lat=args.col_lat, lon=args.col_lon, x=args.col_x,
-                      y=args.col_y, heading=args.col_heading)
-
-
 def numbers(text: str, n_min: int, n_max: int, what: str) -> tuple[float, ...]:
     """``"a,b[,c]"`` -> finite numbers, between ``n_min`` and ``n_max`` of them."""
     parts = [p.strip() for p in text.split(",")]
@@ -145,30 +180,33 @@ def optional(**values: Any) -> dict[str, Any]:
     return {k: v for k, v in values.items() if v is not None}
 
 
-class Progress:
-    """Live fit progress on a terminal (one rewritten line); a line every 10 s otherwise."""
+def unit_slug(unit: str | None) -> str:
+    """The suffix a JSON key gets for a unit: ``m`` -> ``m``, ``m/s`` -> ``mps``, ``rad/s`` -> ``radps``."""
+    if not unit:
+        return "units"
+    return unit.replace("/", "p").replace("²", "2").replace(" ", "")
 
-    def __init__(self, stream: TextIO, enabled: bool) -> None:
-        self.stream, self.enabled = stream, enabled
-        self.tty = bool(getattr(stream, "isatty", lambda: False)())
-        self.last = -math.inf
-        self.dirty = False
 
-    def __call__(self, p: FitProgress) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if self.tty and now - self.last >= 0.1:
-            self.stream.write(f"\r  fitting: {p.stage:<16s} iteration {p.iteration:4d}  J = {p.objective:<11.5g} {p.elapsed:6.1f} s ")
-            self.stream.flush()
-            self.last, self.dirty = now, True
-        elif not self.tty and now - self.last >= 10.0:
-            self.stream.write(f"  fitting: {p.stage} iteration {p.iteration}, J = {p.objective:.5g}, {p.elapsed:.1f} s\n")
-            self.stream.flush()
-            self.last = now
+def rounded(value: Any, digits: int = 6) -> Any:
+    """A JSON-able copy of ``value`` with floats kept to ``digits`` significant digits (no
+    ``0.09999999999999432``); latitudes and longitudes (keys ``lat``/``lon``...) keep 9 decimals
+    (0.1 mm), integers, strings and hashes are untouched, non-finite floats become None."""
+    if isinstance(value, dict):
+        return {k: (round(v, 9) if isinstance(v, float) and math.isfinite(v) and _angle_key(k) else rounded(v, digits))
+                for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v, digits) for v in value]
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return None
+        return float(f"{value:.{digits}g}")
+    return value
 
-    def done(self) -> None:
-        if self.dirty:
-            self.stream.write("\n")
-            self.stream.flush()
-            self.dirty = False
+
+def _angle_key(key: Any) -> bool:
+    return isinstance(key, str) and (key in ("lat", "lon") or key.startswith(("lat", "lon")) or key.endswith(("_lat", "_lon")))
+
+
+def dumps(value: Any) -> str:
+    """The JSON every command prints or writes: rounded (see :func:`rounded`), strict (no NaN)."""
+    return json.dumps(rounded(value), indent=1, allow_nan=False)

@@ -12,7 +12,8 @@ from ..data import example_path
 from ..errors import OutputExistsError, UsageError
 from ..plot import overview_figure, save_figure
 from ..vessel import PrepOptions, fit_options_for, read_log
-from ._common import EXIT_OK, parents
+from ._common import EXIT_OK, parents, rounded
+from ._progress import Reporter
 from .evaluate import evaluation
 from .fit import fit_and_save, print_summary
 
@@ -48,14 +49,18 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     fit_opts = fit_options_for("xy", n_gaussians=5, n_asym=1)
     model, prep, summary = fit_and_save(read_log([source]), PrepOptions(state="xy"), fit_opts, files["model"], True,
                                         err, show_progress=not args.quiet, quiet=args.quiet)
-    summary["evaluation"] = evaluation(model, prep.demos, DEMO_STARTS, True)
-    write_json(files["summary"], summary, force=True, strict=False)
-    fig = overview_figure(model, prep.demos, title="clfgmr demo: SIMULATED harbour entry (east/north metres from the berth)")
-    save_figure(fig, files["figure"], force=True)
+    reporter = Reporter(err, not args.quiet)
+    summary["evaluation"] = evaluation(model, prep.demos, DEMO_STARTS, True, reporter)
+    write_json(files["summary"], rounded(summary), force=True, strict=False)
+    with reporter.stages("figure", ["drawing", "writing"]) as stage:
+        stage("drawing")
+        fig = overview_figure(model, prep.demos, title="clfgmr demo: SIMULATED harbour entry (east/north metres from the berth)")
+        stage("writing")
+        save_figure(fig, files["figure"], force=True)
     if not args.quiet:
         print_summary(summary, out)
         conv = summary["evaluation"]["convergence"]
         out.write(f"random starts: {100 * conv['fraction']:.0f} % of {conv['n_starts']} reach the target "
-                  f"(within {conv['tolerance']:.1f} m)\n")
+                  f"(within {conv['tolerance_m']:.1f} m; checked in {conv['wall_time_s']:.1f} s)\n")
         out.write(f"wrote {files['model']}, {files['summary']}, {files['figure']} in {time.perf_counter() - t0:.1f} s\n")
     return EXIT_OK

@@ -3,34 +3,80 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
+import math
+import time
 from typing import Any, TextIO
 
 from ..demos import Demonstrations
 from ..errors import UsageError
-from ..metrics import MAX_STARTS, convergence_from_random_starts, evaluate_demos
+from ..metrics import MAX_STARTS, convergence_from_random_starts, evaluate_demos, velocity_rms
 from ..model import GuidanceModel
 from ..modelfile import model_hash
 from ..vessel import options_for_model, prepare_log, read_log
-from ._common import EXIT_OK, columns, load, parents
+from ._common import EXIT_OK, dumps, load, log_columns, parents, unit_slug
+from ._progress import Reporter
 
-__all__ = ["add", "run", "evaluation"]
+__all__ = ["add", "run", "evaluation", "print_evaluation"]
 
 
 def add(sub: Any) -> None:
     p = sub.add_parser("evaluate", help="SEA, Vrms, DTW, final distances and random-start convergence",
-                       parents=[parents["json"], parents["columns"], parents["signature"]])
-    p.add_argument("model", help="model file (JSON)")
-    p.add_argument("demos", nargs="+", help="CSV log file(s) to evaluate on")
-    p.add_argument("--starts", type=int, default=1000, help="random starts for the convergence check (default: 1000)")
+                       parents=[parents["quiet"], parents["json"], parents["columns"], parents["signature"]])
+    p.add_argument("model", help="model file (JSON) written by clfgmr fit")
+    p.add_argument("demos", nargs="+", help="CSV log file(s) to evaluate on: the fit's log, a held-out log, or simulate's output")
+    p.add_argument("--starts", type=int, default=1000, help="random starts for the convergence check (0: skip it)")
     p.set_defaults(run=run)
 
 
-def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geodetic: bool) -> dict[str, Any]:
-    """The evaluation report (JSON-able)."""
+def _unit_groups(model: GuidanceModel) -> dict[str, list[int]]:
+    """State components by unit (the position in m, a heading in rad): one Vrms per unit."""
+    state = model.state
+    groups: dict[str, list[int]] = {}
+    for i in range(model.n_dims):
+        groups.setdefault(state.unit(i) or "units", []).append(i)
+    return groups
+
+
+def _area_key(model: GuidanceModel) -> str:
+    state = model.state
+    plane = state.plane
+    if plane is None or state.units is None:
+        return "sea_units2"
+    u0, u1 = state.unit(plane[0]), state.unit(plane[1])
+    return f"sea_{u0}2" if u0 == u1 else f"sea_{u0}_{u1}"
+
+
+def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geodetic: bool,
+               progress: Reporter | None = None) -> dict[str, Any]:
+    """The evaluation report (JSON-able; every key says its unit)."""
+    t0 = time.perf_counter()
+    reporter = progress or Reporter(None)
+    dist_unit = model.state.unit(model.state.radial if model.state.radial is not None else 0) or "units"
     scores = evaluate_demos(model, demos)
-    conv = convergence_from_random_starts(model, demos, n_starts=n_starts)
+    groups = _unit_groups(model)
+    rows = []
+    for i, s in enumerate(scores):
+        one = demos.select([i])
+        row: dict[str, Any] = {"label": s.label, "n_samples": s.n_samples}
+        if s.sea is not None:
+            row[_area_key(model)] = s.sea
+            if geodetic:
+                row["sea_km2"] = s.sea / 1e6
+        for unit, comps in groups.items():
+            row[f"vrms_{unit_slug(unit + '/s')}"] = s.vrms if len(groups) == 1 else velocity_rms(model, one, components=comps)
+        row[f"dtw_{unit_slug(dist_unit)}"] = s.dtw
+        row[f"dtw_per_point_{unit_slug(dist_unit)}"] = s.dtw_per_point
+        row[f"final_distance_{unit_slug(dist_unit)}"] = s.final_distance
+        row[f"final_distance_5x_{unit_slug(dist_unit)}"] = s.final_distance_5x
+        rows.append(row)
+    conv_part = None
+    if n_starts:
+        with reporter.steps(f"random starts ({n_starts})") as report:
+            conv = convergence_from_random_starts(model, demos, n_starts=n_starts, progress=report)
+        du = unit_slug(dist_unit)
+        conv_part = {"n_starts": conv.n_starts, "fraction": conv.fraction, f"tolerance_{du}": conv.tolerance,
+                     "horizon_s": conv.horizon, f"worst_final_distance_{du}": conv.worst_distance,
+                     "settled_early": conv.settled_early, "wall_time_s": conv.wall_time}
     r = model.fit_result
     fit_part = None
     if r is not None:
@@ -39,38 +85,53 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
     return {
         "model_sha256": model_hash(model),
         "state": model.state.kind,
-        "demos": [
-            {**dataclasses.asdict(s), **({"sea_km2": s.sea / 1e6} if geodetic and s.sea is not None else {})}
-            for s in scores
-        ],
-        "convergence": {"n_starts": conv.n_starts, "fraction": conv.fraction, "tolerance": conv.tolerance,
-                        "horizon_s": conv.horizon, "worst_final_distance": conv.worst_distance},
+        "demos": rows,
+        "convergence": conv_part,
         "fit": fit_part,
+        "wall_time_s": time.perf_counter() - t0,
     }
 
 
-def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    model = load(args)
-    prep = prepare_log(read_log(args.demos, columns(args)), options_for_model(model))
-    if not 1 <= args.starts <= MAX_STARTS:
-        raise UsageError(f"--starts must be within 1..{MAX_STARTS}, got {args.starts}")
-    report = evaluation(model, prep.demos, args.starts, prep.local_frame is not None)
-    if args.json:
-        out.write(json.dumps(report, indent=1) + "\n")
-        return EXIT_OK
-    u = model.state.unit(0) or "m"
-    out.write(f"model {args.model} (state {report['state']}, sha256 {report['model_sha256'][:12]}...)\n")
-    out.write(f"  demo          SEA [{u}²]      SEA [km²]   Vrms [{u}/s]   DTW [{u}]   DTW/point   end (1x)   end (5x)\n")
-    for d in report["demos"]:
-        sea = f"{d['sea']:12.4g}" if d["sea"] is not None else f"{'-':>12s}"
-        km2 = f"{d['sea_km2']:10.4g}" if "sea_km2" in d else f"{'-':>10s}"
-        out.write(f"  {d['label']:<12s} {sea}   {km2}   {d['vrms']:10.4g}   {d['dtw']:9.4g}   {d['dtw_per_point']:9.4g}"
-                  f"   {d['final_distance']:8.3g}   {d['final_distance_5x']:8.3g}\n")
+def _cell(value: float | None, fmt: str, width: int) -> str:
+    return f"{'-':>{width}s}" if value is None else f"{value:{width}{fmt}}"
+
+
+def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
+    """The report as a table, one number format per column."""
+    out.write(f"{title} (state {report['state']}, sha256 {report['model_sha256'][:12]}...)\n")
+    demos = report["demos"]
+    keys = [k for k in demos[0] if k not in ("label", "n_samples")] if demos else []
+    heads = {"sea_m2": ("SEA [m²]", ".0f", 10), "sea_km2": ("SEA [km²]", ".4f", 10), "vrms_mps": ("Vrms [m/s]", ".3f", 10),
+             "vrms_radps": ("Vrms [rad/s]", ".4f", 12), "dtw_m": ("DTW [m]", ".0f", 9), "dtw_per_point_m": ("DTW/pt [m]", ".2f", 10),
+             "final_distance_m": ("end 1x [m]", ".2f", 10), "final_distance_5x_m": ("end 5x [m]", ".2f", 10)}
+    cols = [(k, heads.get(k, (k, ".4g", max(10, len(k))))) for k in keys]
+    out.write("  " + f"{'demo':<10s}" + "".join(f" {h:>{w}s}" for _, (h, _, w) in cols) + "\n")
+    for d in demos:
+        out.write("  " + f"{d['label']:<10s}" + "".join(" " + _cell(d.get(k), f, w) for k, (_, f, w) in cols) + "\n")
     c = report["convergence"]
-    out.write(f"random starts: {100 * c['fraction']:.1f} % of {c['n_starts']} starts (data box + 20 %) end within "
-              f"{c['tolerance']:.3g} {u} (1 % of the workspace) after {c['horizon_s']:.0f} s; worst {c['worst_final_distance']:.3g} {u}\n")
+    if c:
+        tol = next(v for k, v in c.items() if k.startswith("tolerance_"))
+        unit = next(k for k in c if k.startswith("tolerance_"))[len("tolerance_"):]
+        worst = next(v for k, v in c.items() if k.startswith("worst_final_distance_"))
+        worst_text = "inf (a start diverged)" if worst is None or not math.isfinite(worst) else f"{worst:.2f} {unit}"
+        out.write(f"random starts: {100 * c['fraction']:.1f} % of {c['n_starts']} starts (data box + 20 %) end within "
+                  f"{tol:.2f} {unit} (1 % of the workspace) within {c['horizon_s']:.0f} s; worst {worst_text}; "
+                  f"checked in {c['wall_time_s']:.1f} s\n")
     if report["fit"]:
         f = report["fit"]
         out.write(f"fit: J {f['J_gmr_alone']:.4g} (GMR alone) -> {f['J_final']:.4g}, Ipopt {f['ipopt_status']}, "
                   f"{f['iterations']} iterations, {f['fit_time_s']:.1f} s\n")
+
+
+def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    model = load(args)
+    if not 0 <= args.starts <= MAX_STARTS:
+        raise UsageError(f"--starts must be within 0..{MAX_STARTS}, got {args.starts}")
+    reporter = Reporter(err, not (args.quiet or args.json))
+    prep = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model))
+    report = evaluation(model, prep.demos, args.starts, prep.local_frame is not None, reporter)
+    if args.json:
+        out.write(dumps(report) + "\n")
+    elif not args.quiet:
+        print_evaluation(report, out, f"model {args.model}")
     return EXIT_OK

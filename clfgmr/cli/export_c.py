@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any, TextIO
 
 from ..codegen import export_c
@@ -14,13 +15,16 @@ __all__ = ["add", "run"]
 def add(sub: Any) -> None:
     p = sub.add_parser("export-c", help="write the model as standalone C with a manifest",
                        parents=[parents["force"], parents["quiet"], parents["signature"]])
-    p.add_argument("model", help="model file (JSON)")
-    p.add_argument("-o", "--output", required=True, help="directory")
+    p.add_argument("model", help="model file (JSON) written by clfgmr fit")
+    p.add_argument("-o", "--output", default=None,
+                   help="directory to write the C sources into (default: MODEL_c beside the model file)")
     p.add_argument("--name", default="clfgmr_model", metavar="PREFIX", help="C prefix (default: clfgmr_model)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    if args.output is None:
+        args.output = str(Path(args.model).with_suffix("")) + "_c"
     model = load(args)
     result = export_c(model, args.output, prefix=args.name, force=args.force)
     if not args.quiet:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 from pathlib import Path
@@ -18,7 +17,8 @@ from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
 from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, missed_arrivals, read_log
 from ..vessel.defaults import GUIDANCE_DEFAULTS, OFF
-from ._common import EXIT_OK, KEY_ENV, Progress, columns, key_from, numbers, optional, parents
+from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, numbers, optional, parents
+from ._progress import Reporter
 
 __all__ = ["add", "run", "fit_and_save", "summary", "print_summary"]
 
@@ -27,8 +27,8 @@ def add(sub: Any) -> None:
     fit_defaults, prep_defaults = FitOptions(), PrepOptions()
     p = sub.add_parser("fit", help="fit a model to recorded demonstrations (CSV)",
                        parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
-    p.add_argument("demos", nargs="+", help="CSV log file(s)")
-    p.add_argument("-o", "--output", required=True, help="model file to write (JSON)")
+    p.add_argument("demos", nargs="+", help="CSV log file(s): demo,t,lat,lon[,heading_deg] or x,y instead of lat,lon")
+    p.add_argument("-o", "--output", default=None, help="model file to write (default: LOG.model.json beside the first log)")
     p.add_argument("--key-file", metavar="FILE", default=None,
                    help=f"sign the model file with this secret key (HMAC-SHA256; default: ${KEY_ENV} if set)")
     p.add_argument("--state", choices=STATE_KINDS, default="xy",
@@ -187,14 +187,10 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
     prepared log, summary). Warnings (e.g. large end-point corrections, rollouts that miss the
     berth) go into the summary and, unless ``quiet``, to ``err``: they do not stop the fit,
     except that with ``strict`` a missed berth raises :class:`FitError` before anything is written."""
-    progress = Progress(err, enabled=show_progress)
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, Reporter(err, show_progress).fit() as progress:
         warnings.simplefilter("always")
-        try:
-            model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
-        finally:
-            progress.done()
+        model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
     # distance to the target after 2x each demo's duration, from each demo's start
     distances = [float(distance_to_target(model, r[-1])) for r in reproduce(model, prep.demos, horizon=2.0)]
     missed = missed_arrivals(prep.demos.labels, distances)
@@ -210,16 +206,18 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
 
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    if args.output is None:
+        args.output = str(Path(args.demos[0]).with_suffix("")) + ".model.json"
     check_writable(args.output, args.force)
     key = key_from(args)
     prep_opts = _prep_options(args)
     fit_opts = _fit_options(args, prep_opts.state)
-    log = read_log(args.demos, columns(args))
+    log = read_log(args.demos, log_columns(args))
     _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
                                 show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict,
                                 key=key)
     if args.json:
-        out.write(json.dumps(result, indent=1) + "\n")
+        out.write(dumps(result) + "\n")
     elif not args.quiet:
         print_summary(result, out)
     return EXIT_OK

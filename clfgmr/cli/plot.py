@@ -10,7 +10,8 @@ from .._files import check_writable
 from ..errors import InputFileError, UsageError
 from ..plot import FIGURE_KINDS, NEEDS_DEMOS, figure, save_figure
 from ..vessel import options_for_model, prepare_log, read_log
-from ._common import EXIT_OK, columns, load, parents
+from ._common import EXIT_OK, load, log_columns, parents
+from ._progress import Reporter
 
 __all__ = ["add", "run"]
 
@@ -18,14 +19,18 @@ __all__ = ["add", "run"]
 def add(sub: Any) -> None:
     p = sub.add_parser("plot", help="draw the field, control effort, SEA areas, ...",
                        parents=[parents["force"], parents["quiet"], parents["columns"], parents["signature"]])
-    p.add_argument("model", help="model file (JSON)")
-    p.add_argument("--demos", nargs="+", default=None, help="CSV log file(s) to draw with the field")
+    p.add_argument("model", help="model file (JSON) written by clfgmr fit")
+    p.add_argument("--demos", nargs="+", default=None,
+                   help="CSV log file(s) to draw with the field: the fit's log, another log or simulate's output")
     p.add_argument("--kind", choices=FIGURE_KINDS, default="overview", help="which figure (default: overview)")
-    p.add_argument("-o", "--output", required=True, help="figure file (.png, .svg or .pdf)")
+    p.add_argument("-o", "--output", default=None,
+                   help="figure file, .png, .svg or .pdf (default: MODEL.KIND.png beside the model file)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    if args.output is None:
+        args.output = f"{Path(args.model).with_suffix('')}.{args.kind}.png"
     check_writable(args.output, args.force)
     if Path(args.output).suffix.lower() not in (".png", ".svg", ".pdf"):
         raise UsageError(f"{args.output}: use a .png, .svg or .pdf file name")
@@ -34,12 +39,15 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     model = load(args)
     demos = None
     if args.demos:
-        demos = prepare_log(read_log(args.demos, columns(args)), options_for_model(model)).demos
-    try:
-        fig = figure(args.kind, model, demos)
-    except ValueError as e:
-        raise InputFileError(str(e)) from e
-    save_figure(fig, args.output, force=args.force)
+        demos = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model)).demos
+    with Reporter(err, not args.quiet).stages(f"{args.kind} figure", ["drawing", "writing"]) as stage:
+        stage("drawing")
+        try:
+            fig = figure(args.kind, model, demos)
+        except ValueError as e:
+            raise InputFileError(str(e)) from e
+        stage("writing")
+        save_figure(fig, args.output, force=args.force)
     if not args.quiet:
         out.write(f"figure written to {args.output}\n")
     return EXIT_OK

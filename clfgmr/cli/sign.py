@@ -18,7 +18,7 @@ def add(sub: Any) -> None:
                                    "file not signed with the key (--require-signature). The key is a secret file "
                                    "of at least 16 bytes, e.g. made with: head -c 32 /dev/urandom > model.key",
                        parents=[parents["force"], parents["quiet"]])
-    p.add_argument("model", help="model file (JSON)")
+    p.add_argument("model", help="model file (JSON) to sign")
     p.add_argument("-o", "--output", required=True, help="signed model file to write")
     p.add_argument("--key-file", metavar="FILE", default=None, help=f"secret key (default: ${KEY_ENV})")
     p.set_defaults(run=run)

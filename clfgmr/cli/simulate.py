@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -13,7 +13,8 @@ from .._files import check_writable, write_csv
 from ..errors import InputFileError, SimulationError, UsageError
 from ..simulate import Disturbance, simulate
 from ..vessel import data_period, options_for_model, prepare_log, read_log, start_state, trajectory_table
-from ._common import EXIT_OK, columns, interval, load, numbers, parents
+from ._common import EXIT_OK, dumps, interval, load, log_columns, numbers, parents
+from ._progress import Reporter
 
 __all__ = ["add", "run"]
 
@@ -21,11 +22,14 @@ __all__ = ["add", "run"]
 def add(sub: Any) -> None:
     p = sub.add_parser("simulate", help="roll the closed loop out from starts, with currents and engine-off drift",
                        parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"], parents["signature"]])
-    p.add_argument("model", help="model file (JSON)")
+    p.add_argument("model", help="model file (JSON) written by clfgmr fit")
     g = p.add_argument_group("starts (at least one)")
-    g.add_argument("--start", metavar="LAT,LON[,HDG]", help="a start in degrees (true heading in degrees)")
-    g.add_argument("--start-xy", metavar="X,Y[,HDG]", help="in the log's x/y (or projected) frame")
-    g.add_argument("--from-demos", metavar="DEMOS.csv", help="one run per demo, from its first sample")
+    g.add_argument("--start", metavar="LAT,LON[,HDG]", help="a start in degrees (true heading in degrees), for a model "
+                   "fitted on a lat/lon log")
+    g.add_argument("--start-local", metavar="EAST,NORTH[,HDG]",
+                   help="a start in metres east and north of the target (the east_m/north_m columns this command writes)")
+    g.add_argument("--start-xy", metavar="X,Y[,HDG]", help="a start in the log's own x/y columns, for a model fitted on an x/y log")
+    g.add_argument("--from-demos", metavar="DEMOS.csv", help="one run per demo of this log, from its first sample")
     p.add_argument("--duration", type=float, default=None, help="seconds (default with --from-demos: 2x each demo)")
     p.add_argument("--dt", type=float, default=None,
                    help="integration step in s (default: twice the model's data period, else 0.5)")
@@ -38,24 +42,30 @@ def add(sub: Any) -> None:
                    help="the vessel tracks the guidance over ground: the current acts only while the guidance is off")
     p.add_argument("--tolerance", type=float, default=None,
                    help="settling radius in m (default: 1 %% of the start distance)")
-    p.add_argument("-o", "--output", required=True, help="trajectory CSV to write")
+    p.add_argument("-o", "--output", default=None,
+                   help="trajectory CSV to write (default: MODEL.trajectories.csv beside the model file)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    if args.output is None:
+        args.output = str(Path(args.model).with_suffix("")) + ".trajectories.csv"
     check_writable(args.output, args.force)
     model = load(args)
     starts: list[tuple[str, np.ndarray, float | None]] = []
     if args.start:
-        starts.append(("start", start_state(model, numbers(args.start, 2, 3, "--start"), geodetic=True), None))
+        starts.append(("start", start_state(model, numbers(args.start, 2, 3, "--start"), frame="geodetic"), None))
+    if args.start_local:
+        starts.append(("start", start_state(model, numbers(args.start_local, 2, 3, "--start-local"), frame="local"), None))
     if args.start_xy:
-        starts.append(("start", start_state(model, numbers(args.start_xy, 2, 3, "--start-xy"), geodetic=False), None))
+        starts.append(("start", start_state(model, numbers(args.start_xy, 2, 3, "--start-xy"), frame="log"), None))
     if args.from_demos:
-        prep = prepare_log(read_log([args.from_demos], columns(args)), options_for_model(model))
+        prep = prepare_log(read_log([args.from_demos], log_columns(args, model)), options_for_model(model))
         for label, p, t in zip(prep.demos.labels, prep.demos.positions, prep.demos.times):
             starts.append((label, p[0], float(t[-1] - t[0])))
     if not starts:
-        raise UsageError("give a start: --start LAT,LON[,HDG], --start-xy X,Y[,HDG] or --from-demos DEMOS.csv")
+        raise UsageError("give a start: --start LAT,LON[,HDG], --start-local EAST,NORTH[,HDG], --start-xy X,Y[,HDG] "
+                         "or --from-demos DEMOS.csv")
     current = numbers(args.current, 2, 2, "--current EAST,NORTH") if args.current else (0.0, 0.0)
     engine_off = interval(args.engine_off, "--engine-off") if args.engine_off else None
     try:
@@ -76,11 +86,13 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         raise UsageError(f"--duration must be a number > 0, got {args.duration:g}")
     try:
         runs = []
-        for label, x0, demo_duration in starts:
-            duration = args.duration if args.duration is not None else (2.0 * demo_duration if demo_duration else None)
-            if duration is None:
-                raise UsageError("--duration is needed with --start/--start-xy")
-            runs.append(simulate(model, x0, duration, dt, dist, tolerance=args.tolerance, label=label))
+        with Reporter(err, not (args.quiet or args.json)).steps(f"simulating {len(starts)} run(s)") as tick:
+            for i, (label, x0, demo_duration) in enumerate(starts):
+                duration = args.duration if args.duration is not None else (2.0 * demo_duration if demo_duration else None)
+                if duration is None:
+                    raise UsageError("--duration is needed with --start, --start-local or --start-xy")
+                runs.append(simulate(model, x0, duration, dt, dist, tolerance=args.tolerance, label=label))
+                tick(i + 1, len(starts))
     except ValueError as e:
         if isinstance(e, UsageError):
             raise
@@ -90,12 +102,12 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
             raise SimulationError(f"{args.model}: run {run_.label!r} diverged at t = {run_.diverged_at:.1f} s (its state stopped "
                                   f"being finite: a start far from the data, or a disturbance or step the model cannot "
                                   f"take at dt = {dt:g} s); nothing was written")
-    header, rows = trajectory_table(model, runs)
+    header, rows = trajectory_table(model, runs, log_columns(args, model))
     write_csv(args.output, header, rows, force=args.force)
     report = [{"run": r.label, "duration_s": float(r.t[-1]), "final_distance_m": r.final_distance,
                "tolerance_m": r.tolerance, "settled_at_s": r.settled_at} for r in runs]
     if args.json:
-        out.write(json.dumps({"output": str(args.output), "runs": report}, indent=1) + "\n")
+        out.write(dumps({"output": str(args.output), "runs": report}) + "\n")
     elif not args.quiet:
         for r in report:
             when = f"settles within {r['tolerance_m']:.2f} m at t = {r['settled_at_s']:.1f} s" if r["settled_at_s"] is not None \

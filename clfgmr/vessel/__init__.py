@@ -9,13 +9,14 @@ fit defaults per state (paper section 4).
 """
 
 from ..state import STATE_KINDS
-from .defaults import ARRIVAL_TOLERANCE_M, GUIDANCE_DEFAULTS, OFF, STATE_DEFAULTS, fit_log, fit_options_for, missed_arrivals
+from .defaults import ARRIVAL_TOLERANCE_M, GUIDANCE_DEFAULTS, OFF, STATE_DEFAULTS, fit_log, fit_options_for, missed_arrivals, model_columns
 from .geo import GeoError, LocalFrame, utm_crs_for
 from .log import MIN_LOG_SAMPLES, LogColumns, LogLimits, LogTrack, VesselLog, read_log
 from .poses import local_frame, needs_heading, start_state, trajectory_table
 from .prep import PreparedLog, PrepOptions, data_period, options_for_model, prepare_log
 
 __all__ = [
+    "model_columns",
     "STATE_KINDS",
     "STATE_DEFAULTS",
     "GUIDANCE_DEFAULTS",

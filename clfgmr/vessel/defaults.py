@@ -6,14 +6,14 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from ..errors import UsageError
+from ..errors import InputFileError, UsageError
 from ..fit import FitOptions, FitProgress, fit
 from ..model import GuidanceModel
 from ..state import STATE_KINDS, StateSpace
-from .log import VesselLog
+from .log import LogColumns, VesselLog
 from .prep import PreparedLog, PrepOptions, prepare_log
 
-__all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log",
+__all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log", "model_columns",
            "speed_groups", "missed_arrivals"]
 
 #: A rollout from a demo's start "arrives" when it ends this close to the berth (metres).
@@ -100,12 +100,26 @@ def missed_arrivals(labels: tuple[str, ...], final_distances: list[float],
 def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options: FitOptions | None = None,
             progress: Callable[[FitProgress], None] | None = None) -> tuple[GuidanceModel, PreparedLog]:
     """Prepare ``log`` and fit a model on it; the model carries the state description (frame,
-    target) and records the preprocessing and the source files (with their sha256).
+    target) and records the preprocessing, the source files (with their sha256) and the column
+    mapping of the log (:func:`model_columns` gives it back, for the next logs of the same kind).
 
     ``fit_options`` defaults to :func:`fit_options_for` the prepared state.
     """
     prep = prepare_log(log, prep_options)
     opts = fit_options if fit_options is not None else fit_options_for(prep.state.kind or "xy")
     model = fit(prep.demos, opts, progress=progress)
-    meta = {**dict(model.metadata), **prep.provenance(log.sources)}
+    meta = {**dict(model.metadata), **prep.provenance(log.sources), "columns": dataclasses.asdict(log.columns)}
     return dataclasses.replace(model, metadata=meta, state=prep.state), prep
+
+
+def model_columns(model: GuidanceModel) -> LogColumns | None:
+    """The column mapping of the log ``model`` was fitted on (None for models fitted before it
+    was recorded, or not on a log)."""
+    doc = model.metadata.get("columns")
+    if doc is None:
+        return None
+    names = {f.name for f in dataclasses.fields(LogColumns)}
+    if not (isinstance(doc, dict) and set(doc) <= names and all(isinstance(v, str) and v.strip() for v in doc.values())):
+        raise InputFileError(f"the model's metadata 'columns' must map {', '.join(sorted(names))} to column names, "
+                             f"got {doc!r:.200}")
+    return LogColumns(**doc)

@@ -12,7 +12,7 @@ import hashlib
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +98,7 @@ class VesselLog:
     tracks: tuple[LogTrack, ...]
     sources: tuple[tuple[str, str], ...]
     warnings: tuple[str, ...] = ()
+    columns: LogColumns = field(default_factory=lambda: LogColumns())
 
     @property
     def geodetic(self) -> bool:
@@ -109,7 +110,10 @@ class VesselLog:
 
 
 def _closest(name: str, options: Sequence[str]) -> str:
-    match = difflib.get_close_matches(name, list(options), n=1, cutoff=0.5)
+    low = name.lower()
+    # a header that starts with the name ('Latitude' for 'lat') first, then a close spelling
+    starts = [o for o in options if o.lower() != low and o.lower().startswith(low)] if len(low) >= 3 else []
+    match = starts or difflib.get_close_matches(name, list(options), n=1, cutoff=0.5)
     return f" (did you mean {match[0]!r}?)" if match else ""
 
 
@@ -159,27 +163,29 @@ def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[
         dup = next(h for h in header if header.count(h) > 1)
         raise InputFileError(f"{path}: line {header_line}: column {dup!r} appears twice in the header")
 
-    def need(name: str, role: str) -> int:
+    def need(name: str, role: str, key: str) -> int:
         if name not in index:
             raise InputFileError(f"{path}: line {header_line}: no column {name!r} ({role}){_closest(name, header)}; "
-                             f"the header has {', '.join(repr(h) for h in header)}")
+                                 f"the header has {', '.join(repr(h) for h in header)} (name the column with "
+                                 f"--col-{key} or --columns FILE; LogColumns({key}=...) in Python)")
         return index[name]
 
     geodetic = columns.lat in index or columns.lon in index
     metric = columns.x in index or columns.y in index
     if geodetic and metric:
         raise InputFileError(f"{path}: line {header_line}: both {columns.lat!r}/{columns.lon!r} and "
-                         f"{columns.x!r}/{columns.y!r} columns; keep one pair (or name other columns)")
+                         f"{columns.x!r}/{columns.y!r} columns; keep one pair "
+                             f"(or name the ones to use with --col-lat/--col-lon or --col-x/--col-y)")
     if not geodetic and not metric:
         hint = _closest(columns.lat, header) or _closest(columns.x, header)
         raise InputFileError(f"{path}: line {header_line}: no position columns: need {columns.lat!r} and {columns.lon!r} "
-                         f"(degrees) or {columns.x!r} and {columns.y!r} (metres){hint}; the header has "
-                         f"{', '.join(repr(h) for h in header)}")
-    i_t = need(columns.t, "time in seconds")
+                             f"(degrees; --col-lat/--col-lon) or {columns.x!r} and {columns.y!r} (metres; --col-x/--col-y)"
+                             f"{hint}; the header has {', '.join(repr(h) for h in header)} (--columns FILE names them all)")
+    i_t = need(columns.t, "time in seconds", "t")
     if geodetic:
-        i_a, i_b = need(columns.lat, "latitude in degrees"), need(columns.lon, "longitude in degrees")
+        i_a, i_b = need(columns.lat, "latitude in degrees", "lat"), need(columns.lon, "longitude in degrees", "lon")
     else:
-        i_a, i_b = need(columns.x, "east in metres"), need(columns.y, "north in metres")
+        i_a, i_b = need(columns.x, "east in metres", "x"), need(columns.y, "north in metres", "y")
     i_h = index.get(columns.heading)
     i_d = index.get(columns.demo)
     numeric = [(i_t, columns.t), (i_a, columns.lat if geodetic else columns.x), (i_b, columns.lon if geodetic else columns.y)]
@@ -355,4 +361,4 @@ def read_log(paths: Sequence[str | os.PathLike[str]], columns: LogColumns | None
                               tr.heading_deg)
             seen[tr.label] = tr.source
             tracks.append(tr)
-    return VesselLog(tuple(tracks), tuple(sources), tuple(notes))
+    return VesselLog(tuple(tracks), tuple(sources), tuple(notes), columns)
