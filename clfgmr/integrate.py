@@ -16,7 +16,8 @@ import numpy as np
 
 from ._typing import FloatArray
 
-__all__ = ["rk4_step", "rk4_function", "euler_function", "step_function", "rollout", "advance", "METHODS", "THREADS"]
+__all__ = ["rk4_step", "rk4_function", "euler_function", "step_function", "rollout", "advance", "compiled",
+           "METHODS", "THREADS", "JIT_MIN_STEPS"]
 
 #: The fixed-step integrators a rollout can use.
 METHODS = ("rk4", "euler")
@@ -62,6 +63,37 @@ def step_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str, metho
     raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
 
 
+#: Rollouts of at least this many steps in all (starts x steps) run a compiled step (see
+#: :func:`compiled`); shorter ones are not worth the compiler's ~0.2 s.
+JIT_MIN_STEPS = 50_000
+#: Flags of the compiled step: no fused multiply-adds and no fast-math, so that the compiled step
+#: computes the same doubles as CasADi's virtual machine (checked bit for bit by the tests).
+JIT_FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
+_COMPILED: dict[int, tuple[ca.Function, ca.Function]] = {}  # id(step) -> (step, compiled): the step is kept alive
+
+
+def compiled(step: ca.Function) -> ca.Function:
+    """``step`` compiled to machine code by the system C compiler (CasADi's ``jit`` through the
+    ``shell`` compiler; 3-4x faster per step, the same numbers), or ``step`` itself when there is
+    no working compiler or ``$CLFGMR_JIT`` is ``0``. Cached per step Function."""
+    if os.environ.get("CLFGMR_JIT", "1") == "0":
+        return step
+    hit = _COMPILED.get(id(step))
+    if hit is None or hit[0] is not step:
+        x = [ca.SX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
+        try:
+            fn = ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out(),
+                             {"jit": True, "compiler": "shell", "jit_options": {"flags": list(JIT_FLAGS), "verbose": False}})
+        except RuntimeError:  # no C compiler (or it failed): the virtual machine computes the same
+            fn = step
+        hit = _COMPILED[id(step)] = (step, fn)
+    return hit[1]
+
+
+def _fast(step: ca.Function, total_steps: int) -> ca.Function:
+    return compiled(step) if total_steps >= JIT_MIN_STEPS else step
+
+
 def _mapped(fn: ca.Function, m: int) -> ca.Function:
     return fn.map(m, "thread", min(THREADS, m)) if m > 1 and THREADS > 1 else fn.map(m)
 
@@ -73,7 +105,7 @@ def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int) -> F
     out = np.zeros((m, n_steps + 1, d))
     out[:, 0] = starts
     if n_steps and m:
-        many = _mapped(step.mapaccum(n_steps), m)
+        many = _mapped(_fast(step, m * n_steps).mapaccum(n_steps), m)
         traj = np.array(many(ca.DM(np.ascontiguousarray(starts.T)), ca.DM.ones(1, n_steps * m) * dt))
         out[:, 1:] = traj.T.reshape(m, n_steps, d)
     return out
@@ -86,6 +118,6 @@ def advance(step: ca.Function, states: FloatArray, dt: float, n_steps: int) -> F
     m, d = states.shape
     if not n_steps or not m:
         return np.array(states, dtype=float, copy=True)
-    many = _mapped(step.fold(n_steps), m)
+    many = _mapped(_fast(step, m * n_steps).fold(n_steps), m)
     end = np.array(many(ca.DM(np.ascontiguousarray(states.T)), dt))
     return np.ascontiguousarray(end.T.reshape(m, d))

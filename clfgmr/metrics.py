@@ -233,14 +233,22 @@ def _distance_components(model: GuidanceModel) -> list[int]:
 def settled_level(model: GuidanceModel, tolerance: float) -> float:
     """A level ``c`` of the closed loop's energy with ``V(x) < c  =>  distance_to_target(x) < tolerance``.
 
-    ``c = lambda_min(P_0) (tolerance / s)^2`` with ``s`` the largest position scale of the
-    components the distance is measured on: in internal units ``z = x / scale``,
-    ``V(z) >= z^T P_0 z >= lambda_min(P_0) |z|^2`` (the asymmetric terms are squares), and that
-    distance is at most ``s |z|``. ``dV/dt < 0`` along every trajectory of the closed loop, so a
-    state below ``c`` stays within ``tolerance`` of the target for ever.
+    ``c = lambda_min(S) (tolerance / s)^2`` with ``S`` the Schur complement of ``P_0`` on the
+    components ``p`` the distance is measured on (``P_0`` itself when that is every component)
+    and ``s`` their largest position scale: in internal units ``z = x / scale``,
+    ``V(z) >= z^T P_0 z >= min over the other components = z_p^T S z_p >= lambda_min(S) |z_p|^2``
+    (the asymmetric terms are squares), and the distance is at most ``s |z_p|``. ``dV/dt < 0``
+    along every trajectory of the closed loop, so a state below ``c`` stays within
+    ``tolerance`` of the target for ever.
     """
-    lam = float(np.linalg.eigvalsh(np.asarray(model.p0, dtype=float))[0])
-    s = float(np.max(np.asarray(model.scaling.position_scale, dtype=float)[_distance_components(model)]))
+    p0 = np.asarray(model.p0, dtype=float)
+    comps = _distance_components(model)
+    rest = [i for i in range(p0.shape[0]) if i not in comps]
+    schur = p0[np.ix_(comps, comps)]
+    if rest:
+        schur = schur - p0[np.ix_(comps, rest)] @ np.linalg.solve(p0[np.ix_(rest, rest)], p0[np.ix_(rest, comps)])
+    lam = float(np.linalg.eigvalsh((schur + schur.T) / 2)[0])
+    s = float(np.max(np.asarray(model.scaling.position_scale, dtype=float)[comps]))
     return max(lam, 0.0) * (tolerance / s) ** 2
 
 

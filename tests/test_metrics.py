@@ -129,3 +129,27 @@ def test_advance_is_the_end_of_the_rollout_bit_for_bit():
         np.testing.assert_array_equal(model.advance(starts, 0.05, 123, method=method), path[:, -1])
         np.testing.assert_array_equal(model.advance(starts[0], 0.05, 123, method=method), path[0, -1])
     np.testing.assert_array_equal(model.advance(starts, 0.05, 0), starts)
+
+
+def test_the_compiled_step_computes_the_same_numbers(monkeypatch):
+    """Long rollouts run a JIT-compiled step (when a C compiler is there); it must agree with
+    CasADi's virtual machine bit for bit (no FMA contraction, no fast-math)."""
+    import shutil
+
+    from clfgmr import integrate
+    from problems.toy import random_model
+
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler: the virtual machine is used")
+    model = random_model(3, 6, 1, seed=11)
+    step = model._step("closed-loop", "rk4")
+    fast = integrate.compiled(step)
+    assert fast is not step and integrate.compiled(step) is fast  # compiled, and cached
+    starts = np.random.default_rng(1).normal(size=(50, 3)) * model.scaling.position_scale
+    monkeypatch.setattr(integrate, "JIT_MIN_STEPS", 1)
+    jit = model.advance(starts, 0.05, 400)
+    path = model.rollout(starts, 0.05, 400)
+    monkeypatch.setattr(integrate, "JIT_MIN_STEPS", 10**12)
+    vm = model.advance(starts, 0.05, 400)
+    np.testing.assert_array_equal(jit, vm)
+    np.testing.assert_array_equal(path[:, -1], vm)
