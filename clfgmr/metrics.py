@@ -130,15 +130,24 @@ def dtw_distance(a: ArrayLike, b: ArrayLike) -> float:
 def reproduce(model: GuidanceModel, demos: Demonstrations, *, horizon: float = 1.0, field: str = "closed-loop") -> list[FloatArray]:
     """Rollouts from each demo's first point with its dt, ``horizon`` x its number of steps.
 
-    Demos need a uniform dt (the first step is used).
+    Demos need a uniform dt (the first step is used). Demos with the same dt are rolled out
+    together (one mapped call per 64 of them; each path is cut to its own length), which gives
+    the same numbers as one rollout per demo.
     """
-    out = []
-    for p, t in zip(demos.positions, demos.times):
-        dt = float(t[1] - t[0])
-        n_steps = int(round(horizon * (len(t) - 1)))
-        with np.errstate(all="ignore"):
-            out.append(model.rollout(p[0], dt, n_steps, field=field))
-    return out
+    out: list[FloatArray | None] = [None] * demos.n_demos
+    by_dt: dict[float, list[int]] = {}
+    for i, t in enumerate(demos.times):
+        by_dt.setdefault(float(t[1] - t[0]), []).append(i)
+    for dt, members in by_dt.items():
+        for j in range(0, len(members), 64):
+            group = members[j:j + 64]
+            steps = [int(round(horizon * (len(demos.times[i]) - 1))) for i in group]
+            starts = np.array([demos.positions[i][0] for i in group])
+            with np.errstate(all="ignore"):
+                paths = model.rollout(starts, dt, max(steps), field=field)
+            for i, n, path in zip(group, steps, paths):
+                out[i] = path[: n + 1]
+    return [p for p in out if p is not None]
 
 
 @dataclass(frozen=True)
@@ -174,12 +183,14 @@ def distance_to_target(model: GuidanceModel, x: ArrayLike) -> FloatArray:
     return norm
 
 
-def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop") -> list[DemoScore]:
+def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop",
+                   progress: Callable[[int, int], None] | None = None) -> list[DemoScore]:
     """SEA, Vrms, DTW and final distances for every demo (see the module docstring).
 
     ``field="gmr"`` scores the GMR field alone (a reproduction that diverges gives inf/NaN
     figures). DTW is measured on the components :func:`distance_to_target` uses (the plane, the
-    distance of a polar state), so that it is in one unit."""
+    distance of a polar state), so that it is in one unit. ``progress(done, n_demos)`` is called
+    after each demo."""
     part = _position_part(model)
     dist_part = _distance_components(model)
     long = reproduce(model, demos, horizon=5.0, field=field)
@@ -201,6 +212,8 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
             final_distance=float(distance_to_target(model, rep[-1])),
             final_distance_5x=float(distance_to_target(model, long[i][-1])),
         ))
+        if progress is not None:
+            progress(i + 1, demos.n_demos)
     return scores
 
 

@@ -277,3 +277,23 @@ def test_json_is_rounded_and_progress_only_on_a_terminal():
             tick(5, 10)
             tick(10, 10)
         assert ("random starts" in stream.getvalue()) == shows
+
+
+def test_a_step_without_its_own_progress_shows_a_running_clock():
+    import time
+
+    from clfgmr.cli._progress import Reporter
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    stream = Tty()
+    with Reporter(stream).task("reading the log"):
+        time.sleep(1.2)
+    shown = stream.getvalue()
+    assert shown.count("reading the log") >= 2  # refreshed while the step ran, not only at its start
+    quiet = Tty()
+    with Reporter(quiet, enabled=False).task("reading the log"):
+        pass
+    assert quiet.getvalue() == ""

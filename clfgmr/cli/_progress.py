@@ -8,6 +8,7 @@ logs and pipes stay clean.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, TextIO
@@ -86,4 +87,25 @@ class Reporter:
         try:
             yield stage
         finally:
+            bar.close()
+
+    @contextmanager
+    def task(self, desc: str) -> Iterator[None]:
+        """A line with a running clock for one step that reports nothing itself (reading a log)."""
+        bar = self._bar(desc, None, fmt="{desc} [{elapsed}]")
+        stop = threading.Event()
+
+        def tick() -> None:
+            while not stop.wait(0.5):
+                bar.refresh()
+
+        clock = threading.Thread(target=tick, daemon=True) if self.enabled else None
+        if clock is not None:
+            clock.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            if clock is not None:
+                clock.join()
             bar.close()

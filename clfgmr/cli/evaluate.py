@@ -52,7 +52,8 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
     t0 = time.perf_counter()
     reporter = progress or Reporter(None)
     dist_unit = model.state.unit(model.state.radial if model.state.radial is not None else 0) or "units"
-    scores = evaluate_demos(model, demos)
+    with reporter.steps(f"reproducing {demos.n_demos} demo(s)") as report:
+        scores = evaluate_demos(model, demos, progress=report)
     groups = _unit_groups(model)
     rows = []
     for i, s in enumerate(scores):
@@ -128,7 +129,8 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if not 0 <= args.starts <= MAX_STARTS:
         raise UsageError(f"--starts must be within 0..{MAX_STARTS}, got {args.starts}")
     reporter = Reporter(err, not (args.quiet or args.json))
-    prep = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model))
+    with reporter.task("reading the log"):
+        prep = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model))
     report = evaluation(model, prep.demos, args.starts, prep.local_frame is not None, reporter)
     if args.json:
         out.write(dumps(report) + "\n")

@@ -212,7 +212,8 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     key = key_from(args)
     prep_opts = _prep_options(args)
     fit_opts = _fit_options(args, prep_opts.state)
-    log = read_log(args.demos, log_columns(args))
+    with Reporter(err, not (args.quiet or args.json)).task("reading the log"):
+        log = read_log(args.demos, log_columns(args))
     _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
                                 show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict,
                                 key=key)

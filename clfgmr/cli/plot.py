@@ -39,7 +39,8 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     model = load(args)
     demos = None
     if args.demos:
-        demos = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model)).demos
+        with Reporter(err, not args.quiet).task("reading the log"):
+            demos = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model)).demos
     with Reporter(err, not args.quiet).stages(f"{args.kind} figure", ["drawing", "writing"]) as stage:
         stage("drawing")
         try:

@@ -30,17 +30,17 @@ def add(sub: Any) -> None:
                    help="a start in metres east and north of the target (the east_m/north_m columns this command writes)")
     g.add_argument("--start-xy", metavar="X,Y[,HDG]", help="a start in the log's own x/y columns, for a model fitted on an x/y log")
     g.add_argument("--from-demos", metavar="DEMOS.csv", help="one run per demo of this log, from its first sample")
-    p.add_argument("--duration", type=float, default=None, help="seconds (default with --from-demos: 2x each demo)")
-    p.add_argument("--dt", type=float, default=None,
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="seconds (default with --from-demos: 2x each demo)")
+    p.add_argument("--dt", type=float, default=None, metavar="S",
                    help="integration step in s (default: twice the model's data period, else 0.5)")
-    p.add_argument("--current", metavar="EAST,NORTH", help="current in m/s")
-    p.add_argument("--current-variation", type=float, default=0.0,
-                   help="relative amplitude of a slow variation of the current")
-    p.add_argument("--current-period", type=float, default=300.0, help="period of that variation in s (default: 300)")
+    p.add_argument("--current", metavar="EAST,NORTH", help="a constant current in m/s (default: none)")
+    p.add_argument("--current-variation", type=float, default=0.0, metavar="A",
+                   help="relative amplitude of a slow variation of the current (default: 0)")
+    p.add_argument("--current-period", type=float, default=300.0, metavar="S", help="period of that variation in s (default: 300)")
     p.add_argument("--engine-off", metavar="T0:T1", help="guidance off (drift) between T0 and T1 seconds")
     p.add_argument("--compensate-current", action="store_true",
                    help="the vessel tracks the guidance over ground: the current acts only while the guidance is off")
-    p.add_argument("--tolerance", type=float, default=None,
+    p.add_argument("--tolerance", type=float, default=None, metavar="M",
                    help="settling radius in m (default: 1 %% of the start distance)")
     p.add_argument("-o", "--output", default=None,
                    help="trajectory CSV to write (default: MODEL.trajectories.csv beside the model file)")
@@ -60,7 +60,8 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if args.start_xy:
         starts.append(("start", start_state(model, numbers(args.start_xy, 2, 3, "--start-xy"), frame="log"), None))
     if args.from_demos:
-        prep = prepare_log(read_log([args.from_demos], log_columns(args, model)), options_for_model(model))
+        with Reporter(err, not (args.quiet or args.json)).task("reading the log"):
+            prep = prepare_log(read_log([args.from_demos], log_columns(args, model)), options_for_model(model))
         for label, p, t in zip(prep.demos.labels, prep.demos.positions, prep.demos.times):
             starts.append((label, p[0], float(t[-1] - t[0])))
     if not starts:

@@ -150,7 +150,7 @@ def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[
         rows = list(reader)
     except csv.Error as err:
         raise InputFileError(f"{path}: line {reader.line_num}: not valid CSV ({err})") from err
-    numbered = [(i + 1, r) for i, r in enumerate(rows) if any(cell.strip() for cell in r)]
+    numbered = [(i + 1, r) for i, r in enumerate(rows) if "".join(r).strip()]
     if not numbered:
         raise InputFileError(f"{path}: the file is empty (a header line and data rows are needed)")
     header_line, header = numbered[0]
@@ -192,48 +192,72 @@ def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[
     if i_h is not None:
         numeric.append((i_h, columns.heading))
 
-    groups: dict[str, list[tuple[int, list[float]]]] = {}
     for line, row in [(header_line, header), *data]:
-        wide = next((j for j, cell in enumerate(row) if len(cell) > limits.max_field), None)
-        if wide is not None:
+        if max(map(len, row), default=0) > limits.max_field:
+            wide = next(j for j, cell in enumerate(row) if len(cell) > limits.max_field)
             raise InputFileError(f"{path}: line {line}, field {wide + 1}: {len(row[wide])} characters, more than the "
                                  f"{limits.max_field} a field may have (LogLimits.max_field)")
-    for line, row in data:
-        if len(row) != len(header):
-            raise InputFileError(f"{path}: line {line}: {len(row)} fields, the header has {len(header)}")
-        values = []
-        for i, name in numeric:
-            cell = row[i].strip()
-            try:
-                value = float(cell)
-            except ValueError:
-                raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a number") from None
-            if not math.isfinite(value):
-                raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a finite number")
-            values.append(value)
-        if abs(values[0]) > limits.max_abs_time:
-            raise InputFileError(f"{path}: line {line}, column {columns.t!r}: time {values[0]:g} s is beyond "
-                                 f"+-{limits.max_abs_time:g} s (LogLimits.max_abs_time)")
-        if not geodetic:
-            for j, name in ((1, columns.x), (2, columns.y)):
-                if abs(values[j]) > limits.max_abs_xy:
-                    raise InputFileError(f"{path}: line {line}, column {name!r}: {values[j]:g} m is beyond "
-                                         f"+-{limits.max_abs_xy:g} m (LogLimits.max_abs_xy): not a position in metres")
-        if geodetic:
-            if not -90.0 <= values[1] <= 90.0:
-                raise InputFileError(f"{path}: line {line}, column {columns.lat!r}: latitude {values[1]!r} is outside [-90, 90]")
-            if not -180.0 <= values[2] <= 180.0:
-                raise InputFileError(f"{path}: line {line}, column {columns.lon!r}: longitude {values[2]!r} is outside [-180, 180]")
-        label = row[i_d].strip() if i_d is not None else path.stem
-        if i_d is not None and not label:
-            raise InputFileError(f"{path}: line {line}, column {columns.demo!r}: empty demo label")
-        groups.setdefault(label, []).append((line, values))
+    bad = next(((line, row) for line, row in data if len(row) != len(header)), None)
+    if bad is not None:
+        raise InputFileError(f"{path}: line {bad[0]}: {len(bad[1])} fields, the header has {len(header)}")
+    line_of = np.array([line for line, _ in data], dtype=np.int64)
+    try:  # all cells at once (numpy parses like float(): surrounding blanks allowed)
+        values = np.array([[row[i] for i, _ in numeric] for _, row in data], dtype=float)
+    except ValueError:  # find the first bad cell, row by row, to name it
+        for line, row in data:
+            for i, name in numeric:
+                cell = row[i].strip()
+                try:
+                    float(cell)
+                except ValueError:
+                    raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a number") from None
+        raise
+    names = [name for _, name in numeric]
+
+    def first(mask: Any) -> int | None:
+        hit = np.flatnonzero(mask)
+        return int(hit[0]) if hit.size else None
+
+    nonfinite = ~np.isfinite(values)
+    k = first(nonfinite.any(axis=1))
+    if k is not None:
+        j = int(np.argmax(nonfinite[k]))
+        raise InputFileError(f"{path}: line {line_of[k]}, column {names[j]!r}: {data[k][1][numeric[j][0]].strip()!r} "
+                             f"is not a finite number")
+    k = first(np.abs(values[:, 0]) > limits.max_abs_time)
+    if k is not None:
+        raise InputFileError(f"{path}: line {line_of[k]}, column {columns.t!r}: time {values[k, 0]:g} s is beyond "
+                             f"+-{limits.max_abs_time:g} s (LogLimits.max_abs_time)")
+    if not geodetic:
+        far = np.abs(values[:, 1:3]) > limits.max_abs_xy
+        k = first(far.any(axis=1))
+        if k is not None:
+            j = 1 + int(np.argmax(far[k]))
+            raise InputFileError(f"{path}: line {line_of[k]}, column {names[j]!r}: {values[k, j]:g} m is beyond "
+                                 f"+-{limits.max_abs_xy:g} m (LogLimits.max_abs_xy): not a position in metres")
+    else:
+        k = first(~((values[:, 1] >= -90.0) & (values[:, 1] <= 90.0)))
+        if k is not None:
+            raise InputFileError(f"{path}: line {line_of[k]}, column {columns.lat!r}: latitude {float(values[k, 1])!r} is "
+                                 f"outside [-90, 90]")
+        k = first(~((values[:, 2] >= -180.0) & (values[:, 2] <= 180.0)))
+        if k is not None:
+            raise InputFileError(f"{path}: line {line_of[k]}, column {columns.lon!r}: longitude {float(values[k, 2])!r} is "
+                                 f"outside [-180, 180]")
+    rows_of: dict[str, list[int]] = {}
+    if i_d is None:
+        rows_of[path.stem] = list(range(len(data)))
+    else:
+        for n, (line, row) in enumerate(data):
+            label = row[i_d].strip()
+            if not label:
+                raise InputFileError(f"{path}: line {line}, column {columns.demo!r}: empty demo label")
+            rows_of.setdefault(label, []).append(n)
+    groups = {label: (line_of[idx], values[idx]) for label, idx in ((lab, np.array(ix)) for lab, ix in rows_of.items())}
 
     tracks = []
     notes: list[str] = []
-    for label, items in groups.items():
-        lines = np.array([ln for ln, _ in items], dtype=np.int64)
-        arr = np.array([v for _, v in items], dtype=float)
+    for label, (lines, arr) in groups.items():
         who = f"{path}: demo {label!r}"
         t = arr[:, 0]
         steps = np.diff(t)
