@@ -127,10 +127,12 @@ def dtw_distance(a: ArrayLike, b: ArrayLike) -> float:
     return float(prev[-1])
 
 
-def reproduce(model: GuidanceModel, demos: Demonstrations, *, horizon: float = 1.0, field: str = "closed-loop") -> list[FloatArray]:
+def reproduce(model: GuidanceModel, demos: Demonstrations, *, horizon: float = 1.0, field: str = "closed-loop",
+              method: str = "rk4") -> list[FloatArray]:
     """Rollouts from each demo's first point with its dt, ``horizon`` x its number of steps.
 
-    Demos need a uniform dt (the first step is used). Demos with the same dt are rolled out
+    ``method`` is the integrator (``"rk4"`` or ``"euler"``). Demos need a uniform dt (the first
+    step is used). Demos with the same dt are rolled out
     together (one mapped call per 64 of them; each path is cut to its own length), which gives
     the same numbers as one rollout per demo.
     """
@@ -144,7 +146,7 @@ def reproduce(model: GuidanceModel, demos: Demonstrations, *, horizon: float = 1
             steps = [int(round(horizon * (len(demos.times[i]) - 1))) for i in group]
             starts = np.array([demos.positions[i][0] for i in group])
             with np.errstate(all="ignore"):
-                paths = model.rollout(starts, dt, max(steps), field=field)
+                paths = model.rollout(starts, dt, max(steps), field=field, method=method)
             for i, n, path in zip(group, steps, paths):
                 out[i] = path[: n + 1]
     return [p for p in out if p is not None]
@@ -184,7 +186,7 @@ def distance_to_target(model: GuidanceModel, x: ArrayLike) -> FloatArray:
 
 
 def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop",
-                   progress: Callable[[int, int], None] | None = None) -> list[DemoScore]:
+                   progress: Callable[[int, int], None] | None = None, method: str = "rk4") -> list[DemoScore]:
     """SEA, Vrms, DTW and final distances for every demo (see the module docstring).
 
     ``field="gmr"`` scores the GMR field alone (a reproduction that diverges gives inf/NaN
@@ -193,7 +195,7 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
     after each demo."""
     part = _position_part(model)
     dist_part = _distance_components(model)
-    long = reproduce(model, demos, horizon=5.0, field=field)
+    long = reproduce(model, demos, horizon=5.0, field=field, method=method)
     scores = []
     for i, label in enumerate(demos.labels):
         p = demos.positions[i]

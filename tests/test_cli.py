@@ -51,12 +51,18 @@ def test_fit_writes_a_model_and_a_summary(small_model):
     assert all(d["rollout_final_distance_m"] < 5.0 for d in summary["demos"])
     assert model.state.frame.crs == "EPSG:25830"
     assert model.metadata["sources"][0]["sha256"]
+    # the stall rule is clfgmr's, not an Ipopt status
+    assert summary["fit_status"] == model.fit_result.status
+    if summary["fit_status"] == "Stalled":
+        assert summary["stopped_by"] == "stall rule" and summary["ipopt_status"] is None
+    else:
+        assert summary["stopped_by"] == "Ipopt" and summary["ipopt_status"] == summary["fit_status"]
 
 
 def test_fit_text_summary(small_log, tmp_path):
     code, out, err = run_cli("fit", small_log, "-o", tmp_path / "m.json", "--gaussians", "4")
     assert code == 0, err
-    for needle in ("run1", "end correction", "K = 4 Gaussians", "J (internal units)", "Ipopt:", "model written to"):
+    for needle in ("run1", "end correction", "K = 4 Gaussians", "J (internal units)", "fit: ", "model written to"):
         assert needle in out
 
 

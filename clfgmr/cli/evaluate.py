@@ -82,7 +82,8 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
     fit_part = None
     if r is not None:
         fit_part = {"J_gmr_alone": r.objective_gmr, "J_warm_start": r.objective_warm_start, "J_final": r.objective,
-                    "ipopt_status": r.status, "iterations": r.iterations, "fit_time_s": r.wall_time}
+                    "fit_status": r.status, "stopped_by": "stall rule" if r.status == "Stalled" else "Ipopt",
+                    "iterations": r.iterations, "fit_time_s": r.wall_time}
     return {
         "model_sha256": model_hash(model),
         "state": model.state.kind,
@@ -120,7 +121,8 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
                   f"checked in {c['wall_time_s']:.1f} s\n")
     if report["fit"]:
         f = report["fit"]
-        out.write(f"fit: J {f['J_gmr_alone']:.4g} (GMR alone) -> {f['J_final']:.4g}, Ipopt {f['ipopt_status']}, "
+        stop = "stopped by the stall rule" if f["stopped_by"] == "stall rule" else f"Ipopt: {f['fit_status']}"
+        out.write(f"fit: J {f['J_gmr_alone']:.4g} (GMR alone) -> {f['J_final']:.4g}, {stop}, "
                   f"{f['iterations']} iterations, {f['fit_time_s']:.1f} s\n")
 
 

@@ -139,8 +139,10 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "J_gmr_alone": r.objective_gmr,
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
-        "ipopt_status": r.status,
+        "fit_status": r.status,
         "stopped_by": "stall rule" if r.status == "Stalled" else "Ipopt",
+        "ipopt_status": None if r.status == "Stalled" else r.status,  # the stall rule is not an Ipopt status
+        "stall_rule": {"stall_tol": options.stall_tol, "stall_iter": options.stall_iter},
         "ipopt_iterations": r.iterations,
         "fit_time_s": r.wall_time,
         "wall_time_s": wall,
@@ -173,9 +175,11 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
         out.write("  (J below includes the corrective samples)\n")
     out.write(f"J (internal units): GMR alone {s['J_gmr_alone']:.5g}, warm start {s['J_warm_start']:.5g}, "
               f"final {s['J_final']:.5g}\n")
-    how = ("stopped by clfgmr's stall rule (J no longer improving), not by Ipopt's own test"
-           if s["stopped_by"] == "stall rule" else s["ipopt_status"])
-    out.write(f"Ipopt: {how} after {s['ipopt_iterations']} iterations, fit {s['fit_time_s']:.1f} s "
+    rule = s["stall_rule"]
+    how = (f"stopped by clfgmr's stall rule (J improved by less than {rule['stall_tol']:g} over the last "
+           f"{rule['stall_iter']} iterations), not by Ipopt's own convergence test"
+           if s["stopped_by"] == "stall rule" else f"Ipopt stopped: {s['ipopt_status']}")
+    out.write(f"fit: {how}; {s['ipopt_iterations']} iterations, {s['fit_time_s']:.1f} s "
               f"(total {s['wall_time_s']:.1f} s)\n")
     out.write(f"model written to {s['model']} (sha256 {s['model_sha256'][:16]}...)\n")
 
