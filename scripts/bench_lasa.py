@@ -119,10 +119,12 @@ def _value(text):
     low = text.lower()
     if low in ("true", "false"):
         return low == "true"
-    try:
-        return float(text)
-    except ValueError:
-        return text
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def variant(spec):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import warnings
@@ -161,7 +162,10 @@ def fit(
         else:
             raise FitError(f"Ipopt failed: {status} ({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
                            status, result)
-    return _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin)
+    model = _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin)
+    x_all, _ = demos.stacked()
+    box = {"lo": [float(v) for v in x_all.min(axis=0)], "hi": [float(v) for v in x_all.max(axis=0)]}
+    return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
 
 
 def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[float | None, SpeedEnvelope | None]:
