@@ -7,7 +7,10 @@ arrays (the disturbed rollouts of :mod:`clfgmr.simulate`, the toy problems).
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -80,14 +83,32 @@ def compiled(step: ca.Function) -> ca.Function:
         return step
     hit = _COMPILED.get(id(step))
     if hit is None or hit[0] is not step:
-        x = [ca.SX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
-        try:
-            fn = ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out(),
-                             {"jit": True, "compiler": "shell", "jit_options": {"flags": list(JIT_FLAGS), "verbose": False}})
-        except RuntimeError:  # no C compiler (or it failed): the virtual machine computes the same
-            fn = step
+        fn = step
+        cc = next((c for c in (os.environ.get("CC"), "cc", "gcc", "clang") if c and shutil.which(c)), None)
+        if cc is not None:
+            x = [ca.SX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
+            options: dict[str, Any] = {"compiler": cc, "flags": list(JIT_FLAGS), "verbose": False, "directory": _jit_folder(),
+                       "cleanup": False}  # the folder goes at exit (CasADi would warn, finding it gone)
+            try:
+                fn = ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out(),
+                                 {"jit": True, "jit_cleanup": False, "compiler": "shell", "jit_options": options})
+            except RuntimeError:  # the compiler failed: the virtual machine computes the same
+                fn = step
         hit = _COMPILED[id(step)] = (step, fn)
     return hit[1]
+
+
+_FOLDER: list[str] = []
+
+
+def _jit_folder() -> str:
+    """A private temporary folder for the compiler's files (not the working directory), removed
+    when the process ends."""
+    if not _FOLDER:
+        folder = tempfile.mkdtemp(prefix="clfgmr-jit-")
+        atexit.register(shutil.rmtree, folder, True)
+        _FOLDER.append(folder + os.sep)
+    return _FOLDER[0]
 
 
 def _fast(step: ca.Function, total_steps: int) -> ca.Function:

@@ -271,8 +271,11 @@ def test_json_is_rounded_and_progress_only_on_a_terminal():
     from clfgmr.cli._progress import Reporter
 
     doc = rounded({"dt_s": 0.09999999999999432, "lat": 35.897797981234567, "target_lon": -5.306624631234, "n": 3,
-                   "x": [float("inf"), 1 / 3], "sha": "abc"})
-    assert doc == {"dt_s": 0.1, "lat": 35.897797981, "target_lon": -5.306624631, "n": 3, "x": [None, 0.333333], "sha": "abc"}
+                   "x": [float("inf"), 1 / 3], "sha": "abc", "target_latlon": [35.891800929, -5.3141652866],
+                   "target_xy": [289234.56781234, 3974421.4128050343], "longest_s": 1 / 3})
+    assert doc == {"dt_s": 0.1, "lat": 35.897797981, "target_lon": -5.306624631, "n": 3, "x": [None, 0.3333333333],
+                   "sha": "abc", "target_latlon": [35.891800929, -5.314165287], "target_xy": [289234.5678, 3974421.413],
+                   "longest_s": 0.3333333333}
 
     class Tty(io.StringIO):
         def isatty(self):

@@ -187,24 +187,29 @@ def unit_slug(unit: str | None) -> str:
     return unit.replace("/", "p").replace("²", "2").replace(" ", "")
 
 
-def rounded(value: Any, digits: int = 6) -> Any:
-    """A JSON-able copy of ``value`` with floats kept to ``digits`` significant digits (no
-    ``0.09999999999999432``); latitudes and longitudes (keys ``lat``/``lon``...) keep 9 decimals
-    (0.1 mm), integers, strings and hashes are untouched, non-finite floats become None."""
+def rounded(value: Any, digits: int = 10, *, angle: bool = False) -> Any:
+    """A JSON-able copy of ``value`` with floats kept to ``digits`` significant digits: float
+    noise such as ``0.09999999999999432`` goes, projected coordinates keep their millimetres.
+    Latitudes and longitudes (keys ``lat``, ``lon``, ``..._latlon`` and the like, lists under
+    them too) keep 9 decimals (0.1 mm); integers, strings and hashes are untouched; non-finite
+    floats become None."""
     if isinstance(value, dict):
-        return {k: (round(v, 9) if isinstance(v, float) and math.isfinite(v) and _angle_key(k) else rounded(v, digits))
-                for k, v in value.items()}
+        return {k: rounded(v, digits, angle=_angle_key(k)) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [rounded(v, digits) for v in value]
+        return [rounded(v, digits, angle=angle) for v in value]
     if isinstance(value, float):
         if not math.isfinite(value):
             return None
-        return float(f"{value:.{digits}g}")
+        return round(value, 9) if angle else float(f"{value:.{digits}g}")
     return value
 
 
 def _angle_key(key: Any) -> bool:
-    return isinstance(key, str) and (key in ("lat", "lon") or key.startswith(("lat", "lon")) or key.endswith(("_lat", "_lon")))
+    if not isinstance(key, str):
+        return False
+    k = key.lower()
+    return k in ("lat", "lon", "latitude", "longitude") or k.endswith(("_lat", "_lon", "latlon")) or \
+        k.startswith(("lat_", "lon_"))
 
 
 def dumps(value: Any) -> str:
