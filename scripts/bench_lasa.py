@@ -148,6 +148,9 @@ def run_all_demos(shapes, variants):
         data = load_shape(name)
         row = {"shape": name, "gmr": score(gmr_alone(data, k), data, "gmr", "euler")}
         for label, opts in variants:
+            opts = dict(opts)
+            if "rollout_window_fraction" in opts:  # a window relative to this shape's demos
+                opts["rollout_window"] = opts.pop("rollout_window_fraction") * min(float(t[-1] - t[0]) for t in data.times)
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

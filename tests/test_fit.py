@@ -258,3 +258,59 @@ def test_corridor_samples_sit_beside_the_path_and_point_back_to_it():
     assert np.all(np.isin(cx[:, 0], x[:, 0]))  # anchors are demo samples
     with pytest.raises(ValueError, match="two components"):
         FitOptions(corridor_offset=5.0, corridor_components=(0,))
+
+
+@pytest.mark.parametrize("rest", [False, True])
+def test_rollout_window_jacobian_equals_the_residual_jacobian(rest):
+    """The Gauss-Newton blocks of the rollout windows (one SX window, mapped, after the samples'
+    blocks) equal CasADi's MX differentiation of the whole stacked residual."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+
+    rng = np.random.default_rng(1)
+    lay = Layout(2, 3, 1, rest)
+    n, nw, p = 12, 7, lay.size
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    windows = _nlp.Windows(rng.uniform(-1, 1, (nw, 2)), rng.uniform(-1, 1, (nw, 2)), rng.uniform(0.1, 0.5, nw), 2.5, 3)
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=3).scaling, None)
+    theta = 0.3 * rng.normal(size=p)
+    theta[lay.slices()["priors"]] = rng.uniform(0.1, 1, 3)
+    theta[lay.diagonal_mask()] = 1 + rng.uniform(size=int(lay.diagonal_mask().sum()))
+    factors = _nlp.residual_jacobian(lay, x, v, settings, None, windows=windows)
+    flat = np.asarray(factors.jacobian(theta))
+    blocks = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n + nw)])
+    g = np.eye(p)
+    if rest:
+        g[factors.rows] = np.asarray(factors.chain(theta))
+    t = ca.MX.sym("t", p)
+    stacked = ca.vertcat(_nlp.residual(lay, t, x, v, settings, None), windows.residual(lay.field_parameters(t), settings, None))
+    reference = np.asarray(ca.Function("J", [t], [ca.jacobian(stacked, t)])(theta))
+    np.testing.assert_allclose((blocks @ g).reshape(2 * (n + nw), p), reference, atol=1e-12, rtol=1e-10)
+
+
+def test_one_euler_step_window_is_the_mean_velocity_error():
+    """With one substep the window residual is (z_b - z_a) / T - f(z_a), in closed form."""
+    import casadi as ca
+
+    from clfgmr.fit import _nlp
+
+    model = toy.planted_model()
+    za, zb, tw = np.array([[-0.5, 0.3]]), np.array([[-0.45, 0.2]]), 0.7
+    r = _nlp.window_residuals(model.field_parameters(), ca.DM(za.T), ca.DM(zb.T), ca.DM([[tw]]), 1,
+                              model.loop_settings(), None)
+    f = model.velocity(za)[0]  # internal = physical units for the planted model
+    np.testing.assert_allclose(np.asarray(r).ravel(), (zb - za)[0] / tw - f, rtol=1e-12, atol=1e-14)
+
+
+def test_rollout_windows_reach_the_fit():
+    demos = toy.planted_demos(toy.planted_model(), n_samples=60)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)  # the iteration limit: this test is about the term, not the optimum
+        plain = fit(demos, quick_options(n_gaussians=3, n_asym=1, max_iter=40))
+        with_windows = fit(demos, quick_options(n_gaussians=3, n_asym=1, max_iter=40, rollout_weight=1.0))
+    assert with_windows.metadata["fit_options"]["rollout_weight"] == 1.0
+    x = np.random.default_rng(0).uniform(-1, 1, (20, 2))
+    assert not np.allclose(plain.velocity(x), with_windows.velocity(x))
+    with pytest.raises(ValueError, match="rollout_weight"):
+        FitOptions(rollout_weight=-1.0)

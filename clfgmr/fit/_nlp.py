@@ -25,8 +25,8 @@ from ..gmr import responsibilities
 from ._layout import Layout
 from ._options import FitOptions
 
-__all__ = ["Stage", "StageProblem", "ResidualJacobian", "build", "residuals", "objective_function", "axis_weights", "project",
-           "bounds"]
+__all__ = ["Stage", "StageProblem", "ResidualJacobian", "Windows", "build", "residuals", "window_residuals",
+           "objective_function", "axis_weights", "project", "bounds"]
 
 #: Lower bound of every diagonal entry of a triangular factor (W_k, R_0, R_l): SPD by construction.
 MIN_DIAG = 1e-3
@@ -50,6 +50,40 @@ def residuals(params: FieldParameters, x: Sym, v: Sym, settings: LoopSettings,
     of the GMR alone, each (d, n) for states ``x`` and velocities ``v`` (d, n), internal units."""
     loop = closed_loop(x, params, settings)
     return _weighted(v - loop.f, weights), _weighted(v - loop.v_gmr, weights)
+
+
+def window_residuals(params: FieldParameters, za: Sym, zb: Sym, tw: Sym, substeps: int, settings: LoopSettings,
+                     weights: FloatArray | None) -> Sym:
+    """``sqrt(w) * (z_b - Phi(z_a)) / T`` (d, n): the mean-velocity error of ``substeps`` explicit
+    Euler steps of the closed loop over each window of internal length ``T`` (1, n) from ``z_a``
+    against the demonstration's ``z_b`` (see :mod:`._windows`)."""
+    d = za.shape[0]
+    h = ca.repmat(tw / substeps, d, 1)
+    z = za
+    for _ in range(substeps):
+        z = z + h * closed_loop(z, params, settings).f
+    return _weighted((zb - z) / ca.repmat(tw, d, 1), weights)
+
+
+@dataclass(frozen=True)
+class Windows:
+    """The rollout windows of a stage: anchors ``za``, ends ``zb`` (n, d), lengths ``tw`` (n,),
+    internal units; ``weight`` of their residuals against the samples'; Euler ``substeps``."""
+
+    za: FloatArray
+    zb: FloatArray
+    tw: FloatArray
+    weight: float
+    substeps: int
+
+    @property
+    def n(self) -> int:
+        return int(self.za.shape[0])
+
+    def residual(self, params: FieldParameters, settings: LoopSettings, weights: FloatArray | None) -> Sym:
+        r = window_residuals(params, _columns(self.za), _columns(self.zb), ca.DM(self.tw.reshape(1, -1)),
+                             self.substeps, settings, weights)
+        return float(np.sqrt(self.weight)) * ca.vec(r)  # type: ignore[operator]
 
 
 def _columns(a: FloatArray) -> ca.DM:
@@ -91,7 +125,7 @@ class ResidualJacobian:
 
 
 def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings, weights: FloatArray | None,
-                      fixed_head: FloatArray | None = None) -> ResidualJacobian:
+                      fixed_head: FloatArray | None = None, windows: Windows | None = None) -> ResidualJacobian:
     """The residual Jacobian of the Gauss-Newton Hessian (see :class:`ResidualJacobian`).
 
     One SX function of a single sample, differentiated and ``map``-ped over the data (on two
@@ -118,13 +152,25 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights)
     one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
     many = one.map(x.shape[0], "thread", 2)
+
+    def blocks(p: ca.MX) -> ca.MX:
+        out = many(p, _columns(x), _columns(v))
+        if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
+            za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
+            rw = float(np.sqrt(windows.weight)) * window_residuals(plain.field_parameters(full), za, zb, tw,
+                                                                   windows.substeps, settings, weights)
+            one_w = ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts))])
+            out = ca.horzcat(out, one_w.map(windows.n, "thread", 2)(p, _columns(windows.za), _columns(windows.zb),
+                                                                      ca.DM(windows.tw.reshape(1, -1))))
+        return out
+
     th = ca.MX.sym("theta", n_free)
     if fixed_head is not None or not layout.rest_at_target:
-        return ResidualJacobian(ca.Function("clfgmr_residual_jacobian", [th], [many(th, _columns(x), _columns(v))]))
+        return ResidualJacobian(ca.Function("clfgmr_residual_jacobian", [th], [blocks(th)]))
     phi = layout.effective(th)
     rows = layout.block("offsets")
     chain = ca.Function("clfgmr_rest_chain", [th], [ca.densify(ca.jacobian(phi[rows.tolist()], th))])
-    jac = ca.Function("clfgmr_residual_jacobian", [th], [many(phi, _columns(x), _columns(v))])
+    jac = ca.Function("clfgmr_residual_jacobian", [th], [blocks(phi)])
     return ResidualJacobian(jac, chain, rows)
 
 
@@ -222,6 +268,7 @@ class Stage:
     v: FloatArray
     max_iter: int
     free_from: int = 0
+    windows: Windows | None = None
 
 
 @dataclass(frozen=True)
@@ -273,12 +320,15 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSetting
         simplex = ca.sum1(free[layout.slices()["priors"]]) - 1
         constraints = ca.vertcat(simplex, _scale_constraint(layout, free, 0))
         resid = residual(layout, free, stage.x, stage.v, settings, weights)
+        if stage.windows is not None:
+            resid = ca.vertcat(resid, stage.windows.residual(layout.field_parameters(free), settings, weights))  # type: ignore[assignment]
 
         def project_free(x: FloatArray) -> FloatArray:
             return project(layout, x)
 
         def jacobian() -> ResidualJacobian:
-            return residual_jacobian(layout, stage.x, stage.v, settings, weights)
+            return residual_jacobian(layout, stage.x, stage.v, settings, weights, windows=stage.windows)
 
-    return StageProblem(stage, free, resid, stage.x.shape[0], constraints, int(constraints.shape[0]) - 1,
+    n_terms = stage.x.shape[0] + (stage.windows.n if stage.windows is not None and not head else 0)
+    return StageProblem(stage, free, resid, n_terms, constraints, int(constraints.shape[0]) - 1,
                         r0_rows, theta[head:], lbx[head:], ubx[head:], project_free, jacobian)

@@ -43,6 +43,9 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "disturbance_margin": (Interval(float, 0, None, closed="neither"), None),
     "margin_radius": (Interval(float, 0, None, closed="neither"),),
     "corridor_offset": (Interval(float, 0, None, closed="neither"), None),
+    "rollout_weight": (Interval(float, 0, None, closed="neither"), None),
+    "rollout_window": (Interval(float, 0, None, closed="neither"), None),
+    "rollout_substeps": (Interval(int, 1, 50),),
     "corridor_time": (Interval(float, 0, None, closed="neither"),),
 }
 
@@ -124,6 +127,16 @@ class FitOptions:
         The plane of the corrective displacement (None: the first two components).
     corridor_time : float
         The return time constant of the corrective samples, seconds (default 20).
+    rollout_weight : float or None
+        Add short rollouts to J: from anchors along each demonstration, ``rollout_substeps``
+        explicit Euler steps of the closed loop over ``rollout_window`` seconds, scored by their
+        mean-velocity error to the demonstration's point at the window's end, with this weight
+        (relative to the velocity samples). A fit of trajectories, not only of velocities at
+        the samples (see ``fit/_windows.py``). None (default): off.
+    rollout_window : float or None
+        The window in seconds (None: 5 % of the shortest demonstration's duration).
+    rollout_substeps : int
+        Euler steps per window (default 4).
     axis_weights : "uniform", "balanced" or sequence of float
         Weights ``w_i`` of the state components in ``J = 1/(2N) sum_i w_i sum (v_i - f_i)^2``
         (internal units). ``"uniform"`` (default) is the paper's J. ``"balanced"`` sets
@@ -160,6 +173,9 @@ class FitOptions:
     corridor_offset: float | None = None
     corridor_components: tuple[int, ...] | None = None
     corridor_time: float = 20.0
+    rollout_weight: float | None = None
+    rollout_window: float | None = None
+    rollout_substeps: int = 4
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
@@ -213,6 +229,9 @@ class FitOptions:
             "margin_radius": self.margin_radius,
             "corridor_offset": self.corridor_offset,
             "corridor_components": self.corridor_components,
+            "rollout_weight": self.rollout_weight,
+            "rollout_window": self.rollout_window,
+            "rollout_substeps": self.rollout_substeps,
             "corridor_time": self.corridor_time,
         }
 

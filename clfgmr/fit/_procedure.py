@@ -21,6 +21,7 @@ from ._corridor import corridor_samples
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
 from ._warm_start import WarmStart, initial_theta, refit_experts, warm_start
+from ._windows import rollout_windows
 
 __all__ = ["fit"]
 
@@ -126,9 +127,13 @@ def fit(
     theta = _nlp.project(layout, theta)
     j_prefit = float(objective(theta)[0])
 
+    windows = None
+    if options.rollout_weight is not None:
+        za, zb, tw = rollout_windows(demos, options.rollout_window, warm.scaling)
+        windows = _nlp.Windows(za, zb, tw, float(options.rollout_weight), options.rollout_substeps)
     for i, (xd, vd) in enumerate(datasets):
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
-        stage = _nlp.Stage(name, xd, vd, options.max_iter)
+        stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows)
         record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
                                      progress)
         records.append(record)
