@@ -306,3 +306,28 @@ def test_a_step_without_its_own_progress_shows_a_running_clock():
     with Reporter(quiet, enabled=False).task("reading the log"):
         pass
     assert quiet.getvalue() == ""
+
+
+def test_an_xy_log_round_trips_through_simulate(small_log, tmp_path):
+    """A model fitted on an x/y log (metres in any local frame): simulate writes the pose in the
+    log's own x/y columns beside the metres from the target, and evaluate reads it back."""
+    rows = list(csv.DictReader(small_log.open()))
+    lat = np.array([float(r["lat"]) for r in rows])
+    lon = np.array([float(r["lon"]) for r in rows])
+    # a plain local frame: metres east/north of a point near the harbour (equirectangular is enough here)
+    x = (lon + 5.31) * 111_320.0 * np.cos(np.radians(35.89)) + 5000.0
+    y = (lat - 35.89) * 111_320.0 + 7000.0
+    xy = tmp_path / "xy.csv"
+    xy.write_text("demo,t,x,y\n" + "".join(f"{r['demo']},{r['t']},{a:.3f},{b:.3f}\n" for r, a, b in zip(rows, x, y)))
+    code, out, err = run_cli("fit", xy, "-o", tmp_path / "m.json", "--max-iter", "15", "--quiet")
+    assert code == 0, err
+    code, out, err = run_cli("simulate", tmp_path / "m.json", "--from-demos", xy, "--quiet")
+    assert code == 0, err
+    traj = tmp_path / "m.trajectories.csv"
+    first = next(csv.DictReader(traj.open()))
+    assert set(first) == {"demo", "t", "east_m", "north_m", "guidance_on", "x", "y"}
+    target = load_model(tmp_path / "m.json").state.frame.target
+    assert abs(float(first["x"]) - target.east - float(first["east_m"])) < 1e-3
+    code, out, err = run_cli("evaluate", tmp_path / "m.json", traj, "--starts", "0", "--json")
+    assert code == 0, err
+    assert len(strict_json(out)["demos"]) == 3
