@@ -39,10 +39,13 @@ from .codegen import compile_c
 from .errors import InputFileError
 from .model import GuidanceModel
 
-__all__ = ["Check", "Certificate", "certify", "data_box", "summary_lines", "MIN_POINTS"]
+__all__ = ["Check", "Certificate", "certify", "data_box", "summary_lines", "stored_certificate", "MIN_POINTS",
+           "FIT_POINTS"]
 
 #: The fewest sampled states a certificate uses.
 MIN_POINTS = 1000
+#: States of the cheap certificate that ``clfgmr fit`` stores in the model (``metadata["certificate"]``).
+FIT_POINTS = 10_000
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,12 @@ class Certificate:
     @property
     def failed(self) -> tuple[Check, ...]:
         return tuple(c for c in self.checks if not c.passed)
+
+    def record(self) -> dict[str, Any]:
+        """The short form a model keeps (``metadata["certificate"]``): passed, failed check
+        names, each check's value (None where not finite)."""
+        return {"passed": self.passed, "n_points": self.n_points, "failed": [c.name for c in self.failed],
+                "values": {c.name: (c.value if math.isfinite(c.value) else None) for c in self.checks}}
 
     def to_dict(self) -> dict[str, Any]:
         return {"passed": self.passed, "facts": self.facts, "n_points": self.n_points,
@@ -221,6 +230,17 @@ def _check_c(model: GuidanceModel, folder: Path, states: FloatArray) -> Check:
     worst = float(np.max(dev))
     return Check("c_export", "max |f_C - f| / (1 + |f|) <= 1e-12", bool(worst <= 1e-12), worst, 1e-12, _worst(states, k),
                  f"{states.shape[0]} states through {folder / 'main.c'}")
+
+
+def stored_certificate(model: GuidanceModel) -> dict[str, Any] | None:
+    """The certificate record ``clfgmr fit`` stored in the model, or None (older models, or
+    models not fitted through the command line)."""
+    doc = model.metadata.get("certificate")
+    if doc is None:
+        return None
+    if not (isinstance(doc, dict) and isinstance(doc.get("passed"), bool) and isinstance(doc.get("failed", []), list)):
+        raise InputFileError(f"the model's metadata 'certificate' is not a certificate record: {doc!r:.200}")
+    return doc
 
 
 def summary_lines(cert: Certificate) -> Sequence[str]:

@@ -92,3 +92,29 @@ def test_check_command_json_and_exit_codes(guided, tmp_path):
     assert strict_json((tmp_path / "cert.json").read_text())["passed"]
     code = main(["check", str(tmp_path / "m.json"), "--points", "10"], stdout=out, stderr=err)
     assert code == 2 and "--points" in err.getvalue()
+
+
+def test_fit_stores_the_cheap_certificate_and_export_c_refuses_a_failed_one(tmp_path):
+    import json
+
+    from clfgmr import load_model
+    from clfgmr.data import example_path
+
+    from helpers import rehash
+
+    src = example_path("entry").read_text().splitlines()
+    log = tmp_path / "small.csv"
+    log.write_text("\n".join([src[0]] + src[1::10]) + "\n")
+    out, err = io.StringIO(), io.StringIO()
+    assert main(["fit", str(log), "-o", str(tmp_path / "m.json"), "--max-iter", "15", "--quiet"], stdout=out, stderr=err) == 0
+    stored = load_model(tmp_path / "m.json").metadata["certificate"]
+    assert stored["passed"] and stored["n_points"] == 11_000 and {"energy", "decrease", "rest"} <= set(stored["values"])
+    # the same model, its certificate marked failed (as a fit whose check failed would store it)
+    doc = json.loads((tmp_path / "m.json").read_text())
+    doc["model"]["metadata"]["certificate"].update(passed=False, failed=["speed[0, 1]"])
+    (tmp_path / "bad.json").write_text(json.dumps(rehash(doc)))
+    code = main(["export-c", str(tmp_path / "bad.json"), "-o", str(tmp_path / "c")], stdout=out, stderr=err)
+    assert code == 2 and "certificate failed (speed[0, 1])" in err.getvalue() and not (tmp_path / "c").exists()
+    assert main(["export-c", str(tmp_path / "bad.json"), "-o", str(tmp_path / "c"), "--force", "--quiet"],
+                stdout=out, stderr=err) == 0
+    assert main(["export-c", str(tmp_path / "m.json"), "-o", str(tmp_path / "c2"), "--quiet"], stdout=out, stderr=err) == 0

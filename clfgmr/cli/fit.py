@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 import warnings
 from pathlib import Path
@@ -10,6 +11,7 @@ from typing import Any, TextIO
 
 from .. import vessel
 from .._files import check_writable
+from ..certify import FIT_POINTS, certify
 from ..errors import FitError, UsageError
 from ..fit import FitOptions
 from ..metrics import distance_to_target, reproduce
@@ -195,6 +197,8 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
     with warnings.catch_warnings(record=True) as caught, Reporter(err, show_progress).fit() as progress:
         warnings.simplefilter("always")
         model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
+    cert = certify(model, n_points=FIT_POINTS)  # the cheap part of `clfgmr check`, kept in the model
+    model = dataclasses.replace(model, metadata={**dict(model.metadata), "certificate": cert.record()})
     # distance to the target after 2x each demo's duration, from each demo's start
     distances = [float(distance_to_target(model, r[-1])) for r in reproduce(model, prep.demos, horizon=2.0)]
     missed = missed_arrivals(prep.demos.labels, distances)
@@ -202,7 +206,11 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
         raise FitError("the model misses the berth: " + "; ".join(missed), "Missed_Berth")
     save_model(model, output, force=force, key=key)
     result = summary(model, prep, fit_opts, str(output), time.perf_counter() - t0, distances)
+    result["certificate"] = cert.record()
     result["warnings"] += [str(w.message) for w in caught] + missed
+    if not cert.passed:
+        result["warnings"].append(f"the model's certificate failed ({', '.join(c.name for c in cert.failed)}; "
+                                  f"clfgmr check {output} for the worst states): export-c refuses it without --force")
     if not quiet:
         for w in result["warnings"]:
             err.write(f"clfgmr: warning: {w}\n")
