@@ -1,5 +1,5 @@
 """The installed ``clfgmr`` console script, end to end, as a user runs it on the bundled example:
-fit -> evaluate -> simulate -> plot (reading simulate's output) -> export-c -> make -> run.
+fit -> evaluate -> simulate -> plot (reading simulate's output) -> export-c -> check -> make -> run.
 
 Each command reads what the previous one wrote with no extra flags (one frame, one column
 mapping). The fit is cut short (``--max-iter``): this test is about the commands, not the fit.
@@ -80,6 +80,9 @@ def test_console_script_fit_evaluate_simulate_plot_export_make_run(tmp_path):
         pytest.skip("no make on this machine")
     build = subprocess.run([make, "-C", str(c_dir)], capture_output=True, text=True, check=False)
     assert build.returncode == 0, build.stderr
+    # the certificate, with the compiled export compared to the model
+    cert = strict_json(_run("check", str(model_file), "--c", str(c_dir), "--points", "2000", "--json", cwd=tmp_path).stdout)
+    assert cert["passed"] and "c_export" in {c["name"] for c in cert["checks"]}
     exe = c_dir / "clfgmr_model_demo"
     states = np.array([[0.0, 0.0], start_local])
     proc = subprocess.run([str(exe)], input="\n".join(f"{float(a)!r} {float(b)!r}" for a, b in states) + "\n", capture_output=True,
