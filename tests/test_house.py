@@ -19,7 +19,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"field", "integrate"}),
     frozenset({"model"}),
     frozenset({"fit"}),
-    frozenset({"modelfile", "metrics", "simulate", "codegen", "_csource", "plot", "certify"}),
+    frozenset({"modelfile", "metrics", "simulate", "codegen", "_csource", "plot", "certify", "estimator"}),
     frozenset({"vessel"}),
     frozenset({"cli"}),
     frozenset({"__init__", "__main__"}),  # the package front and `python -m clfgmr`
