@@ -3,7 +3,7 @@
 :func:`certify` evaluates the model (and optionally its generated C) on many states and returns
 a :class:`Certificate` of :class:`Check` results, each with the formula it checks, the worst
 value found, the limit, and the worst state. Sampled states: uniform over three times the data
-box (centred on it; the box the fit recorded, else the scaling's extent round the target) and
+box (centred on it; the box the fit recorded, else the scaling's extent round the target; a polar state's distance folded at 0) and
 on spheres round the target at 10⁻¹ ... 10⁻⁶ of the scale. Nothing here prints.
 
 Checks (``x ≠ 0``; physical units, ``s(x) = |f| / |v_gmr + u|`` the envelope factor):
@@ -37,6 +37,7 @@ import numpy as np
 from ._typing import FloatArray
 from .codegen import compile_c
 from .errors import InputFileError
+from .integrate import THREADS
 from .model import GuidanceModel
 
 __all__ = ["Check", "Certificate", "certify", "data_box", "summary_lines", "stored_certificate", "MIN_POINTS",
@@ -108,6 +109,9 @@ def _states(model: GuidanceModel, n_points: int, seed: int) -> tuple[FloatArray,
     centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-9) * 3.0
     rng = np.random.default_rng(seed)
     wide = centre + rng.uniform(-1, 1, (n_points, model.n_dims)) * half
+    radial = model.state.radial
+    if radial is not None:  # a distance is never negative: fold the box at 0
+        wide[:, radial] = np.abs(wide[:, radial])
     n_near = max(60, n_points // 10)
     directions = rng.normal(size=(n_near, model.n_dims))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
@@ -117,7 +121,7 @@ def _states(model: GuidanceModel, n_points: int, seed: int) -> tuple[FloatArray,
 
 
 def _derivatives(model: GuidanceModel) -> ca.Function:
-    """x -> (dV/dt, |dF/dx|_2 bound via the Frobenius norm is not used: the Jacobian itself)."""
+    """x -> (dV/dt = grad V . f, df/dx), physical units."""
     x = ca.SX.sym("x", model.n_dims)
     e = model.expressions(x)
     vdot = ca.dot(ca.gradient(e["V"], x), e["v"])
@@ -140,7 +144,7 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
     states, lo, hi = _states(model, n_points, seed)
     with np.errstate(all="ignore"):
         ev = model.evaluate(states)
-        vdot_dm, jac_dm = _derivatives(model).map(states.shape[0], "thread", 2)(ca.DM(states.T))
+        vdot_dm, jac_dm = _derivatives(model).map(states.shape[0], "thread", THREADS)(ca.DM(states.T))
     vdot = np.array(vdot_dm).reshape(-1)
     # the mapped Jacobian is (d, d n): block k is df/dx at state k
     jac = np.array(jac_dm).reshape(model.n_dims, states.shape[0], model.n_dims).transpose(1, 0, 2)
@@ -223,7 +227,13 @@ def _check_c(model: GuidanceModel, folder: Path, states: FloatArray) -> Check:
         proc = subprocess.run([str(exe)], input=text, capture_output=True, text=True, timeout=300, check=False)
     if proc.returncode != 0:
         return Check("c_export", "the C example program runs", False, math.inf, 0.0, None, proc.stderr.strip()[:300])
-    rows = np.array([[float(t) for t in line.split()] for line in proc.stdout.strip().splitlines()])
+    try:
+        rows = np.array([[float(t) for t in line.split()] for line in proc.stdout.strip().splitlines()])
+    except ValueError:
+        rows = np.zeros((0, 0))
+    if rows.shape != (states.shape[0], model.n_dims + 1):
+        return Check("c_export", "the C example program prints one velocity and V per state", False, math.inf, 0.0, None,
+                     f"got output of shape {rows.shape} for {states.shape[0]} states")
     ref = model.velocity(states)
     dev = np.abs(rows[:, : model.n_dims] - ref) / (1 + np.abs(ref))
     k = int(np.unravel_index(np.argmax(dev), dev.shape)[0])

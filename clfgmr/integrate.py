@@ -72,30 +72,28 @@ JIT_MIN_STEPS = 50_000
 #: Flags of the compiled step: no fused multiply-adds and no fast-math, so that the compiled step
 #: computes the same doubles as CasADi's virtual machine (checked bit for bit by the tests).
 JIT_FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
-_COMPILED: dict[int, tuple[ca.Function, ca.Function]] = {}  # id(step) -> (step, compiled): the step is kept alive
+#: Where a compiled step comes from: called only when a rollout is long enough to want it (the
+#: caller keeps what it returns, e.g. :class:`clfgmr.GuidanceModel` per step Function).
+Compiler = Callable[[], ca.Function]
 
 
 def compiled(step: ca.Function) -> ca.Function:
     """``step`` compiled to machine code by the system C compiler (CasADi's ``jit`` through the
     ``shell`` compiler; 3-4x faster per step, the same numbers), or ``step`` itself when there is
-    no working compiler or ``$CLFGMR_JIT`` is ``0``. Cached per step Function."""
+    no working compiler or ``$CLFGMR_JIT`` is ``0``. Not cached here: the caller keeps it."""
     if os.environ.get("CLFGMR_JIT", "1") == "0":
         return step
-    hit = _COMPILED.get(id(step))
-    if hit is None or hit[0] is not step:
-        fn = step
-        cc = next((c for c in (os.environ.get("CC"), "cc", "gcc", "clang") if c and shutil.which(c)), None)
-        if cc is not None:
-            x = [ca.SX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
-            options: dict[str, Any] = {"compiler": cc, "flags": list(JIT_FLAGS), "verbose": False, "directory": _jit_folder(),
-                       "cleanup": False}  # the folder goes at exit (CasADi would warn, finding it gone)
-            try:
-                fn = ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out(),
-                                 {"jit": True, "jit_cleanup": False, "compiler": "shell", "jit_options": options})
-            except RuntimeError:  # the compiler failed: the virtual machine computes the same
-                fn = step
-        hit = _COMPILED[id(step)] = (step, fn)
-    return hit[1]
+    cc = next((c for c in (os.environ.get("CC"), "cc", "gcc", "clang") if c and shutil.which(c)), None)
+    if cc is None:
+        return step
+    x = [ca.SX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
+    options: dict[str, Any] = {"compiler": cc, "flags": list(JIT_FLAGS), "verbose": False, "directory": _jit_folder(),
+                               "cleanup": False}  # the folder goes at exit (CasADi would warn, finding it gone)
+    try:
+        return ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out(),
+                           {"jit": True, "jit_cleanup": False, "compiler": "shell", "jit_options": options})
+    except RuntimeError:  # the compiler failed: the virtual machine computes the same
+        return step
 
 
 _FOLDER: list[str] = []
@@ -111,34 +109,36 @@ def _jit_folder() -> str:
     return _FOLDER[0]
 
 
-def _fast(step: ca.Function, total_steps: int) -> ca.Function:
-    return compiled(step) if total_steps >= JIT_MIN_STEPS else step
+def _fast(step: ca.Function, fast: Compiler | None, total_steps: int) -> ca.Function:
+    return fast() if fast is not None and total_steps >= JIT_MIN_STEPS else step
 
 
 def _mapped(fn: ca.Function, m: int) -> ca.Function:
     return fn.map(m, "thread", min(THREADS, m)) if m > 1 and THREADS > 1 else fn.map(m)
 
 
-def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int) -> FloatArray:
+def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int, fast: Compiler | None = None) -> FloatArray:
     """``n_steps`` steps of ``step`` (from :func:`rk4_function`) from each row of ``starts``
-    (m, d), evaluated as one mapped CasADi call on :data:`THREADS` threads. Returns (m, n_steps + 1, d)."""
+    (m, d), evaluated as one mapped CasADi call on :data:`THREADS` threads; with ``fast``, its
+    compiled form when there are at least :data:`JIT_MIN_STEPS` steps in all. Returns
+    (m, n_steps + 1, d)."""
     m, d = starts.shape
     out = np.zeros((m, n_steps + 1, d))
     out[:, 0] = starts
     if n_steps and m:
-        many = _mapped(_fast(step, m * n_steps).mapaccum(n_steps), m)
+        many = _mapped(_fast(step, fast, m * n_steps).mapaccum(n_steps), m)
         traj = np.array(many(ca.DM(np.ascontiguousarray(starts.T)), ca.DM.ones(1, n_steps * m) * dt))
         out[:, 1:] = traj.T.reshape(m, n_steps, d)
     return out
 
 
-def advance(step: ca.Function, states: FloatArray, dt: float, n_steps: int) -> FloatArray:
+def advance(step: ca.Function, states: FloatArray, dt: float, n_steps: int, fast: Compiler | None = None) -> FloatArray:
     """The states (m, d) after ``n_steps`` steps of ``step`` from each row of ``states``: the same
     arithmetic as :func:`rollout` (equal to its last sample bit for bit) without storing the path
     (CasADi ``fold``), on :data:`THREADS` threads."""
     m, d = states.shape
     if not n_steps or not m:
         return np.array(states, dtype=float, copy=True)
-    many = _mapped(_fast(step, m * n_steps).fold(n_steps), m)
+    many = _mapped(_fast(step, fast, m * n_steps).fold(n_steps), m)
     end = np.array(many(ca.DM(np.ascontiguousarray(states.T)), dt))
     return np.ascontiguousarray(end.T.reshape(m, d))

@@ -24,7 +24,7 @@ from ._typing import FloatArray
 from .demos import Scaling
 from .field import FieldParameters, LoopSettings, Margin, closed_loop, envelope_for
 from .gmr import GMMParameters
-from .integrate import METHODS, advance, rollout, step_function
+from .integrate import METHODS, advance, compiled, rollout, step_function
 from .state import StateSpace
 
 __all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "FitResult", "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
@@ -151,6 +151,11 @@ class FitResult:
     objective: float
     wall_time: float
     stages: tuple[StageResult, ...] = ()
+
+    @property
+    def stopped_by(self) -> str:
+        """What ended the fit: ``"stall rule"`` (clfgmr's, not an Ipopt status) or ``"Ipopt"``."""
+        return "stall rule" if self.status == "Stalled" else "Ipopt"
 
 
 #: Most numbers one :meth:`GuidanceModel.rollout` call returns (8 bytes each).
@@ -364,6 +369,14 @@ class GuidanceModel:
             cache[key] = step_function(rhs, self.n_dims, f"clfgmr_{method}{suffix}", method)
         return cache[key]
 
+    def _compiled_step(self, field: str, method: str) -> ca.Function:
+        """:meth:`_step` compiled to machine code (:func:`clfgmr.integrate.compiled`), once per model."""
+        key = (field, method)
+        cache: dict[tuple[str, str], ca.Function] = self.__dict__.setdefault("_compiled_steps", {})
+        if key not in cache:
+            cache[key] = compiled(self._step(field, method))
+        return cache[key]
+
     def rollout(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop",
                 method: str = "rk4") -> FloatArray:
         """Integrate the guidance field at a fixed step (classical RK4 by default).
@@ -390,7 +403,7 @@ class GuidanceModel:
             raise ValueError(f"{starts.shape[0]} rollouts of {int(n_steps)} steps hold {size:.3g} numbers, more than "
                              f"{MAX_ROLLOUT_VALUES:.0e} ({MAX_ROLLOUT_VALUES * 8 / 2**30:.0f} GiB): fewer starts, "
                              f"fewer steps or a larger dt (or advance(), which keeps only the end)")
-        out = rollout(self._step(field, method), starts, dt, int(n_steps))
+        out = rollout(self._step(field, method), starts, dt, int(n_steps), lambda: self._compiled_step(field, method))
         return out[0] if single else out
 
     def advance(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop",
@@ -398,7 +411,7 @@ class GuidanceModel:
         """The end of :meth:`rollout` (equal to its last sample bit for bit) without storing the
         path: (d,) -> (d,) or (m, d) -> (m, d). Use it for many starts or long horizons."""
         starts, single = self._starts(x0, dt, n_steps, field, method)
-        end = advance(self._step(field, method), starts, dt, int(n_steps))
+        end = advance(self._step(field, method), starts, dt, int(n_steps), lambda: self._compiled_step(field, method))
         return end[0] if single else end
 
     def _starts(self, x0: ArrayLike, dt: float, n_steps: int, field: str, method: str) -> tuple[FloatArray, bool]:

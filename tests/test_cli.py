@@ -206,7 +206,7 @@ def test_simulate_refuses_a_diverging_run_and_writes_nothing(small_model, tmp_pa
     code, stdout, err = run_cli("simulate", small_model[0], "--start-local=-1000,-1000", "--current", "1e300,0",
                                 "--duration", "50", "-o", out, "--json")
     assert code == 2 and not out.exists() and stdout == ""
-    assert "run 'start' diverged at t = " in err and "Traceback" not in err
+    assert "run 'start_local' diverged at t = " in err and "Traceback" not in err
 
 
 def test_the_fit_column_mapping_is_stored_and_reused(small_log, tmp_path):

@@ -143,8 +143,9 @@ def test_the_compiled_step_computes_the_same_numbers(monkeypatch):
         pytest.skip("no C compiler: the virtual machine is used")
     model = random_model(3, 6, 1, seed=11)
     step = model._step("closed-loop", "rk4")
-    fast = integrate.compiled(step)
-    assert fast is not step and integrate.compiled(step) is fast  # compiled, and cached
+    fast = model._compiled_step("closed-loop", "rk4")
+    assert fast is not step and model._compiled_step("closed-loop", "rk4") is fast  # compiled, and kept by the model
+    assert integrate.compiled(step) is not step
     starts = np.random.default_rng(1).normal(size=(50, 3)) * model.scaling.position_scale
     monkeypatch.setattr(integrate, "JIT_MIN_STEPS", 1)
     jit = model.advance(starts, 0.05, 400)

@@ -82,7 +82,7 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
     fit_part = None
     if r is not None:
         fit_part = {"J_gmr_alone": r.objective_gmr, "J_warm_start": r.objective_warm_start, "J_final": r.objective,
-                    "fit_status": r.status, "stopped_by": "stall rule" if r.status == "Stalled" else "Ipopt",
+                    "fit_status": r.status, "stopped_by": r.stopped_by,
                     "iterations": r.iterations, "fit_time_s": r.wall_time}
     return {
         "model_sha256": model_hash(model),

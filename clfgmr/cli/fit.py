@@ -142,8 +142,8 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
         "fit_status": r.status,
-        "stopped_by": "stall rule" if r.status == "Stalled" else "Ipopt",
-        "ipopt_status": None if r.status == "Stalled" else r.status,  # the stall rule is not an Ipopt status
+        "stopped_by": r.stopped_by,
+        "ipopt_status": r.status if r.stopped_by == "Ipopt" else None,  # the stall rule is not an Ipopt status
         "stall_rule": {"stall_tol": options.stall_tol, "stall_iter": options.stall_iter},
         "ipopt_iterations": r.iterations,
         "fit_time_s": r.wall_time,

@@ -56,9 +56,10 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if args.start:
         starts.append(("start", start_state(model, numbers(args.start, 2, 3, "--start"), frame="geodetic"), None))
     if args.start_local:
-        starts.append(("start", start_state(model, numbers(args.start_local, 2, 3, "--start-local"), frame="local"), None))
+        starts.append(("start_local", start_state(model, numbers(args.start_local, 2, 3, "--start-local"), frame="local"),
+                       None))
     if args.start_xy:
-        starts.append(("start", start_state(model, numbers(args.start_xy, 2, 3, "--start-xy"), frame="log"), None))
+        starts.append(("start_xy", start_state(model, numbers(args.start_xy, 2, 3, "--start-xy"), frame="log"), None))
     if args.from_demos:
         with Reporter(err, not (args.quiet or args.json)).task("reading the log"):
             prep = prepare_log(read_log([args.from_demos], log_columns(args, model)), options_for_model(model))

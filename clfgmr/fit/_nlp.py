@@ -80,10 +80,16 @@ class Windows:
     def n(self) -> int:
         return int(self.za.shape[0])
 
+    def scaled(self, params: FieldParameters, za: Sym, zb: Sym, tw: Sym, settings: LoopSettings,
+               weights: FloatArray | None) -> Sym:
+        """The weighted window residuals (d, n) for windows ``za``, ``zb``, ``tw`` (symbols or data)."""
+        r = window_residuals(params, za, zb, tw, self.substeps, settings, weights)
+        return float(np.sqrt(self.weight)) * r
+
     def residual(self, params: FieldParameters, settings: LoopSettings, weights: FloatArray | None) -> Sym:
-        r = window_residuals(params, _columns(self.za), _columns(self.zb), ca.DM(self.tw.reshape(1, -1)),
-                             self.substeps, settings, weights)
-        return float(np.sqrt(self.weight)) * ca.vec(r)  # type: ignore[operator]
+        """This stage's windows' residuals, stacked (d n entries)."""
+        return ca.vec(self.scaled(params, _columns(self.za), _columns(self.zb), ca.DM(self.tw.reshape(1, -1)),
+                                  settings, weights))
 
 
 def _columns(a: FloatArray) -> ca.DM:
@@ -157,8 +163,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
         out = many(p, _columns(x), _columns(v))
         if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
             za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
-            rw = float(np.sqrt(windows.weight)) * window_residuals(plain.field_parameters(full), za, zb, tw,
-                                                                   windows.substeps, settings, weights)
+            rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
             one_w = ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts))])
             out = ca.horzcat(out, one_w.map(windows.n, "thread", 2)(p, _columns(windows.za), _columns(windows.zb),
                                                                       ca.DM(windows.tw.reshape(1, -1))))

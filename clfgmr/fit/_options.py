@@ -132,7 +132,8 @@ class FitOptions:
         explicit Euler steps of the closed loop over ``rollout_window`` seconds, scored by their
         mean-velocity error to the demonstration's point at the window's end, with this weight
         (relative to the velocity samples). A fit of trajectories, not only of velocities at
-        the samples (see ``fit/_windows.py``). None (default): off.
+        the samples (see ``fit/_windows.py``). None (default): off. The stages minimise J with
+        the windows; the J the fit reports (``FitResult.objective``) stays the velocity J.
     rollout_window : float or None
         The window in seconds (None: 5 % of the shortest demonstration's duration).
     rollout_substeps : int

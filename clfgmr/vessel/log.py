@@ -211,7 +211,7 @@ def _read_one(path: Path, columns: LogColumns, limits: LogLimits) -> tuple[list[
                     float(cell)
                 except ValueError:
                     raise InputFileError(f"{path}: line {line}, column {name!r}: {cell!r} is not a number") from None
-        raise
+        raise InputFileError(f"{path}: a cell of the columns {', '.join(repr(n) for _, n in numeric)} is not a number") from None
     names = [name for _, name in numeric]
 
     def first(mask: Any) -> int | None:
