@@ -34,10 +34,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._threads import threads
 from ._typing import FloatArray
 from .codegen import compile_c
 from .errors import InputFileError
-from .integrate import THREADS
 from .model import GuidanceModel
 
 __all__ = ["Check", "Certificate", "certify", "data_box", "summary_lines", "stored_certificate", "MIN_POINTS",
@@ -144,7 +144,7 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
     states, lo, hi = _states(model, n_points, seed)
     with np.errstate(all="ignore"):
         ev = model.evaluate(states)
-        vdot_dm, jac_dm = _derivatives(model).map(states.shape[0], "thread", THREADS)(ca.DM(states.T))
+        vdot_dm, jac_dm = _derivatives(model).map(states.shape[0], "thread", threads())(ca.DM(states.T))
     vdot = np.array(vdot_dm).reshape(-1)
     # the mapped Jacobian is (d, d n): block k is df/dx at state k
     jac = np.array(jac_dm).reshape(model.n_dims, states.shape[0], model.n_dims).transpose(1, 0, 2)

@@ -147,13 +147,15 @@ class RegressionGMM:
         return GMMParameters(priors / priors.sum(), means, covs)
 
 
-def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int | None) -> GMMParameters:
+def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int | None, n_init: int = 1) -> GMMParameters:
     """EM warm start: scikit-learn ``GaussianMixture`` (full covariances) on ``[x, v]``.
 
     Parameters
     ----------
     x, v : ndarray, shape (n_samples, d)
         Positions and velocities, internal units.
+    n_init : int
+        EM runs from as many k-means initialisations; the one of highest likelihood is kept.
     """
     from sklearn.mixture import GaussianMixture  # deferred: scikit-learn takes ~1 s to import
 
@@ -165,7 +167,7 @@ def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int |
         covariance_type="full",
         random_state=random_state,
         reg_covar=1e-6,
-        n_init=1,
+        n_init=n_init,
         max_iter=500,
     )
     gmm.fit(data)

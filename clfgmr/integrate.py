@@ -17,19 +17,17 @@ from typing import Any, TypeVar
 import casadi as ca
 import numpy as np
 
+from ._threads import threads
 from ._typing import FloatArray
 
 __all__ = ["rk4_step", "rk4_function", "euler_function", "step_function", "rollout", "advance", "compiled",
-           "METHODS", "THREADS", "JIT_MIN_STEPS"]
+           "METHODS", "JIT_MIN_STEPS"]
 
 #: The fixed-step integrators a rollout can use.
 METHODS = ("rk4", "euler")
 
 X = TypeVar("X")
 
-#: Threads a mapped rollout runs on: the cores this process may use (the starts are independent,
-#: so the result is the same bit for bit on any number of threads).
-THREADS = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
 def rk4_step(rhs: Callable[[Any, X], X], x: X, h: Any, t: Any = 0.0) -> X:
@@ -114,12 +112,13 @@ def _fast(step: ca.Function, fast: Compiler | None, total_steps: int) -> ca.Func
 
 
 def _mapped(fn: ca.Function, m: int) -> ca.Function:
-    return fn.map(m, "thread", min(THREADS, m)) if m > 1 and THREADS > 1 else fn.map(m)
+    n = min(threads(), m)
+    return fn.map(m, "thread", n) if n > 1 else fn.map(m)
 
 
 def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int, fast: Compiler | None = None) -> FloatArray:
     """``n_steps`` steps of ``step`` (from :func:`rk4_function`) from each row of ``starts``
-    (m, d), evaluated as one mapped CasADi call on :data:`THREADS` threads; with ``fast``, its
+    (m, d), evaluated as one mapped CasADi call on :func:`clfgmr._threads.threads` threads; with ``fast``, its
     compiled form when there are at least :data:`JIT_MIN_STEPS` steps in all. Returns
     (m, n_steps + 1, d)."""
     m, d = starts.shape
@@ -135,7 +134,7 @@ def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int, fast
 def advance(step: ca.Function, states: FloatArray, dt: float, n_steps: int, fast: Compiler | None = None) -> FloatArray:
     """The states (m, d) after ``n_steps`` steps of ``step`` from each row of ``states``: the same
     arithmetic as :func:`rollout` (equal to its last sample bit for bit) without storing the path
-    (CasADi ``fold``), on :data:`THREADS` threads."""
+    (CasADi ``fold``), on :func:`clfgmr._threads.threads` threads."""
     m, d = states.shape
     if not n_steps or not m:
         return np.array(states, dtype=float, copy=True)

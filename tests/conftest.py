@@ -7,9 +7,19 @@ import warnings
 import pytest
 
 from clfgmr import fit
+from clfgmr.data import example_path
 from problems import toy
 
 from helpers import quick_options
+
+
+@pytest.fixture(scope="session")
+def small_log(tmp_path_factory):
+    """The bundled log thinned to 1 Hz (about 380 rows per run): fast fits."""
+    src = example_path("entry").read_text().splitlines()
+    path = tmp_path_factory.mktemp("log") / "small.csv"
+    path.write_text("\n".join([src[0]] + src[1::10]) + "\n")
+    return path
 
 
 @pytest.fixture(scope="session")

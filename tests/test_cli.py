@@ -24,15 +24,6 @@ def run_cli(*argv):
 
 
 @pytest.fixture(scope="module")
-def small_log(tmp_path_factory):
-    """The bundled log thinned to 1 Hz (about 380 rows per run): fast fits."""
-    src = example_path("entry").read_text().splitlines()
-    path = tmp_path_factory.mktemp("log") / "small.csv"
-    path.write_text("\n".join([src[0]] + src[1::10]) + "\n")
-    return path
-
-
-@pytest.fixture(scope="module")
 def small_model(small_log, tmp_path_factory):
     out = tmp_path_factory.mktemp("model") / "m.json"
     code, stdout, err = run_cli("fit", small_log, "-o", out, "--json")

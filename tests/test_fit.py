@@ -314,3 +314,23 @@ def test_rollout_windows_reach_the_fit():
     assert not np.allclose(plain.velocity(x), with_windows.velocity(x))
     with pytest.raises(ValueError, match="rollout_weight"):
         FitOptions(rollout_weight=-1.0)
+
+
+def test_the_same_fit_on_any_number_of_blas_threads(small_log, tmp_path):
+    """BLAS is held to one thread in fit(): with 1 or 2 OpenBLAS/OpenMP threads the model is the
+    same bit for bit (before, the warm start's multi-threaded products summed in another order
+    and Ipopt followed the difference to another minimum: J 0.08276 vs 0.08342 on this log)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    log = small_log
+    hashes = []
+    for n in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": n, "OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n}
+        out = subprocess.run([sys.executable, "-m", "clfgmr", "fit", str(log), "-o", str(tmp_path / f"m{n}.json"),
+                              "--gaussians", "3", "--asym", "0", "--max-iter", "60", "--json"],
+                             capture_output=True, text=True, env=env, check=True).stdout
+        hashes.append(json.loads(out)["model_sha256"])
+    assert hashes[0] == hashes[1]

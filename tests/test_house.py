@@ -14,12 +14,13 @@ PACKAGE = Path(__file__).resolve().parents[1] / "clfgmr"
 
 #: Lowest layer first. A module may import modules of its own layer or of lower ones.
 LAYERS: tuple[frozenset[str], ...] = (
-    frozenset({"errors", "_sym", "_checks", "_typing", "_version", "_files", "_integrity", "state", "data"}),
+    frozenset({"errors", "_sym", "_checks", "_typing", "_version", "_files", "_integrity", "_threads", "state", "data"}),
     frozenset({"demos", "gmr", "clf"}),
     frozenset({"field", "integrate"}),
     frozenset({"model"}),
     frozenset({"fit"}),
-    frozenset({"modelfile", "metrics", "simulate", "codegen", "_csource", "plot", "certify", "estimator"}),
+    frozenset({"modelfile", "metrics", "simulate", "codegen", "_csource", "plot", "certify", "estimator",
+               "selection"}),
     frozenset({"vessel"}),
     frozenset({"cli"}),
     frozenset({"__init__", "__main__"}),  # the package front and `python -m clfgmr`

@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 
 from .._sym import Sym
+from .._threads import threads
 from .._typing import FloatArray, IntArray
 from ..field import FieldParameters, LoopSettings, closed_loop
 from ..gmr import responsibilities
@@ -157,7 +158,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
     r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights)
     one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
-    many = one.map(x.shape[0], "thread", 2)
+    many = one.map(x.shape[0], "thread", min(2, threads()))
 
     def blocks(p: ca.MX) -> ca.MX:
         out = many(p, _columns(x), _columns(v))
@@ -165,7 +166,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
             za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
             rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
             one_w = ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts))])
-            out = ca.horzcat(out, one_w.map(windows.n, "thread", 2)(p, _columns(windows.za), _columns(windows.zb),
+            out = ca.horzcat(out, one_w.map(windows.n, "thread", min(2, threads()))(p, _columns(windows.za), _columns(windows.zb),
                                                                       ca.DM(windows.tw.reshape(1, -1))))
         return out
 

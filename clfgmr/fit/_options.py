@@ -25,6 +25,7 @@ _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_
 _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "n_gaussians": (Interval(int, 1, None),),
     "n_asym": (Interval(int, 0, None),),
+    "gmm_init": (Interval(int, 1, 100),),
     "max_iter": (Interval(int, 1, None),),
     "stall_iter": (Interval(int, 1, None),),
     "subsample": (Interval(int, 1, None), None),
@@ -147,6 +148,9 @@ class FitOptions:
         not touch the field's structure: the convergence guarantee is unaffected.
     random_state : int or None
         Seed of the GMM warm start.
+    gmm_init : int
+        EM runs of the GMM warm start (from as many k-means initialisations); the one of highest
+        likelihood is kept (default 1, the paper's warm start).
     ipopt_options : mapping
         Extra Ipopt options (names without the ``ipopt.`` prefix). Unknown names are rejected.
     """
@@ -179,6 +183,7 @@ class FitOptions:
     rollout_substeps: int = 4
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
+    gmm_init: int = 1
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits  # a dependency of scikit-learn
 
 from .._typing import FloatArray
 from ..demos import Demonstrations
@@ -69,13 +70,22 @@ def fit(
         raise TypeError("give either options or keyword hyperparameters, not both")
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be a Demonstrations, got {type(demos).__name__}")
+    # BLAS on one thread: a multi-threaded product sums in an order that depends on the number of
+    # threads, and Ipopt's path follows such rounding-level differences to another local minimum;
+    # on one thread the same data and options give the same model on any machine (and on 2 cores
+    # an iteration was faster: 0.039 s against 0.058 s on the bundled log; docs/benchmarks.md).
+    with threadpool_limits(1):
+        return _fit(demos, options, progress)
+
+
+def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProgress], None] | None) -> GuidanceModel:
 
     per_gaussian = 1 + 2 * demos.n_dims + demos.n_dims * (2 * demos.n_dims + 1)  # prior, mean, covariance of [x, v]
     if demos.n_samples < options.n_gaussians * per_gaussian:
         raise UsageError(f"{demos.n_samples} samples cannot support {options.n_gaussians} Gaussians (each has "
                          f"{per_gaussian} parameters in {demos.n_dims}-D: at most {demos.n_samples // per_gaussian})")
     start = time.perf_counter()
-    warm = warm_start(demos, options.n_gaussians, options.random_state)
+    warm = warm_start(demos, options.n_gaussians, options.random_state, options.gmm_init)
     xs, vs = warm.x, warm.v
     extra: tuple[FloatArray, FloatArray] | None = None
     if options.corridor_offset is not None:

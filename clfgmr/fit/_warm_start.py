@@ -27,13 +27,14 @@ class WarmStart:
     gmm: GMMParameters
 
 
-def warm_start(demos: Demonstrations, n_gaussians: int, random_state: int | None) -> WarmStart:
-    """Scale the data (:meth:`Scaling.from_data`) and fit the EM GMM on ``[x, v]``."""
+def warm_start(demos: Demonstrations, n_gaussians: int, random_state: int | None, n_init: int = 1) -> WarmStart:
+    """Scale the data (:meth:`Scaling.from_data`) and fit the EM GMM on ``[x, v]`` (the best of
+    ``n_init`` EM runs)."""
     x, v = demos.stacked()
     scaling = Scaling.from_data(x, v)
     xs = x / scaling.position_scale
     vs = v / scaling.velocity_scale
-    return WarmStart(scaling, xs, vs, fit_gmm(xs, vs, n_gaussians, random_state))
+    return WarmStart(scaling, xs, vs, fit_gmm(xs, vs, n_gaussians, random_state, n_init))
 
 
 def refit_experts(reg: RegressionGMM, xs: FloatArray, vs: FloatArray, ridge: float = 1e-8) -> RegressionGMM:
