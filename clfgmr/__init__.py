@@ -62,4 +62,21 @@ __all__ = [
     "FitError",
     "FitWarning",
     "__version__",
+    "GuidanceEstimator",
+    "select",
 ]
+
+#: Names the package front gives on first use (PEP 562): the estimator needs ``sklearn.base``
+#: (0.7 s to import) and the selection its own module; ``import clfgmr`` stays light.
+_LAZY = {"GuidanceEstimator": "estimator", "select": "selection"}
+
+
+def __getattr__(name: str) -> object:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'clfgmr' has no attribute {name!r}")
+    import importlib  # standard library: the lazy names are resolved here, on first use
+
+    value = getattr(importlib.import_module(f"clfgmr.{module}"), name)
+    globals()[name] = value
+    return value

@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike
 from ._typing import BoolArray, FloatArray
 from .demos import Demonstrations
 from .model import GuidanceModel
+from .state import StateSpace
 
 __all__ = [
     "swept_error_area",
@@ -35,6 +36,7 @@ __all__ = [
     "ConvergenceReport",
     "convergence_from_random_starts",
     "settled_level",
+    "workspace_size",
 ]
 
 
@@ -245,6 +247,18 @@ def _distance_components(model: GuidanceModel) -> list[int]:
     return part if part is not None else list(range(model.n_dims))
 
 
+def workspace_size(state: StateSpace, demos: Demonstrations) -> float:
+    """The workspace's size the arrival tolerances are fractions of: the span of the distance
+    of a polar state, else the diagonal of the bounding box of the east/north plane (of every
+    component for a state without one)."""
+    x, _ = demos.stacked()
+    if state.radial is not None:
+        return float(np.ptp(x[:, state.radial]))
+    plane = state.plane
+    xp = x[:, list(plane)] if plane is not None else x
+    return float(np.linalg.norm(xp.max(axis=0) - xp.min(axis=0)))
+
+
 def settled_level(model: GuidanceModel, tolerance: float) -> float:
     """A level ``c`` of the closed loop's energy with ``V(x) < c  =>  distance_to_target(x) < tolerance``.
 
@@ -311,13 +325,7 @@ def convergence_from_random_starts(
     if n_steps is None:
         period = min(float(np.min(np.diff(t))) for t in demos.times)
         n_steps = int(min(20000, max(100, math.ceil(horizon / (2 * period)))))
-    if model.state.radial is not None:
-        size = float(np.ptp(x[:, model.state.radial]))
-    else:
-        part = _position_part(model)
-        xp = x[:, part] if part is not None else x
-        size = float(np.linalg.norm(xp.max(axis=0) - xp.min(axis=0)))
-    tol = tolerance_fraction * size
+    tol = tolerance_fraction * workspace_size(model.state, demos)
     level = settled_level(model, tol) if stop_when_settled and field == "closed-loop" else 0.0
     h = horizon / n_steps
     states = starts.copy()

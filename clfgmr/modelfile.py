@@ -66,7 +66,8 @@ from .gmr import GMMParameters
 from .model import STATE_KEYS, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .state import Frame, StateSpace
 
-__all__ = ["save_model", "load_model", "model_hash", "read_key", "sign_model_file", "SIGNATURE_ALGORITHM",
+__all__ = ["save_model", "load_model", "model_document", "model_from_document", "model_hash", "read_key",
+           "sign_model_file", "SIGNATURE_ALGORITHM",
            "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
 
 #: Written for models with a decay rate or a speed envelope (``"decay_rate"``, ``"envelope"``
@@ -232,6 +233,14 @@ def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: boo
     ``key`` (bytes, see :func:`read_key`) it also carries ``signature``, an HMAC-SHA256 of the
     content under that key, which :func:`load_model` verifies when given the key.
     """
+    doc = model_document(model, key=key)
+    return atomic_write(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
+
+
+def model_document(model: GuidanceModel, *, key: bytes | None = None) -> dict[str, Any]:
+    """The JSON document :func:`save_model` writes (format, schema version, hashes, content,
+    and the signature with ``key``): a model as plain JSON-able data, e.g. to send it between
+    processes; :func:`model_from_document` reads it back with every check of :func:`load_model`."""
     content = _content(model)
     doc: dict[str, Any] = {
         "format": FORMAT,
@@ -242,7 +251,7 @@ def save_model(model: GuidanceModel, path: str | os.PathLike[str], *, force: boo
     }
     if key is not None:
         doc["signature"] = signature_field(key, content)
-    return atomic_write(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", force=force)
+    return doc
 
 
 def _version_of(content: dict[str, Any]) -> int:
@@ -305,20 +314,24 @@ def load_model(path: str | os.PathLike[str], *, key: bytes | None = None,
         raise ModelFileError(f"{p}: not a UTF-8 text file ({err.reason} at byte {err.start})") from err
     except OSError as err:
         raise ModelFileError(f"{p}: cannot read ({err.strerror or err})") from err
-    doc = parse_json(text, str(p))
+    return model_from_document(parse_json(text, str(p)), str(p), key=key, require_signature=require_signature)
+
+
+def model_from_document(doc: Any, where: str = "model document", *, key: bytes | None = None,
+                        require_signature: bool = False) -> GuidanceModel:
+    """The model of a document from :func:`model_document` (or a parsed model file), validated as
+    :func:`load_model` validates a file; errors name ``where``."""
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise ModelFileError(f"{p}: not a clfgmr model file (no \"format\": \"{FORMAT}\")")
+        raise ModelFileError(f"{where}: not a clfgmr model file (no \"format\": \"{FORMAT}\")")
     version = doc.get("schema_version")
     if version not in READABLE_VERSIONS:
-        raise ModelFileError(f"{p}: schema_version {version!r} is not supported (this clfgmr reads "
+        raise ModelFileError(f"{where}: schema_version {version!r} is not supported (this clfgmr reads "
                              f"{', '.join(str(v) for v in READABLE_VERSIONS)})")
     content = doc.get("model")
     if not isinstance(content, dict):
-        raise ModelFileError(f"{p}: 'model' is missing or not an object")
-    check_hashes(doc, content, str(p))
-    check_signature(doc, content, key, require_signature, str(p))
-
-    where = str(p)
+        raise ModelFileError(f"{where}: 'model' is missing or not an object")
+    check_hashes(doc, content, where)
+    check_signature(doc, content, key, require_signature, where)
     try:
         return _model_from_content(content, version, where)
     except ModelFileError:

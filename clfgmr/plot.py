@@ -27,10 +27,13 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
+    from .selection import Selection
+
 __all__ = [
     "field_figure",
     "control_effort_figure",
     "sea_figure",
+    "sweep_figure",
     "heading_figure",
     "comparison_figure",
     "overview_figure",
@@ -255,6 +258,46 @@ def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
         ax.annotate(f"{demos.labels[i]}: SEA {_area_text(model, sea)}", x[0], fontsize=8, xytext=(4, 4), textcoords="offset points")
     ax.autoscale()
     _finish_plane(ax, model, "Swept error area (demo vs reproduction over the demo's duration)", adjustable="datalim")
+
+
+def sweep_figure(selection: Selection, *, unit: str = "", ax: Axes | None = None) -> Figure:
+    """Held-out score against K, one line per (L, rho0) with the spread over the held-out demos
+    (bar from the lowest to the highest); hollow markers: the full fit does not bring every
+    random start home; the chosen configuration starred (``unit``: the score's, for the label)."""
+    fig, ax = _axes(ax)
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for row in selection.rows:
+        key = tuple((k, row[k]) for k in ("n_asym", "rho0", "gmm_init") if k in row)
+        groups.setdefault(key, []).append(row)
+    for key, rows in groups.items():
+        rows = sorted((r for r in rows if r.get("heldout_score_mean") is not None and "n_gaussians" in r),
+                      key=lambda r: r["n_gaussians"])
+        if not rows:
+            continue
+        k = np.array([r["n_gaussians"] for r in rows], dtype=float)
+        mean = np.array([r["heldout_score_mean"] for r in rows])
+        spread = np.array([[r["heldout_score_mean"] - r["heldout_score_min"] for r in rows],
+                           [r["heldout_score_max"] - r["heldout_score_mean"] for r in rows]])
+        names = {"n_asym": "L", "rho0": "rho0", "gmm_init": "EM runs"}
+        name = ", ".join(f"{names[n]} = {v:g}" for n, v in key) or "all"
+        line = ax.errorbar(k, mean, yerr=spread, capsize=3, marker="none", lw=1.2, label=name)
+        colour = line[0].get_color()
+        full = np.array([r.get("convergence") == 1.0 for r in rows])
+        ax.plot(k[full], mean[full], "o", color=colour, ls="none")
+        ax.plot(k[~full], mean[~full], "o", mfc="white", color=colour, ls="none")
+    if selection.chosen is not None and selection.rows[selection.chosen].get("heldout_score_mean") is not None:
+        row = selection.rows[selection.chosen]
+        ax.plot(row.get("n_gaussians", 0), row["heldout_score_mean"], marker="*", color="gold", mec="k", ms=16,
+                ls="none", label="chosen", zorder=5)
+    ax.plot([], [], "o", mfc="white", color="grey", ls="none", label="not every random start arrives")
+    ax.set_xticks(sorted({r["n_gaussians"] for r in selection.rows if "n_gaussians" in r}))
+    ax.set_xlabel("K (Gaussians)")
+    ax.set_ylabel(f"held-out {selection.score_name}" + (f" [{unit}]" if unit else "") + ", mean (bar: min-max)")
+    ax.set_yscale("log")
+    ax.set_title("Leave-one-demo-out validation")
+    ax.grid(True, alpha=0.3)
+    _legend(ax)
+    return fig
 
 
 def heading_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:

@@ -41,3 +41,14 @@ def rehash(doc):
     if "model_sha256" in doc:
         doc["model_sha256"] = identity_hash(doc["model"])
     return doc
+
+
+def run_cli(*argv):
+    """``clfgmr ARGV`` in this process: (exit code, stdout, stderr)."""
+    import io
+
+    from clfgmr.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    code = main([str(a) for a in argv], stdout=out, stderr=err)
+    return code, out.getvalue(), err.getvalue()

@@ -143,15 +143,15 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
 
     from clfgmr import UsageError
     from clfgmr.cli import build_parser
-    from clfgmr.cli.fit import _fit_options
+    from clfgmr.cli.fit import fit_options_of
 
     parser = build_parser()
     args = parser.parse_args(["fit", "log.csv", "-o", "m.json", "--envelope", "off", "--decay", "0.01", "--margin",
                               "off", "--corridor", "12", "--corridor-time", "5", "--no-rest"])
-    opts = _fit_options(args, "xy")
+    opts = fit_options_of(args, "xy")
     assert (opts.speed_envelope, opts.decay_rate, opts.disturbance_margin, opts.corridor_offset, opts.corridor_time,
             opts.rest_at_target) == (None, 0.01, None, 12.0, 5.0, False)
     bad = parser.parse_args(["fit", "log.csv", "-o", "m.json", "--envelope", "fast"])
     with pytest.raises(UsageError, match="--envelope: 'fast' is not a factor or 'off'"):
-        _fit_options(bad, "xy")
+        fit_options_of(bad, "xy")
     assert isinstance(args, argparse.Namespace)

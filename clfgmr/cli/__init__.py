@@ -1,4 +1,4 @@
-"""The ``clfgmr`` command line: fit, simulate, evaluate, check, plot, export-c, sign, demo.
+"""The ``clfgmr`` command line: fit, sweep, simulate, evaluate, check, plot, export-c, sign, demo.
 
 ``main(argv=None) -> int``; each subcommand (one module each) parses its arguments and calls the
 library. Exit codes (mapped from the error kinds in :mod:`._common`): 0 success, 2 bad input or
@@ -17,12 +17,12 @@ from typing import TextIO
 
 from .._version import __version__
 from ..errors import ClfgmrError
-from . import check, demo, evaluate, export_c, fit, plot, sign, simulate
+from . import check, demo, evaluate, export_c, fit, plot, sign, simulate, sweep
 from ._common import EXIT_INPUT, EXIT_OK, EXIT_SOLVER, Parser, error_message, exit_code
 
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER"]
 
-_COMMANDS = (fit, simulate, evaluate, check, plot, export_c, sign, demo)
+_COMMANDS = (fit, sweep, simulate, evaluate, check, plot, export_c, sign, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

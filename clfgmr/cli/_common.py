@@ -19,7 +19,7 @@ from ..vessel import LogColumns, model_columns
 
 __all__ = ["EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER", "Parser", "parents", "numbers", "interval", "log_columns",
            "optional", "exit_code", "error_message", "load", "key_from", "KEY_ENV",
-           "unit_slug", "rounded", "dumps"]
+           "unit_slug", "rounded", "dumps", "scheduler_of", "require_dask", "SCHEDULER_ENV"]
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
@@ -138,6 +138,31 @@ def load(args: argparse.Namespace) -> GuidanceModel:
     if required and key is None:
         raise UsageError(f"--require-signature needs a key: --key-file FILE or ${KEY_ENV}")
     return load_model(args.model, key=key, require_signature=required)
+
+
+#: Environment variable Dask itself reads for the scheduler's address (``tcp://HOST:PORT``).
+SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
+
+
+def scheduler_of(args: argparse.Namespace) -> str:
+    """Where a command's fits run: ``--scheduler``, else ``$DASK_SCHEDULER_ADDRESS``, else
+    ``"local"`` (a LocalCluster of one process per core)."""
+    value = getattr(args, "scheduler", None) or os.environ.get(SCHEDULER_ENV) or "local"
+    value = value.strip()
+    if value not in ("local", "serial") and "://" not in value:
+        raise UsageError(f"--scheduler: {value!r} is not 'local', 'serial' or an address such as tcp://HOST:8786")
+    return value
+
+
+def require_dask(scheduler: str, what: str) -> None:
+    """A clear error, before any work, when ``scheduler`` needs Dask and it is not installed."""
+    if scheduler == "serial":
+        return
+    import importlib.util  # standard library; only this check needs it
+
+    if importlib.util.find_spec("distributed") is None:
+        raise UsageError(f"{what} runs its fits on Dask, which is not installed: pip install 'clfgmr[sweep]' "
+                         "(or --scheduler serial to run them one after the other in this process)")
 
 
 #: Parent parsers of the shared flags (``argparse``'s ``parents=``).

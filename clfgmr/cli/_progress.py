@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from ..fit import FitProgress
 
-__all__ = ["Reporter"]
+__all__ = ["Reporter", "dashboard_message"]
 
 _FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]"
 
@@ -109,3 +109,13 @@ class Reporter:
             if clock is not None:
                 clock.join()
             bar.close()
+
+
+def dashboard_message(client: Any) -> str:
+    """The line that tells where a Dask client's dashboard is (or why there is none)."""
+    import importlib.util  # standard library; only this message needs it
+
+    where = getattr(getattr(client, "scheduler", None), "address", None) or "?"
+    if importlib.util.find_spec("bokeh") is None:
+        return f"clfgmr: fits run on Dask (scheduler {where}; pip install bokeh for its dashboard)"
+    return f"clfgmr: fits run on Dask (scheduler {where}); dashboard: {client.dashboard_link}"

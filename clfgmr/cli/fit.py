@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -19,27 +20,49 @@ from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
 from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, missed_arrivals, read_log
 from ..vessel.defaults import GUIDANCE_DEFAULTS, OFF
-from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, numbers, optional, parents
-from ._progress import Reporter
+from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, numbers, optional, parents, require_dask, scheduler_of
+from ._progress import Reporter, dashboard_message
 
-__all__ = ["add", "run", "fit_and_save", "summary", "print_summary"]
+__all__ = ["add", "run", "fit_and_save", "summary", "print_summary", "add_common_arguments", "fit_options_of", "prep_options_of",
+           "AutoGaussians",
+           "AUTO_GAUSSIANS"]
+
+#: The choices of K that ``--gaussians auto`` validates (the paper's 5 in 2-D and 12 in 3-D among them).
+AUTO_GAUSSIANS = (3, 5, 8, 12)
 
 
 def add(sub: Any) -> None:
-    fit_defaults, prep_defaults = FitOptions(), PrepOptions()
+    fit_defaults = FitOptions()
     p = sub.add_parser("fit", help="fit a model to recorded demonstrations (CSV)",
                        parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
     p.add_argument("demos", nargs="+", help="CSV log file(s): demo,t,lat,lon[,heading_deg] or x,y instead of lat,lon")
     p.add_argument("-o", "--output", default=None, help="model file to write (default: LOG.model.json beside the first log)")
     p.add_argument("--key-file", metavar="FILE", default=None,
                    help=f"sign the model file with this secret key (HMAC-SHA256; default: ${KEY_ENV} if set)")
-    p.add_argument("--state", choices=STATE_KINDS, default="xy",
-                   help="xy: east/north; xyh: + heading; polar: distance + heading (default: xy)")
-    p.add_argument("--gaussians", type=int, default=None, metavar="K",
-                   help=f"number of Gaussians (default: {fit_defaults.n_gaussians})")
+    p.add_argument("--gaussians", type=_gaussians, default=None, metavar="K|auto",
+                   help=f"number of Gaussians (default: {fit_defaults.n_gaussians}); auto: choose among "
+                        f"{', '.join(map(str, AUTO_GAUSSIANS))} by leave-one-demo-out validation (clfgmr sweep's rule, on Dask)")
+    p.add_argument("--scheduler", default=None, metavar="local|serial|tcp://HOST:PORT",
+                   help="where --gaussians auto runs its fits (default: $DASK_SCHEDULER_ADDRESS, else a local cluster "
+                        "of one process per core)")
     p.add_argument("--asym", type=int, default=None, metavar="L",
                    help=f"asymmetric terms of the Lyapunov function (default: {fit_defaults.n_asym})")
     p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {fit_defaults.rho0:g})")
+    p.add_argument("--gmm-init", type=int, default=None, metavar="N",
+                   help="EM runs of the GMM warm start, the most likely kept (default: 1; the best N is data-dependent: "
+                        "compare with clfgmr sweep --gmm-init 1,10)")
+    p.add_argument("--strict", action="store_true",
+                   help="fail (exit 3, nothing written) if a rollout from a demo's start misses the berth by more than 5 m")
+    add_common_arguments(p)
+    p.set_defaults(run=run)
+
+
+def add_common_arguments(p: Any) -> None:
+    """The flags ``fit`` and ``sweep`` share: the state, the guidance terms, the seed and the
+    iteration limit, the weights, the target and the preprocessing."""
+    fit_defaults, prep_defaults = FitOptions(), PrepOptions()
+    p.add_argument("--state", choices=STATE_KINDS, default="xy",
+                   help="xy: east/north; xyh: + heading; polar: distance + heading (default: xy)")
     g = GUIDANCE_DEFAULTS
     p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                    help="make the learned field rest at the berth, v_gmr(0) = 0, by construction "
@@ -49,8 +72,6 @@ def add(sub: Any) -> None:
                         f"(default: {g['speed_envelope']:g})")
     p.add_argument("--decay", default=None, metavar="auto|RATE|off",
                    help=f"require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: {g['decay_rate']})")
-    p.add_argument("--strict", action="store_true",
-                   help="fail (exit 3, nothing written) if a rollout from a demo's start misses the berth by more than 5 m")
     p.add_argument("--margin", default=None, metavar="M_S|off",
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
     p.add_argument("--corridor", default=None, metavar="METRES|off",
@@ -72,7 +93,15 @@ def add(sub: Any) -> None:
                    help=f"Savitzky-Golay smoothing window in s (default: {prep_defaults.window_s:g})")
     p.add_argument("--blend", type=float, default=None,
                    help="length in s of the end-point correction (default: 1/4 of each demo, <= 60 s)")
-    p.set_defaults(run=run)
+
+
+def _gaussians(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of Gaussians or 'auto'") from None
 
 
 def _number_or_off(text: str | None, flag: str, what: str, words: tuple[str, ...] = ()) -> float | str | None:
@@ -85,8 +114,11 @@ def _number_or_off(text: str | None, flag: str, what: str, words: tuple[str, ...
         raise UsageError(f"{flag}: {text!r} is not {what}" + "".join(f", '{w}'" for w in words) + " or 'off'") from None
 
 
-def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
-    return fit_options_for(state, n_gaussians=args.gaussians, n_asym=args.asym, rho0=args.rho0,
+def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
+    """The FitOptions of the flags (``fit``'s K, L and rho0 when given; ``sweep`` has none)."""
+    k = getattr(args, "gaussians", None)
+    return fit_options_for(state, n_gaussians=None if k == "auto" else k, n_asym=getattr(args, "asym", None),
+                           rho0=getattr(args, "rho0", None), gmm_init=getattr(args, "gmm_init", None),
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            max_iter=args.max_iter,
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
@@ -96,7 +128,7 @@ def _fit_options(args: argparse.Namespace, state: str) -> FitOptions:
                            corridor_time=args.corridor_time)
 
 
-def _prep_options(args: argparse.Namespace) -> PrepOptions:
+def prep_options_of(args: argparse.Namespace) -> PrepOptions:
     target = numbers(args.target, 2, 3, "--target LAT,LON[,HEADING]") if args.target else None
     target_xy = numbers(args.target_xy, 2, 3, "--target-xy X,Y[,HEADING]") if args.target_xy else None
     try:
@@ -132,6 +164,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "n_asym": model.n_asym,
         "rho0": model.rho0,
         "axis_weights": options.axis_weights,
+        "gmm_init": options.gmm_init,
         "rest_at_target": options.rest_at_target,
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,
@@ -164,6 +197,13 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
         hc = f" / {d['end_heading_correction_deg']:.1f} deg" if d["end_heading_correction_deg"] is not None else ""
         out.write(f"  {d['label']:<14s} {d['points']:6d} ({d['raw_points']:6d}) {d['duration_s']:8.1f} s"
                   f"   {d['end_correction_m']:6.2f} m{hc:<10s}   {d['rollout_final_distance_m']:8.2f} m from the target\n")
+    auto = s.get("gaussians_auto")
+    if auto:
+        scores = ", ".join(f"K = {k}: {_score_text(v)}" for k, v in auto["heldout_score_mean"].items())
+        out.write(f"K chosen by leave-one-demo-out validation: {auto['chosen']} (held-out mean {auto['score']}: {scores}; "
+                  f"{auto['wall_time_s']:.0f} s)\n")
+        if auto["note"]:
+            out.write(f"  {auto['note']}\n")
     out.write(f"K = {s['n_gaussians']} Gaussians, L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
@@ -186,17 +226,57 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
     out.write(f"model written to {s['model']} (sha256 {s['model_sha256'][:16]}...)\n")
 
 
+@dataclass(frozen=True)
+class AutoGaussians:
+    """``--gaussians auto``: choose K among ``choices`` by leave-one-demo-out validation
+    (:func:`clfgmr.vessel.select_log`) on ``scheduler``."""
+
+    choices: tuple[int, ...] = AUTO_GAUSSIANS
+    scheduler: Any = "local"
+
+
+def _chosen(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, auto: AutoGaussians, err: TextIO,
+            show_progress: bool, quiet: bool) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
+    reporter = Reporter(err, show_progress)
+    with reporter.steps(f"choosing K among {', '.join(map(str, auto.choices))} (fits)") as bar:
+        selection, prep = vessel.select_log(
+            log, [{"n_gaussians": k} for k in auto.choices], prep_opts, fit_opts, scheduler=auto.scheduler,
+            progress=bar, on_client=None if quiet else lambda c: err.write(dashboard_message(c) + "\n"))
+    if selection.model is None:
+        raise FitError("--gaussians auto: no choice of K could be fitted: "
+                       + "; ".join(f"K = {r['n_gaussians']}: {r['error']}" for r in selection.rows if r["error"]),
+                       "Selection_Failed")
+    row = selection.rows[selection.chosen or 0]
+    record = {"choices": list(auto.choices), "chosen": selection.model.n_gaussians, "rule": selection.rule,
+              "note": selection.note or None, "score": selection.score_name,
+              "heldout_score_mean": {str(r["n_gaussians"]): r["heldout_score_mean"] for r in selection.rows},
+              "convergence": {str(r["n_gaussians"]): r["convergence"] for r in selection.rows},
+              "chosen_heldout_score_mean": row["heldout_score_mean"], "wall_time_s": selection.wall_time_s}
+    return selection.model, prep, record
+
+
+def _score_text(v: float | None) -> str:
+    return "failed" if v is None else f"{v:.4g}"
+
+
 def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, output: Path, force: bool,
                  err: TextIO, show_progress: bool, quiet: bool,
-                 strict: bool = False, key: bytes | None = None) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
-    """Fit ``log``, check rollouts from the demo starts, save the model; returns (model,
-    prepared log, summary). Warnings (e.g. large end-point corrections, rollouts that miss the
-    berth) go into the summary and, unless ``quiet``, to ``err``: they do not stop the fit,
-    except that with ``strict`` a missed berth raises :class:`FitError` before anything is written."""
+                 strict: bool = False, key: bytes | None = None,
+                 auto: AutoGaussians | None = None) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
+    """Fit ``log`` (or, with ``auto``, choose K by validation), check rollouts from the demo
+    starts, save the model; returns (model, prepared log, summary). Warnings (e.g. large
+    end-point corrections, rollouts that miss the berth) go into the summary and, unless
+    ``quiet``, to ``err``: they do not stop the fit, except that with ``strict`` a missed berth
+    raises :class:`FitError` before anything is written."""
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught, Reporter(err, show_progress).fit() as progress:
+    chosen: dict[str, Any] | None = None
+    with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
+        if auto is not None:
+            model, prep, chosen = _chosen(log, prep_opts, fit_opts, auto, err, show_progress, quiet)
+        else:
+            with Reporter(err, show_progress).fit() as progress:
+                model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
     cert = certify(model, n_points=FIT_POINTS)  # the cheap part of `clfgmr check`, kept in the model
     model = dataclasses.replace(model, metadata={**dict(model.metadata), "certificate": cert.record()})
     # distance to the target after 2x each demo's duration, from each demo's start
@@ -207,6 +287,8 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
     save_model(model, output, force=force, key=key)
     result = summary(model, prep, fit_opts, str(output), time.perf_counter() - t0, distances)
     result["certificate"] = cert.record()
+    if chosen is not None:
+        result["gaussians_auto"] = chosen
     result["warnings"] += [str(w.message) for w in caught] + missed
     if not cert.passed:
         result["warnings"].append(f"the model's certificate failed ({', '.join(c.name for c in cert.failed)}; "
@@ -222,13 +304,18 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         args.output = str(Path(args.demos[0]).with_suffix("")) + ".model.json"
     check_writable(args.output, args.force)
     key = key_from(args)
-    prep_opts = _prep_options(args)
-    fit_opts = _fit_options(args, prep_opts.state)
+    prep_opts = prep_options_of(args)
+    fit_opts = fit_options_of(args, prep_opts.state)
     with Reporter(err, not (args.quiet or args.json)).task("reading the log"):
         log = read_log(args.demos, log_columns(args))
+    auto = AutoGaussians(scheduler=scheduler_of(args)) if args.gaussians == "auto" else None
+    if auto is None and args.scheduler is not None:
+        raise UsageError("--scheduler is for --gaussians auto (a single fit runs in this process)")
+    if auto is not None:
+        require_dask(auto.scheduler, "--gaussians auto")
     _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
                                 show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict,
-                                key=key)
+                                key=key, auto=auto)
     if args.json:
         out.write(dumps(result) + "\n")
     elif not args.quiet:

@@ -5,11 +5,22 @@ fit defaults per state (paper section 4).
 * :mod:`.geo` -- lat/lon <-> a local metric frame (UTM on ETRS89 via pyproj), headings,
 * :mod:`.prep` -- resampling, smoothing, target, end-point correction, the state layouts,
 * :mod:`.poses` -- starts and trajectories between lat/lon + true heading and model states,
-* :mod:`.defaults` -- fit defaults per state and :func:`fit_log`.
+* :mod:`.defaults` -- fit defaults per state, :func:`fit_log` and :func:`select_log`.
 """
 
 from ..state import STATE_KINDS
-from .defaults import ARRIVAL_TOLERANCE_M, GUIDANCE_DEFAULTS, OFF, STATE_DEFAULTS, fit_log, fit_options_for, missed_arrivals, model_columns
+from .defaults import (
+    ARRIVAL_TOLERANCE_M,
+    GUIDANCE_DEFAULTS,
+    OFF,
+    STATE_DEFAULTS,
+    attach_log,
+    fit_log,
+    fit_options_for,
+    missed_arrivals,
+    model_columns,
+    select_log,
+)
 from .geo import GeoError, LocalFrame, utm_crs_for
 from .log import MIN_LOG_SAMPLES, LogColumns, LogLimits, LogTrack, VesselLog, read_log
 from .poses import local_frame, needs_heading, start_state, trajectory_table
@@ -24,6 +35,8 @@ __all__ = [
     "ARRIVAL_TOLERANCE_M",
     "missed_arrivals",
     "fit_log",
+    "attach_log",
+    "select_log",
     "fit_options_for",
     "GeoError",
     "LocalFrame",

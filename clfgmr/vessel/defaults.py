@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from ..errors import InputFileError, UsageError
 from ..fit import FitOptions, FitProgress, fit
 from ..model import GuidanceModel
+from ..selection import Selection, select
 from ..state import STATE_KINDS, StateSpace
 from .log import LogColumns, VesselLog
 from .prep import PreparedLog, PrepOptions, prepare_log
 
-__all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log", "model_columns",
+__all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", "fit_options_for", "fit_log", "attach_log", "select_log",
+           "model_columns",
            "speed_groups", "missed_arrivals"]
 
 #: A rollout from a demo's start "arrives" when it ends this close to the berth (metres).
@@ -108,8 +110,34 @@ def fit_log(log: VesselLog, prep_options: PrepOptions | None = None, fit_options
     prep = prepare_log(log, prep_options)
     opts = fit_options if fit_options is not None else fit_options_for(prep.state.kind or "xy")
     model = fit(prep.demos, opts, progress=progress)
+    return attach_log(model, prep, log), prep
+
+
+def attach_log(model: GuidanceModel, prep: PreparedLog, log: VesselLog) -> GuidanceModel:
+    """``model`` (fitted on ``prep.demos``) with the log's state description, preprocessing,
+    source files (with their sha256) and column mapping."""
     meta = {**dict(model.metadata), **prep.provenance(log.sources), "columns": dataclasses.asdict(log.columns)}
-    return dataclasses.replace(model, metadata=meta, state=prep.state), prep
+    return dataclasses.replace(model, metadata=meta, state=prep.state)
+
+
+def select_log(log: VesselLog, configs: Sequence[Mapping[str, Any]], prep_options: PrepOptions | None = None,
+               fit_options: FitOptions | None = None, **kwargs: Any) -> tuple[Selection, PreparedLog]:
+    """Prepare ``log`` and choose among ``configs`` (FitOptions overrides of ``fit_options``,
+    default :func:`fit_options_for` the state) by :func:`clfgmr.selection.select` (keyword
+    arguments go there; the arrival tolerance defaults to :data:`ARRIVAL_TOLERANCE_M`). The
+    chosen model, if any, carries the log's description as :func:`fit_log`'s does, and the
+    selection under ``metadata["selection"]``."""
+    prep = prepare_log(log, prep_options)
+    opts = fit_options if fit_options is not None else fit_options_for(prep.state.kind or "xy")
+    kwargs.setdefault("tolerance", ARRIVAL_TOLERANCE_M)
+    selection = select(prep.demos, configs, opts, state=prep.state, **kwargs)
+    if selection.model is not None and selection.chosen is not None:
+        model = attach_log(selection.model, prep, log)
+        record = {"rule": selection.rule, "note": selection.note or None, "chosen": selection.chosen_config,
+                  "configurations": len(selection.configs), "score": selection.score_name,
+                  "heldout_score_mean": selection.rows[selection.chosen]["heldout_score_mean"]}
+        selection.model = dataclasses.replace(model, metadata={**dict(model.metadata), "selection": record})
+    return selection, prep
 
 
 def model_columns(model: GuidanceModel) -> LogColumns | None:
