@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import warnings
 
@@ -334,3 +335,31 @@ def test_the_same_fit_on_any_number_of_blas_threads(small_log, tmp_path):
                              capture_output=True, text=True, env=env, check=True).stdout
         hashes.append(json.loads(out)["model_sha256"])
     assert hashes[0] == hashes[1]
+
+
+@pytest.mark.filterwarnings("ignore::clfgmr.FitWarning")  # short fits on purpose
+def test_several_warm_starts_finish_the_one_that_reproduces_best(caplog):
+    """warm_starts=3 runs seeds s, s+1, s+2 through the pre-fit and the subsampled stage, then
+    finishes the one whose closed loop reproduces the demos best: the result is bit for bit the
+    single fit from that seed, and that seed's reproduction error was the lowest logged (tried from
+    several s until a seed other than s wins, so that the choice itself is exercised)."""
+    import re
+
+    demos = toy.planted_demos(n_samples=400)
+    opts = quick_options(n_gaussians=4, max_iter=60, subsample_size=150)
+    kept_other = False
+    for base in range(4):
+        singles = [fit(demos, dataclasses.replace(opts, random_state=base + i)) for i in range(3)]
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="clfgmr.fit"):
+            several = fit(demos, dataclasses.replace(opts, random_state=base, warm_starts=3))
+        line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("warm starts:"))
+        errors = [float(e) for e in re.findall(r"[-+0-9.e]+(?=[,\]])", line.split("kept")[0])]
+        kept = int(line.rsplit(" ", 1)[1])
+        assert len(errors) == 3 and kept == int(np.argmin(errors))
+        np.testing.assert_array_equal(several.gmm.means, singles[kept].gmm.means)
+        np.testing.assert_array_equal(several.p0, singles[kept].p0)
+        if kept != 0:
+            kept_other = True
+            break
+    assert kept_other, "the first warm start won every time: the choice was never exercised"

@@ -81,6 +81,9 @@ def add_common_arguments(p: Any) -> None:
                    help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
     p.add_argument("--seed", type=int, default=None,
                    help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
+    p.add_argument("--warm-starts", type=int, default=None, metavar="N",
+                   help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
+                        f"reproduces the demos best (default: {FitOptions().warm_starts})")
     p.add_argument("--max-iter", type=int, default=None,
                    help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -119,6 +122,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
     k = getattr(args, "gaussians", None)
     return fit_options_for(state, n_gaussians=None if k == "auto" else k, n_asym=getattr(args, "asym", None),
                            rho0=getattr(args, "rho0", None), gmm_init=getattr(args, "gmm_init", None),
+                           warm_starts=args.warm_starts,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            max_iter=args.max_iter,
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
@@ -165,6 +169,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "rho0": model.rho0,
         "axis_weights": options.axis_weights,
         "gmm_init": options.gmm_init,
+        "warm_starts": options.warm_starts,
         "rest_at_target": options.rest_at_target,
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,

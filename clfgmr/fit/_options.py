@@ -26,6 +26,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "n_gaussians": (Interval(int, 1, None),),
     "n_asym": (Interval(int, 0, None),),
     "gmm_init": (Interval(int, 1, 100),),
+    "warm_starts": (Interval(int, 1, 20),),
     "max_iter": (Interval(int, 1, None),),
     "stall_iter": (Interval(int, 1, None),),
     "subsample": (Interval(int, 1, None), None),
@@ -151,6 +152,11 @@ class FitOptions:
     gmm_init : int
         EM runs of the GMM warm start (from as many k-means initialisations); the one of highest
         likelihood is kept (default 1, the paper's warm start).
+    warm_starts : int
+        Fit from this many GMM warm starts (seeds ``random_state``, ``random_state + 1``, ...)
+        through the CLF pre-fit and the subsampled joint stage, and finish on all data from the
+        one whose closed loop reproduces the demonstrations best (mean squared distance of RK4
+        rollouts from each demo's start, internal units). Default 1: one warm start.
     ipopt_options : mapping
         Extra Ipopt options (names without the ``ipopt.`` prefix). Unknown names are rejected.
     """
@@ -184,6 +190,7 @@ class FitOptions:
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     gmm_init: int = 1
+    warm_starts: int = 1
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 import warnings
 from collections.abc import Callable
@@ -15,7 +16,7 @@ from threadpoolctl import threadpool_limits  # a dependency of scikit-learn
 from .._typing import FloatArray
 from ..demos import Demonstrations
 from ..errors import FitError, FitWarning, UsageError
-from ..gmr import RegressionGMM
+from ..gmr import GMMParameters, RegressionGMM, fit_gmm
 from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _nlp
 from ._corridor import corridor_samples
@@ -106,15 +107,6 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         margin = DisturbanceMargin(comps, options.disturbance_margin, options.margin_radius)
     settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
-    warm_reg = warm.gmm.to_regression()
-    j_em = None
-    if options.refit_experts:
-        j_em = float(objective(initial_theta(layout, warm_reg))[1])
-        warm_reg = refit_experts(warm_reg, xs, vs)
-    theta = initial_theta(layout, warm_reg)
-    j_warm, j_gmr = (float(v) for v in objective(theta))
-    logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
-
     datasets = [(xs, vs)]
     step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / options.subsample_size))
     if step > 1:
@@ -123,31 +115,64 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         if extra is not None:  # the same share of corrective samples as in the full data
             xsub, vsub = np.vstack([xsub, extra[0][::step]]), np.vstack([vsub, extra[1][::step]])
         datasets.insert(0, (xsub, vsub))
-
-    records: list[StageResult] = []
-    if options.clf_prefit and layout.size > layout.gmr_size:
-        xd, vd = datasets[0]
-        stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size)
-        record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
-                                        progress)
-        records.append(record)
-        theta = np.r_[theta[: layout.gmr_size], clf_part]
-    # the equalities (priors, trace(P0) = d) hold exactly from here on; with rest_at_target the
-    # offsets are their projected values (the field is the same: the parametrisation is idempotent)
-    theta = _nlp.project(layout, theta)
-    j_prefit = float(objective(theta)[0])
-
     windows = None
     if options.rollout_weight is not None:
         za, zb, tw = rollout_windows(demos, options.rollout_window, warm.scaling)
         windows = _nlp.Windows(za, zb, tw, float(options.rollout_weight), options.rollout_substeps)
-    for i, (xd, vd) in enumerate(datasets):
+
+    def joint(i: int, theta: FloatArray) -> tuple[StageResult, FloatArray]:
+        xd, vd = datasets[i]
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
         stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows)
-        record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
-                                     progress)
-        records.append(record)
+        record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start, progress)
+        return record, _nlp.project(layout, theta)
+
+    def begin(gmm: GMMParameters) -> _Candidate:
+        """Experts, the CLF pre-fit and (with several warm starts) the subsampled joint stage."""
+        warm_reg = gmm.to_regression()
+        j_em = None
+        if options.refit_experts:
+            j_em = float(objective(initial_theta(layout, warm_reg))[1])
+            warm_reg = refit_experts(warm_reg, xs, vs)
+        theta = initial_theta(layout, warm_reg)
+        j_warm, j_gmr = (float(v) for v in objective(theta))
+        logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
+        records: list[StageResult] = []
+        if options.clf_prefit and layout.size > layout.gmr_size:
+            xd, vd = datasets[0]
+            stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size)
+            record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
+                                            progress)
+            records.append(record)
+            theta = np.r_[theta[: layout.gmr_size], clf_part]
+        # the equalities (priors, trace(P0) = d) hold exactly from here on; with rest_at_target the
+        # offsets are their projected values (the field is the same: the parametrisation is idempotent)
         theta = _nlp.project(layout, theta)
+        j_prefit = float(objective(theta)[0])
+        done = 0
+        if options.warm_starts > 1 and len(datasets) > 1:
+            record, theta = joint(0, theta)
+            records.append(record)
+            done = 1
+        return _Candidate(gmm, warm_reg, theta, records, j_warm, j_gmr, j_prefit, done)
+
+    if options.warm_starts == 1:
+        best = begin(warm.gmm)
+    else:  # several warm starts, each through the cheap stages; the closed loop that reproduces best goes on
+        candidates = [begin(warm.gmm)] + [begin(fit_gmm(warm.x, warm.v, options.n_gaussians, seed, options.gmm_init))
+                                          for seed in _seeds(options.random_state, options.warm_starts - 1)]
+        for c in candidates:
+            c.score = _reproduction_error(_model(layout, c.theta, warm, c.warm_reg, options, None, decay_rate,
+                                                 envelope, margin), demos)
+        kept = int(np.argmin([c.score for c in candidates]))  # the first of equal ones
+        best = candidates[kept]
+        logger.info("warm starts: reproduction errors %s, kept %d", [c.score for c in candidates], kept)
+        warm = WarmStart(warm.scaling, warm.x, warm.v, best.gmm)
+    warm_reg, theta, records = best.warm_reg, best.theta, best.records
+    j_warm, j_gmr, j_prefit = best.j_warm, best.j_gmr, best.j_prefit
+    for i in range(best.stages_done, len(datasets)):
+        record, theta = joint(i, theta)
+        records.append(record)
 
     j_final = float(objective(theta)[0])
     status = records[-1].status
@@ -183,6 +208,40 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
 
 
+@dataclasses.dataclass(eq=False)
+class _Candidate:
+    """One warm start after the cheap stages."""
+
+    gmm: GMMParameters
+    warm_reg: RegressionGMM
+    theta: FloatArray
+    records: list[StageResult]
+    j_warm: float
+    j_gmr: float
+    j_prefit: float
+    stages_done: int
+    score: float = math.inf
+
+
+def _seeds(seed: int | None, n: int) -> list[int]:
+    """The seeds of the extra warm starts: ``seed + 1, ..., seed + n`` (a random draw without a seed)."""
+    base = int(np.random.default_rng().integers(0, 2**31 - n)) if seed is None else seed
+    return [base + i for i in range(1, n + 1)]
+
+
+def _reproduction_error(model: GuidanceModel, demos: Demonstrations) -> float:
+    """Mean squared distance (internal units) between each demonstration and the closed loop's
+    RK4 rollout from its start at its dt, sample by sample: a trajectory criterion."""
+    scale = np.asarray(model.scaling.position_scale, dtype=float)
+    errors = []
+    with np.errstate(all="ignore"):
+        for p, t in zip(demos.positions, demos.times):
+            path = model.rollout(p[0], float(t[1] - t[0]), len(p) - 1)
+            e = float(np.mean(np.sum(((path - p) / scale) ** 2, axis=1)))
+            errors.append(e if math.isfinite(e) else math.inf)
+    return float(np.mean(errors))
+
+
 def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[float | None, SpeedEnvelope | None]:
     """The decay rate (1/s) and the speed envelope (physical) that ``options`` ask for."""
     decay: float | None = None
@@ -202,7 +261,7 @@ def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[floa
 
 
 def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
-           result: FitResult, decay_rate: float | None, envelope: SpeedEnvelope | None,
+           result: FitResult | None, decay_rate: float | None, envelope: SpeedEnvelope | None,
            margin: DisturbanceMargin | None) -> GuidanceModel:
     """The model of the decision vector ``theta`` (internal units); the conditional covariances,
     which the field does not depend on, are the warm start's."""
