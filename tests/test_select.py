@@ -19,7 +19,7 @@ import clfgmr
 from clfgmr import FitOptions
 from clfgmr.cli.sweep import parse_floats, parse_ints
 from clfgmr.errors import UsageError
-from clfgmr.selection import TIE_TOLERANCE, _choose, grid, n_parameters, select
+from clfgmr.selection import TIE_TOLERANCE, choose, grid, n_parameters, select
 from problems.toy import planted_demos, random_model
 
 from helpers import run_cli, strict_json
@@ -65,14 +65,14 @@ def _row(score, conv, n, error=None):
 def test_the_rule_on_planted_tables():
     # the lowest score among those that converge from every start; a failing row never wins
     rows = [_row(10.0, 1.0, 50), _row(5.0, 0.99, 40), _row(8.0, 1.0, 90), _row(1.0, 1.0, 10, "boom")]
-    assert _choose(rows) == (2, "")
+    assert choose(rows) == (2, "")
     # within the tie tolerance, the smaller model
     rows = [_row(10.0, 1.0, 90), _row(10.0 * (1 + TIE_TOLERANCE / 2), 1.0, 30), _row(10.0 * (1 + 2 * TIE_TOLERANCE), 1.0, 5)]
-    assert _choose(rows)[0] == 1
+    assert choose(rows)[0] == 1
     # none converges everywhere: the best fraction first, and the note says so
-    chosen, note = _choose([_row(1.0, 0.5, 10), _row(9.0, 0.9, 10)])
+    chosen, note = choose([_row(1.0, 0.5, 10), _row(9.0, 0.9, 10)])
     assert chosen == 1 and "No configuration converges from every random start" in note
-    assert _choose([_row(None, None, 10, "x")])[0] is None
+    assert choose([_row(None, None, 10, "x")])[0] is None
 
 
 @pytest.fixture(scope="module")
