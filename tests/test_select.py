@@ -225,3 +225,27 @@ def test_the_scheduler_comes_from_the_flag_then_the_environment(monkeypatch):
     assert scheduler_of(argparse.Namespace(scheduler="serial")) == "serial"
     with pytest.raises(UsageError, match="--scheduler"):
         scheduler_of(argparse.Namespace(scheduler="10.0.0.1"))
+
+
+def test_the_sweep_figure_draws_each_row_where_it_belongs():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from clfgmr.plot import sweep_figure
+    from clfgmr.selection import Selection
+
+    def row(k, l, mean, conv):
+        return {"n_gaussians": k, "n_asym": l, "rho0": 0.1, "heldout_score_mean": mean,
+                "heldout_score_min": mean / 2, "heldout_score_max": mean * 2, "convergence": conv}
+
+    rows = [row(3, 0, 30.0, 1.0), row(5, 0, 20.0, 0.9), row(3, 1, 40.0, 1.0), row(5, 1, 10.0, 1.0)]
+    fig = sweep_figure(Selection([{}] * 4, rows, 3, None), unit="m²")
+    ax = fig.axes[0]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    star = lines["chosen"]
+    assert (list(star.get_xdata()), list(star.get_ydata())) == ([5], [10.0])
+    hollow = [ln for ln in ax.get_lines() if ln.get_markerfacecolor() == "white" and len(ln.get_xdata())]
+    points = sorted((float(x), float(y)) for ln in hollow for x, y in zip(ln.get_xdata(), ln.get_ydata()))
+    assert points == [(5.0, 20.0)]  # the one configuration that leaves a random start out
+    assert {t.get_text() for t in ax.get_legend().get_texts()} >= {"L = 0, rho0 = 0.1", "L = 1, rho0 = 0.1", "chosen"}
+    assert "held-out SEA [m²]" in ax.get_ylabel() and list(ax.get_xticks()) == [3, 5]

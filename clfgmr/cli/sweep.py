@@ -85,7 +85,7 @@ def _units(state_units: str) -> str:
 
 
 def summary(selection: Selection, directory: Path, written: dict[str, str], scheduler: str) -> dict[str, Any]:
-    rows = [{k: v for k, v in r.items()} for r in selection.rows]
+    rows = [dict(r) for r in selection.rows]
     return {"directory": str(directory), "scheduler": scheduler, "rule": selection.rule,
             "note": selection.note or None, "score": selection.score_name, "score_unit": "m2" if selection.score_name == "SEA" else "m",
             "chosen": selection.chosen_config, "configurations": rows,
@@ -129,7 +129,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
             log, configs, prep_opts, base, scheduler=scheduler, n_workers=args.workers,
             cache_dir=directory / "cache", n_starts=args.starts, progress=bar,
             on_client=None if args.quiet or args.json else lambda c: err.write(dashboard_message(c) + "\n"))
-    unit = (prep.state.units or ("m",))[0] if prep.state.units else "m"
+    unit = prep.state.units[0] if prep.state.units else "m"
     written = {k: str(v) for k, v in write_outputs(selection, directory, force=args.force, units=_units(unit)).items()}
     fig = sweep_figure(selection, unit=f"{unit}²" if selection.score_name == "SEA" else unit)
     written["figure"] = str(save_figure(fig, directory / "sweep.png", force=args.force))
