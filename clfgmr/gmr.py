@@ -29,6 +29,7 @@ so the same expression serves one point (code generation) and all data at once (
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -147,7 +148,8 @@ class RegressionGMM:
         return GMMParameters(priors / priors.sum(), means, covs)
 
 
-def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int | None, n_init: int = 1) -> GMMParameters:
+def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int | None, n_init: int = 1,
+            init: GMMParameters | None = None) -> GMMParameters:
     """EM warm start: scikit-learn ``GaussianMixture`` (full covariances) on ``[x, v]``.
 
     Parameters
@@ -156,12 +158,23 @@ def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int |
         Positions and velocities, internal units.
     n_init : int
         EM runs from as many k-means initialisations; the one of highest likelihood is kept.
+    init : GMMParameters or None
+        Start EM from this mixture instead (``n_init`` and ``random_state`` are then unused:
+        EM from a given start is deterministic).
     """
     from sklearn.mixture import GaussianMixture  # deferred: scikit-learn takes ~1 s to import
 
     data = np.hstack([x, v])
     if data.shape[0] < n_components:
         raise ValueError(f"{data.shape[0]} samples cannot support {n_components} Gaussians")
+    start: dict[str, Any] = {}
+    if init is not None:
+        if init.priors.size != n_components or init.means.shape[1] != data.shape[1]:
+            raise ValueError(f"the initial mixture has {init.priors.size} components of dimension "
+                             f"{init.means.shape[1]}; expected {n_components} of {data.shape[1]}")
+        start = {"weights_init": init.priors, "means_init": init.means,
+                 "precisions_init": np.array([np.linalg.inv(c) for c in init.covariances])}
+        n_init = 1
     gmm = GaussianMixture(
         n_components=n_components,
         covariance_type="full",
@@ -169,6 +182,7 @@ def fit_gmm(x: FloatArray, v: FloatArray, n_components: int, random_state: int |
         reg_covar=1e-6,
         n_init=n_init,
         max_iter=500,
+        **start,
     )
     gmm.fit(data)
     priors = gmm.weights_ / gmm.weights_.sum()

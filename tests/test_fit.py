@@ -363,3 +363,66 @@ def test_several_warm_starts_finish_the_one_that_reproduces_best(caplog):
             kept_other = True
             break
     assert kept_other, "the first warm start won every time: the choice was never exercised"
+
+
+def _straight_demos(n=101, accelerate=False):
+    """Two demos along the x axis from 10 (and 12) to 0; with ``accelerate`` the speed grows as
+    the boat nears the target (equal path pieces then last unequal times)."""
+    pos, vel, times = [], [], []
+    for start in (10.0, 12.0):
+        t = np.linspace(0.0, 10.0, n)
+        s = (t / 10.0) ** 2 if accelerate else t / 10.0
+        x = start * (1.0 - s)
+        v = np.gradient(x, t)
+        pos.append(np.c_[x, 0.2 * x + 0.01 * np.sin(t)])
+        vel.append(np.c_[v, 0.2 * v + 0.01 * np.cos(t)])
+        times.append(t)
+    return Demonstrations(pos, vel, times)
+
+
+@pytest.mark.parametrize("by", ["phase", "time"])
+def test_phase_mixture_is_the_statistics_of_equal_pieces(by):
+    from clfgmr.demos import Scaling
+    from clfgmr.fit import phase_mixture
+
+    demos = _straight_demos(accelerate=True)
+    scaling = Scaling.from_data(*demos.stacked())
+    k = 4
+    mix = phase_mixture(demos, scaling, k, by=by)
+    # the pieces by hand: equal shares of the path length (|dx| summed) or of the duration
+    pooled = [[] for _ in range(k)]
+    for p, v, t in zip(demos.positions, demos.velocities, demos.times):
+        z = np.hstack([p / scaling.position_scale, v / scaling.velocity_scale])
+        if by == "phase":
+            s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(z[:, :2], axis=0), axis=1))]
+        else:
+            s = t - t[0]
+        for i, si in enumerate(s / s[-1]):
+            pooled[min(int(si * k), k - 1)].append(z[i])
+    for i in range(k):
+        zi = np.array(pooled[i])
+        np.testing.assert_allclose(mix.means[i], zi.mean(axis=0), atol=1e-12)
+        assert mix.priors[i] == pytest.approx(len(zi) / demos.n_samples)
+        np.testing.assert_allclose(mix.covariances[i], np.cov(zi.T), rtol=1e-2, atol=1e-2 * np.var(zi))
+    # accelerating demos: equal path pieces hold unequal numbers of samples, equal-time pieces equal ones
+    counts = mix.priors * demos.n_samples
+    if by == "time":
+        assert counts.max() - counts.min() <= 2 * len(demos.positions)
+    else:
+        assert counts[0] > 1.5 * counts[-1]  # slow at first: the first path piece takes longest
+
+
+def test_phase_seeding_makes_the_fit_independent_of_the_seed():
+    demos = toy.planted_demos()
+    x = random_box(demos, 40)
+    fits = {(seeding, seed): fit(demos, quick_options(n_gaussians=3, gmm_seeding=seeding, random_state=seed,
+                                                      max_iter=40)).velocity(x)
+            for seeding in ("kmeans", "phase") for seed in (0, 1)}
+    np.testing.assert_array_equal(fits["phase", 0], fits["phase", 1])
+    assert np.abs(fits["kmeans", 0] - fits["kmeans", 1]).max() > 0.1  # the check can fail: k-means draws at random
+
+
+def test_gmm_seeding_is_validated_and_recorded():
+    with pytest.raises(ValueError, match="gmm_seeding"):
+        FitOptions(gmm_seeding="random")
+    assert FitOptions(gmm_seeding="phase").provenance()["gmm_seeding"] == "phase"

@@ -86,3 +86,19 @@ def test_gmm_parameters_validation():
         GMMParameters(good.priors, good.means, bad)
     with pytest.raises(ValueError, match="shape"):
         GMMParameters(good.priors, good.means[:, :1], good.covariances)
+
+
+def test_fit_gmm_starts_em_from_a_given_mixture():
+    """EM from a given start: deterministic (the seed is unused) and refused when its shape does
+    not match the data."""
+    rng = np.random.default_rng(0)
+    x = np.r_[rng.normal(-2.0, 0.3, (200, 1)), rng.normal(2.0, 0.3, (200, 1))]
+    v = -x + rng.normal(0, 0.05, x.shape)
+    start = GMMParameters(np.array([0.5, 0.5]), np.array([[-1.0, 1.0], [1.0, -1.0]]),
+                          np.array([np.eye(2), np.eye(2)]))
+    a = fit_gmm(x, v, 2, 0, init=start)
+    b = fit_gmm(x, v, 2, 123, n_init=5, init=start)
+    np.testing.assert_array_equal(a.means, b.means)
+    np.testing.assert_allclose(a.means[:, 0], [-2.0, 2.0], atol=0.1)  # EM kept the start's order
+    with pytest.raises(ValueError, match="initial mixture"):
+        fit_gmm(x, v, 3, 0, init=start)

@@ -14,7 +14,7 @@ from .. import vessel
 from .._files import check_writable
 from ..certify import FIT_POINTS, certify
 from ..errors import FitError, UsageError
-from ..fit import FitOptions
+from ..fit import GMM_SEEDINGS, FitOptions
 from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
@@ -81,6 +81,9 @@ def add_common_arguments(p: Any) -> None:
                    help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
     p.add_argument("--seed", type=int, default=None,
                    help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
+    p.add_argument("--gmm-seeding", choices=GMM_SEEDINGS, default=None,
+                   help="where EM starts: kmeans (random, --seed), or pieces of equal path length (phase) or "
+                        f"duration (time) along the demos, deterministic (default: {g.get('gmm_seeding', fit_defaults.gmm_seeding)})")
     p.add_argument("--warm-starts", type=int, default=None, metavar="N",
                    help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
                         f"reproduces the demos best (default: {FitOptions().warm_starts})")
@@ -122,7 +125,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
     k = getattr(args, "gaussians", None)
     return fit_options_for(state, n_gaussians=None if k == "auto" else k, n_asym=getattr(args, "asym", None),
                            rho0=getattr(args, "rho0", None), gmm_init=getattr(args, "gmm_init", None),
-                           warm_starts=args.warm_starts,
+                           warm_starts=args.warm_starts, gmm_seeding=args.gmm_seeding,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            max_iter=args.max_iter,
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
@@ -170,6 +173,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "axis_weights": options.axis_weights,
         "gmm_init": options.gmm_init,
         "warm_starts": options.warm_starts,
+        "gmm_seeding": options.gmm_seeding,
         "rest_at_target": options.rest_at_target,
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,

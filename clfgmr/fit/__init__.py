@@ -8,7 +8,8 @@ simplex, means, precisions, regression gains) and the Lyapunov function (``P_0``
 Procedure (:func:`fit`)
 -----------------------
 1. Scale the data (:class:`clfgmr.demos.Scaling`).
-2. Warm start (:mod:`._warm_start`): scikit-learn GMM on ``[x, v]``, then least-squares experts
+2. Warm start (:mod:`._warm_start`): scikit-learn GMM on ``[x, v]`` (EM from k-means, or from
+   :func:`phase_mixture`, pieces along the demos: ``gmm_seeding``), then least-squares experts
    ``(A_k, c_k)`` for its gating (``refit_experts``); ``P_l = I``, ``mu_l = 0`` (the paper's start).
 3. CLF pre-fit (``clf_prefit=True``, default): Ipopt over the Lyapunov parameters alone with the
    GMR fixed, so that the correction starts where it is needed instead of fighting the demos.
@@ -28,8 +29,9 @@ from ..errors import FitError, FitWarning
 from ..model import FitResult, StageResult
 from ._layout import Layout
 from ._nlp import objective_function
-from ._options import FitOptions, FitProgress
+from ._options import GMM_SEEDINGS, FitOptions, FitProgress
 from ._procedure import fit
+from ._warm_start import phase_mixture
 
 __all__ = [
     "fit",
@@ -41,4 +43,6 @@ __all__ = [
     "FitWarning",
     "Layout",
     "objective_function",
+    "phase_mixture",
+    "GMM_SEEDINGS",
 ]

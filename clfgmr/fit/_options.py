@@ -18,6 +18,8 @@ HessianMode = Literal["gauss-newton", "exact", "limited-memory"]
 HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory")
 #: Named loss weightings (a sequence of positive numbers is accepted too).
 AXIS_WEIGHTS: tuple[str, ...] = ("uniform", "balanced")
+#: Where EM starts: k-means (the paper), or pieces of equal path length / duration of the demos.
+GMM_SEEDINGS: tuple[str, ...] = ("kmeans", "phase", "time")
 
 #: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
 _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
@@ -27,6 +29,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "n_asym": (Interval(int, 0, None),),
     "gmm_init": (Interval(int, 1, 100),),
     "warm_starts": (Interval(int, 1, 20),),
+    "gmm_seeding": (Options(GMM_SEEDINGS),),
     "max_iter": (Interval(int, 1, None),),
     "stall_iter": (Interval(int, 1, None),),
     "subsample": (Interval(int, 1, None), None),
@@ -152,6 +155,12 @@ class FitOptions:
     gmm_init : int
         EM runs of the GMM warm start (from as many k-means initialisations); the one of highest
         likelihood is kept (default 1, the paper's warm start).
+    gmm_seeding : {"kmeans", "phase", "time"}
+        Where EM starts: ``"kmeans"`` (default, the paper's; ``gmm_init`` runs from as many
+        k-means initialisations of seed ``random_state``), or a deterministic mixture along the
+        demonstrations, Gaussian k over the k-th of K pieces of equal path length (``"phase"``)
+        or equal duration (``"time"``) of every demo (see :func:`clfgmr.fit.phase_mixture`):
+        then neither the seed nor ``gmm_init`` changes the result.
     warm_starts : int
         Fit from this many GMM warm starts (seeds ``random_state``, ``random_state + 1``, ...)
         through the CLF pre-fit and the subsampled joint stage, and finish on all data from the
@@ -190,6 +199,7 @@ class FitOptions:
     axis_weights: str | tuple[float, ...] = "uniform"
     random_state: int | None = 0
     gmm_init: int = 1
+    gmm_seeding: str = "kmeans"
     warm_starts: int = 1
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
 
@@ -231,6 +241,7 @@ class FitOptions:
             "n_asym": self.n_asym,
             "rho0": self.rho0,
             "random_state": self.random_state,
+            "gmm_seeding": self.gmm_seeding,
             "hessian": self.hessian,
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,

@@ -86,7 +86,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         raise UsageError(f"{demos.n_samples} samples cannot support {options.n_gaussians} Gaussians (each has "
                          f"{per_gaussian} parameters in {demos.n_dims}-D: at most {demos.n_samples // per_gaussian})")
     start = time.perf_counter()
-    warm = warm_start(demos, options.n_gaussians, options.random_state, options.gmm_init)
+    warm = warm_start(demos, options.n_gaussians, options.random_state, options.gmm_init, options.gmm_seeding)
     xs, vs = warm.x, warm.v
     extra: tuple[FloatArray, FloatArray] | None = None
     if options.corridor_offset is not None:

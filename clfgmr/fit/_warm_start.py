@@ -14,7 +14,7 @@ from ..demos import Demonstrations, Scaling
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm, responsibilities
 from ._layout import Layout
 
-__all__ = ["WarmStart", "warm_start", "refit_experts", "initial_theta"]
+__all__ = ["WarmStart", "warm_start", "phase_mixture", "refit_experts", "initial_theta"]
 
 
 @dataclass(frozen=True)
@@ -27,14 +27,60 @@ class WarmStart:
     gmm: GMMParameters
 
 
-def warm_start(demos: Demonstrations, n_gaussians: int, random_state: int | None, n_init: int = 1) -> WarmStart:
-    """Scale the data (:meth:`Scaling.from_data`) and fit the EM GMM on ``[x, v]`` (the best of
-    ``n_init`` EM runs)."""
+def warm_start(demos: Demonstrations, n_gaussians: int, random_state: int | None, n_init: int = 1,
+               seeding: str = "kmeans") -> WarmStart:
+    """Scale the data (:meth:`Scaling.from_data`) and fit the EM GMM on ``[x, v]``: from
+    ``n_init`` k-means initialisations (the most likely run is kept) or, with ``seeding`` "phase"
+    or "time", from :func:`phase_mixture`."""
     x, v = demos.stacked()
     scaling = Scaling.from_data(x, v)
     xs = x / scaling.position_scale
     vs = v / scaling.velocity_scale
-    return WarmStart(scaling, xs, vs, fit_gmm(xs, vs, n_gaussians, random_state, n_init))
+    init = None
+    if seeding != "kmeans":
+        init = phase_mixture(demos, scaling, n_gaussians, by=seeding)
+    return WarmStart(scaling, xs, vs, fit_gmm(xs, vs, n_gaussians, random_state, n_init, init=init))
+
+
+def phase_mixture(demos: Demonstrations, scaling: Scaling, n_gaussians: int, by: str = "phase") -> GMMParameters:
+    """A deterministic starting mixture along the demonstrations: each demo is cut into
+    ``n_gaussians`` pieces of equal length of its path (``by="phase"``) or of equal duration
+    (``by="time"``), and Gaussian k is the sample mean and covariance (in internal units, over
+    ``[x, v]``) of every demo's k-th piece, with a prior proportional to its samples.
+
+    This is the time-based initialisation of the LfD literature (e.g. Calinon's GMR toolbox).
+    Unlike k-means it draws nothing at random and moves continuously with the data, so the seed
+    does not matter and a small change of the data gives a nearby start. A piece's covariance gets
+    a ridge of 1e-3 of the data's own variance per component, so a straight piece is not singular."""
+    pieces: list[list[FloatArray]] = [[] for _ in range(n_gaussians)]
+    for p, v, t in zip(demos.positions, demos.velocities, demos.times):
+        ps, vs = p / scaling.position_scale, v / scaling.velocity_scale
+        if by == "phase":
+            s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ps, axis=0), axis=1))]
+        elif by == "time":
+            s = np.asarray(t, dtype=float) - float(t[0])
+        else:
+            raise ValueError(f"seeding must be 'kmeans', 'phase' or 'time', got {by!r}")
+        if s[-1] <= 0:
+            s = np.arange(ps.shape[0], dtype=float)
+        piece = np.minimum((s / s[-1] * n_gaussians).astype(int), n_gaussians - 1)
+        z = np.hstack([ps, vs])
+        for k in range(n_gaussians):
+            pieces[k].append(z[piece == k])
+    x, v = demos.stacked()
+    z_all = np.hstack([x / scaling.position_scale, v / scaling.velocity_scale])
+    ridge = 1e-3 * np.diag(np.var(z_all, axis=0) + 1e-12)
+    counts, means, covs = [], [], []
+    for k in range(n_gaussians):
+        zk = np.vstack(pieces[k])
+        if zk.shape[0] == 0:  # a demo shorter than K samples leaves a piece empty: borrow the nearest samples
+            zk = z_all[np.argsort(np.abs(np.arange(z_all.shape[0]) - (k + 0.5) * z_all.shape[0] / n_gaussians))[:2]]
+        counts.append(zk.shape[0])
+        means.append(zk.mean(axis=0))
+        centred = zk - means[-1]
+        covs.append(centred.T @ centred / max(1, zk.shape[0] - 1) + ridge)
+    priors = np.asarray(counts, dtype=float)
+    return GMMParameters(priors / priors.sum(), np.array(means), np.array(covs))
 
 
 def refit_experts(reg: RegressionGMM, xs: FloatArray, vs: FloatArray, ridge: float = 1e-8) -> RegressionGMM:
