@@ -261,6 +261,38 @@ def test_corridor_samples_sit_beside_the_path_and_point_back_to_it():
         FitOptions(corridor_offset=5.0, corridor_components=(0,))
 
 
+def test_heading_samples_turn_the_heading_and_turn_it_back():
+    """A straight xyh demonstration along -x with heading 0.3 rad: the turned samples sit at
+    heading 0.3 +- eta (tapered within 3 delta of the target, like the sideways ones), at the demo's
+    own positions, and their heading rate returns at 1/time; the fit takes them in."""
+    from clfgmr.fit._corridor import heading_samples
+
+    x = np.column_stack([np.linspace(-100.0, 0.0, 501), np.zeros(501), np.linspace(0.3, 0.0, 501)])
+    v = np.tile([2.0, 0.0, -0.006], (501, 1))
+    demos = Demonstrations.from_arrays([x], dt=0.1, velocities=[v])
+    hx, hv = heading_samples(demos, 0.4, 20.0, 2, (0, 1), 30.0)
+    assert hx.shape == hv.shape == (2 * 150, 3)
+    own = np.interp(hx[:, 0], x[:, 0], x[:, 2])
+    far = np.abs(hx[:, 0]) >= 30.0
+    np.testing.assert_allclose(np.abs(hx[far, 2] - own[far]), 0.4, atol=1e-12)
+    np.testing.assert_allclose(np.abs(hx[~far, 2] - own[~far]), 0.4 * np.abs(hx[~far, 0]) / 30.0, atol=1e-12)
+    np.testing.assert_allclose(hv[:, 2], -0.006 - (hx[:, 2] - own) / 20.0, atol=1e-12)
+    np.testing.assert_allclose(hv[:, :2], np.tile([2.0, 0.0], (300, 1)))
+    np.testing.assert_array_equal(hx[:, :2], np.repeat(hx[:150, :2][None], 2, axis=0).reshape(-1, 2))
+    with pytest.raises(ValueError, match="heading_component"):
+        FitOptions(corridor_offset=10.0, corridor_heading=0.4)
+    with pytest.raises(ValueError, match="needs corridor_offset"):
+        FitOptions(corridor_heading=0.4, heading_component=2)
+    with pytest.raises(ValueError, match="corridor_heading"):
+        FitOptions(corridor_heading=4.0)
+    with pytest.raises(ValueError, match="outside the plane"):
+        fit(demos, quick_options(n_gaussians=2, corridor_offset=10.0, corridor_heading=0.4, heading_component=1,
+                                 max_iter=5))
+    model = fit(demos, quick_options(n_gaussians=2, corridor_offset=10.0, corridor_heading=0.4, heading_component=2,
+                                     max_iter=20))
+    assert model.metadata["fit_options"]["corridor_heading"] == 0.4
+
+
 @pytest.mark.parametrize("rest", [False, True])
 def test_rollout_window_jacobian_equals_the_residual_jacobian(rest):
     """The Gauss-Newton blocks of the rollout windows (one SX window, mapped, after the samples'

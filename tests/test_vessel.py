@@ -155,3 +155,52 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     with pytest.raises(UsageError, match="--envelope: 'fast' is not a factor or 'off'"):
         fit_options_of(bad, "xy")
     assert isinstance(args, argparse.Namespace)
+
+
+def test_the_em_start_of_each_state_and_its_flags():
+    """xy: EM from equal-duration pieces (no seed); with a heading: k-means. Asking for EM runs
+    means k-means restarts; asking for both is refused."""
+    from clfgmr import UsageError
+    from clfgmr.cli import build_parser
+    from clfgmr.cli.fit import fit_options_of
+    from clfgmr.vessel import fit_options_for
+
+    assert fit_options_for("xy").gmm_seeding == "time"
+    assert fit_options_for("xyh").gmm_seeding == "kmeans" and fit_options_for("polar").gmm_seeding == "kmeans"
+    assert fit_options_for("xy", gmm_init=10).gmm_seeding == "kmeans"
+    with pytest.raises(UsageError, match="gmm_init=10 asks for EM runs"):
+        fit_options_for("xy", gmm_init=10, gmm_seeding="time")
+    parser = build_parser()
+    args = parser.parse_args(["fit", "log.csv", "-o", "m.json", "--state", "xyh", "--gmm-seeding", "phase"])
+    assert fit_options_of(args, "xyh").gmm_seeding == "phase"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["fit", "log.csv", "-o", "m.json", "--gmm-seeding", "random"])
+    turned = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--state", "xyh",
+                                               "--corridor-heading", "20"]), "xyh")
+    assert turned.corridor_heading == pytest.approx(math.radians(20)) and turned.heading_component == 2
+    assert fit_options_for("xyh").corridor_heading is None  # off by default
+    with pytest.raises(UsageError, match="not an angle in"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--corridor-heading", "200"]), "xyh")
+    with pytest.raises(UsageError, match="heading_component"):  # an xy state has no heading to turn
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--corridor-heading", "20"]), "xy")
+
+
+def test_the_default_xy_fit_does_not_depend_on_the_seed(small_log, tmp_path):
+    from clfgmr import load_model
+
+    from helpers import run_cli
+
+    paths = []
+    for seed in (0, 7):
+        paths.append(tmp_path / f"m{seed}.json")
+        code, _, err = run_cli("fit", small_log, "-o", paths[-1], "--seed", seed)
+        assert code == 0, err
+    a, b = (load_model(p) for p in paths)
+    x = np.random.default_rng(0).uniform(-300, 300, (50, 2))
+    np.testing.assert_array_equal(a.velocity(x), b.velocity(x))
+    kmeans = []
+    for seed in (0, 7):  # the check can fail: with k-means the seed changes the model
+        code, _, err = run_cli("fit", small_log, "-o", tmp_path / f"k{seed}.json", "--seed", seed, "--gmm-seeding", "kmeans")
+        assert code == 0, err
+        kmeans.append(load_model(tmp_path / f"k{seed}.json").velocity(x))
+    assert np.abs(kmeans[0] - kmeans[1]).max() > 1e-3

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -77,13 +78,18 @@ def add_common_arguments(p: Any) -> None:
     p.add_argument("--corridor", default=None, metavar="METRES|off",
                    help="corrective samples this far beside the demos, returning within --corridor-time "
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")
+    p.add_argument("--corridor-heading", default=None, metavar="DEG|off",
+                   help="with a heading state: also corrective samples turned this many degrees off the demos' "
+                        "heading, turning back within --corridor-time (default: "
+                        + (f"{math.degrees(g['corridor_heading']):g}" if g.get("corridor_heading") else "off") + ")")
     p.add_argument("--corridor-time", type=float, default=None, metavar="S",
                    help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
     p.add_argument("--seed", type=int, default=None,
-                   help=f"random seed of the GMM warm start (default: {fit_defaults.random_state})")
+                   help="random seed of the GMM warm start with --gmm-seeding kmeans, and of the extra --warm-starts "
+                        f"(default: {fit_defaults.random_state})")
     p.add_argument("--gmm-seeding", choices=GMM_SEEDINGS, default=None,
                    help="where EM starts: kmeans (random, --seed), or pieces of equal path length (phase) or "
-                        f"duration (time) along the demos, deterministic (default: {g.get('gmm_seeding', fit_defaults.gmm_seeding)})")
+                        "duration (time) along the demos, deterministic (default: time for an xy state, else kmeans)")
     p.add_argument("--warm-starts", type=int, default=None, metavar="N",
                    help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
                         f"reproduces the demos best (default: {FitOptions().warm_starts})")
@@ -132,7 +138,17 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
-                           corridor_time=args.corridor_time)
+                           corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading))
+
+
+def _degrees(text: str | None) -> float | str | None:
+    """``--corridor-heading``: degrees on the command line, radians in the options."""
+    value = _number_or_off(text, "--corridor-heading", "an angle in degrees")
+    if isinstance(value, float):
+        if not 0 < value < 180:
+            raise UsageError(f"--corridor-heading: {text!r} is not an angle in (0, 180) degrees")
+        return math.radians(value)
+    return value
 
 
 def prep_options_of(args: argparse.Namespace) -> PrepOptions:
@@ -180,6 +196,8 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "disturbance_margin_m_s": model.margin.speed if model.margin is not None else None,
         "corridor_offset_m": options.corridor_offset,
         "corridor_time_s": options.corridor_time if options.corridor_offset is not None else None,
+        "corridor_heading_deg": (math.degrees(options.corridor_heading)
+                                 if options.corridor_heading is not None and options.corridor_offset is not None else None),
         "J_gmr_alone": r.objective_gmr,
         "J_warm_start": r.objective_warm_start,
         "J_final": r.objective,
@@ -213,12 +231,15 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
                   f"{auto['wall_time_s']:.0f} s)\n")
         if auto["note"]:
             out.write(f"  {auto['note']}\n")
-    out.write(f"K = {s['n_gaussians']} Gaussians, L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
+    start = {"kmeans": "k-means", "time": "equal-duration pieces of the demos",
+             "phase": "equal-length pieces of the demos"}.get(s.get("gmm_seeding", "kmeans"), s.get("gmm_seeding"))
+    out.write(f"K = {s['n_gaussians']} Gaussians (EM from {start}), L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
               f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",
               f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else "",
               f"corrective samples {s['corridor_offset_m']:g} m beside the demos, back within {s['corridor_time_s']:g} s"
+              + (f" and turned {s['corridor_heading_deg']:g} deg off their heading" if s.get("corridor_heading_deg") else "")
               if s["corridor_offset_m"] else ""]
     if any(extras):
         out.write("guidance: " + ", ".join(e for e in extras if e) + "\n")

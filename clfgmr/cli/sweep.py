@@ -119,6 +119,8 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         check_writable(directory / name, args.force)
     prep_opts = prep_options_of(args)
     base = fit_options_of(args, prep_opts.state)
+    if "gmm_init" in axes and args.gmm_seeding is None:  # an EM-runs axis means k-means restarts
+        base = dataclasses.replace(base, gmm_seeding="kmeans")
     configs = grid(**axes)
     show = not (args.quiet or args.json)
     reporter = Reporter(err, show)

@@ -9,6 +9,12 @@ the demonstrated velocity plus a return toward the path at the rate ``1 / time``
     x' = x + s delta_i n,   v' = v - s delta_i n / time,   s = +-1,
     delta_i = delta min(1, |x|_p / (3 delta))      (tapered near the target, where the paths meet)
 
+With a heading component ``h`` (:func:`heading_samples`) the same anchors also get two samples
+turned by ``+-eta_i`` (radians), whose heading rate returns to the demonstrated one at the same
+rate, ``x' = x + s eta_i e_h``, ``v' = v - s eta_i e_h / time`` (``eta_i`` tapered like
+``delta_i``): a boat whose heading is off the demonstrated one is told to turn back, instead of
+leaving the field there to the GMR's extrapolation in the heading.
+
 They only add data to the least-squares fit: the convergence guarantee is structural and does
 not depend on them.
 """
@@ -20,10 +26,31 @@ import numpy as np
 from .._typing import FloatArray
 from ..demos import Demonstrations
 
-__all__ = ["corridor_samples", "ANCHORS_PER_DEMO"]
+__all__ = ["corridor_samples", "heading_samples", "ANCHORS_PER_DEMO"]
 
 #: Anchors per demonstration (each gives two samples).
 ANCHORS_PER_DEMO = 150
+
+
+def _anchors(x: FloatArray) -> FloatArray:
+    return np.unique(np.linspace(0, x.shape[0] - 1, min(ANCHORS_PER_DEMO, x.shape[0])).round().astype(int))
+
+
+def heading_samples(demos: Demonstrations, eta: float, time: float, component: int, plane: tuple[int, ...],
+                    taper: float) -> tuple[FloatArray, FloatArray]:
+    """The turned corrective samples (x, v) of the module docstring, physical units,
+    ``(2 * anchors, d)`` each: offsets ``+-eta min(1, |x|_plane / taper)`` on ``component``."""
+    xs, vs = [], []
+    for x, v in zip(demos.positions, demos.velocities):
+        idx = _anchors(x)
+        xa, va = x[idx], v[idx]
+        size = eta * np.minimum(1.0, np.linalg.norm(xa[:, list(plane)], axis=1) / taper)
+        for side in (1.0, -1.0):
+            shift = np.zeros_like(xa)
+            shift[:, component] = side * size
+            xs.append(xa + shift)
+            vs.append(va - shift / time)
+    return np.vstack(xs), np.vstack(vs)
 
 
 def corridor_samples(demos: Demonstrations, delta: float, time: float,
@@ -34,7 +61,7 @@ def corridor_samples(demos: Demonstrations, delta: float, time: float,
     i, j = components
     xs, vs = [], []
     for x, v in zip(demos.positions, demos.velocities):
-        idx = np.unique(np.linspace(0, x.shape[0] - 1, min(ANCHORS_PER_DEMO, x.shape[0])).round().astype(int))
+        idx = _anchors(x)
         xa, va = x[idx], v[idx]
         plane = va[:, [i, j]]
         speed = np.linalg.norm(plane, axis=1)

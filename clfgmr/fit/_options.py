@@ -52,6 +52,8 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "rollout_window": (Interval(float, 0, None, closed="neither"), None),
     "rollout_substeps": (Interval(int, 1, 50),),
     "corridor_time": (Interval(float, 0, None, closed="neither"),),
+    "corridor_heading": (Interval(float, 0, 3.2, closed="neither"), None),
+    "heading_component": (Interval(int, 0, None), None),
 }
 
 
@@ -132,6 +134,12 @@ class FitOptions:
         The plane of the corrective displacement (None: the first two components).
     corridor_time : float
         The return time constant of the corrective samples, seconds (default 20).
+    corridor_heading : float or None
+        With ``corridor_offset``: also add corrective samples turned by this angle (radians) to
+        either side of the demonstrated heading, whose heading rate turns back within about
+        ``corridor_time`` (on ``heading_component``). None (default): none.
+    heading_component : int or None
+        The heading component of the state (for ``corridor_heading``).
     rollout_weight : float or None
         Add short rollouts to J: from anchors along each demonstration, ``rollout_substeps``
         explicit Euler steps of the closed loop over ``rollout_window`` seconds, scored by their
@@ -193,6 +201,8 @@ class FitOptions:
     corridor_offset: float | None = None
     corridor_components: tuple[int, ...] | None = None
     corridor_time: float = 20.0
+    corridor_heading: float | None = None
+    heading_component: int | None = None
     rollout_weight: float | None = None
     rollout_window: float | None = None
     rollout_substeps: int = 4
@@ -215,6 +225,11 @@ class FitOptions:
                 raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
             object.__setattr__(self, "axis_weights", weights)
         validate_fields(self, _CONSTRAINTS)
+        if self.corridor_heading is not None and (self.corridor_offset is None or self.heading_component is None):
+            raise ValueError("corridor_heading needs corridor_offset (its taper and anchors) and heading_component")
+        if self.gmm_init > 1 and self.gmm_seeding != "kmeans":
+            raise ValueError(f"gmm_init={self.gmm_init} asks for EM runs from as many k-means starts, but gmm_seeding is "
+                             f"{self.gmm_seeding!r} (one deterministic start); use gmm_seeding='kmeans' with it")
         if self.speed_groups is not None:
             object.__setattr__(self, "speed_groups", index_groups("speed_groups", self.speed_groups))
         if self.margin_components is not None:
@@ -257,6 +272,7 @@ class FitOptions:
             "rollout_window": self.rollout_window,
             "rollout_substeps": self.rollout_substeps,
             "corridor_time": self.corridor_time,
+            "corridor_heading": self.corridor_heading,
         }
 
 

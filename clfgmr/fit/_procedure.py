@@ -19,7 +19,7 @@ from ..errors import FitError, FitWarning, UsageError
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm
 from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _nlp
-from ._corridor import corridor_samples
+from ._corridor import corridor_samples, heading_samples
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
 from ._warm_start import WarmStart, initial_theta, refit_experts, warm_start
@@ -94,6 +94,14 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         if demos.n_dims < 2 or max(comps) >= demos.n_dims:
             raise ValueError(f"corridor_components {comps!r} need a plane of the {demos.n_dims}-dimensional state")
         cx, cv = corridor_samples(demos, options.corridor_offset, options.corridor_time, comps)
+        if options.corridor_heading is not None:
+            h = options.heading_component
+            if h is None or not 0 <= h < demos.n_dims or h in comps:
+                raise ValueError(f"corridor_heading needs a heading_component outside the plane {comps!r} of the "
+                                 f"{demos.n_dims}-dimensional state, got {h!r}")
+            hx, hv = heading_samples(demos, options.corridor_heading, options.corridor_time, h, comps,
+                                     3.0 * options.corridor_offset)
+            cx, cv = np.vstack([cx, hx]), np.vstack([cv, hv])
         extra = (cx / warm.scaling.position_scale, cv / warm.scaling.velocity_scale)
         xs, vs = np.vstack([xs, extra[0]]), np.vstack([vs, extra[1]])
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target)

@@ -25,9 +25,14 @@ ARRIVAL_TOLERANCE_M = 5.0
 #: without the rest constraint for all; loss weights balanced when the state has a heading (its
 #: internal rate is ~50x the position rates on the bundled log). Measured on that log (xy, 200
 #: random starts, integrated at twice the data period): rho0 0.1 / no rest: 100 % converge, SEA
-#: 3496/2292/4035 m²; rho0 0.3 / rest: 100 %, SEA 3761/2266/4446 m².
+#: 3496/2292/4035 m²; rho0 0.3 / rest: 100 %, SEA 3761/2266/4446 m². An ``xy`` state's EM starts
+#: from equal-duration pieces of the demos (``gmm_seeding="time"``, deterministic: no seed): on
+#: both port scenes it met item 4 of the port benchmark besides 1-3 and 6 (k-means: 1-3 and 6, and
+#: 1-2 on the held-out scene) and kept 1-4 under the data perturbations; on LASA mean SEA 430
+#: against 482 mm². With a heading it lost the held-out scene (0 % of random starts arrive), so
+#: ``xyh`` keeps k-means (docs/benchmarks.md, "Where EM starts").
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
-    "xy": {"axis_weights": "uniform"},
+    "xy": {"axis_weights": "uniform", "gmm_seeding": "time"},
     "xyh": {"axis_weights": "balanced"},
     "polar": {"axis_weights": "balanced"},
 }
@@ -69,6 +74,8 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     else:
         base = dict(GUIDANCE_DEFAULTS)
     picked = {k: v for k, v in overrides.items() if v is not None}
+    if picked.get("gmm_init", 1) > 1 and "gmm_seeding" not in picked:  # EM restarts are k-means restarts
+        picked["gmm_seeding"] = "kmeans"
     off = {k for k, v in picked.items() if isinstance(v, str) and v == OFF}
     if "rest_at_target" in off:
         picked["rest_at_target"] = False
@@ -76,6 +83,7 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     chosen = {**base, **STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
               "margin_components": speed_groups(layout)[0],
               **({"corridor_components": tuple(layout.position)} if len(layout.position) == 2 else {}),
+              **({"heading_component": layout.heading} if layout.heading is not None else {}),
               **{k: (None if k in off else v) for k, v in picked.items()}}
     try:
         return FitOptions(**chosen)
