@@ -23,7 +23,7 @@ from ._sym import Sym
 from ._typing import FloatArray
 from .demos import Scaling
 from .field import FieldParameters, LoopSettings, Margin, closed_loop, envelope_for
-from .gmr import GMMParameters
+from .gmr import GMMParameters, responsibilities
 from .integrate import METHODS, advance, compiled, rollout, step_function
 from .state import StateSpace
 
@@ -187,6 +187,12 @@ class GuidanceModel:
         Speed limits per component group, met everywhere by a smooth positive factor.
     margin : DisturbanceMargin or None
         Robustness to a current on some components.
+    rest_at_target : bool
+        The field rests at the target: the regression offsets the model evaluates are the
+        minimum-norm correction of the stored ones for the gating at the target (the fit's
+        ``rest_at_target`` parametrisation, applied again to the numbers), so ``v_gmr(0) = 0`` to
+        rounding however ill-conditioned the stored covariances are (the joint form's round trip
+        to regression form alone loses up to ~1e-6 of the field there).
     """
 
     gmm: GMMParameters
@@ -202,6 +208,7 @@ class GuidanceModel:
     decay_rate: float | None = field(default=None, kw_only=True)
     envelope: SpeedEnvelope | None = field(default=None, kw_only=True)
     margin: DisturbanceMargin | None = field(default=None, kw_only=True)
+    rest_at_target: bool = field(default=False, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -241,7 +248,8 @@ class GuidanceModel:
         state = self.state.kind or f"generic {self.n_dims}-D"
         if self.state.frame is not None and self.state.frame.crs:
             state += f" in {self.state.frame.crs}"
-        terms = [f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
+        terms = ["rests at the target" if self.rest_at_target else "",
+                 f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
                  "speed envelope" if self.envelope is not None else "",
                  f"margin {self.margin.speed:g}" if self.margin is not None else ""]
         fit = ""
@@ -268,12 +276,18 @@ class GuidanceModel:
     def field_parameters(self) -> FieldParameters:
         """The parameters as CasADi numbers, internal units (for :func:`clfgmr.field.closed_loop`)."""
         reg = self.gmm.to_regression()
+        offsets = reg.offsets
+        if self.rest_at_target:
+            gamma = np.array(responsibilities(ca.DM.zeros(self.n_dims, 1), ca.DM(reg.priors),
+                                              [ca.DM(m) for m in reg.mu_x], [ca.DM(w) for w in reg.precision_chol]))
+            gamma = gamma.reshape(-1, 1)  # (K, 1)
+            offsets = offsets - gamma @ (gamma.T @ offsets) / float(np.sum(gamma**2))
         return FieldParameters(
             ca.DM(reg.priors),
             [ca.DM(m) for m in reg.mu_x],
             [ca.DM(w) for w in reg.precision_chol],
             [ca.DM(a) for a in reg.gains],
-            [ca.DM(c) for c in reg.offsets],
+            [ca.DM(c) for c in offsets],
             ca.DM(self.p0),
             [ca.DM(p) for p in self.p_asym],
             [ca.DM(m) for m in self.mu_asym],

@@ -1,8 +1,8 @@
 """Model files: JSON, schema-versioned, content-hashed. No pickle anywhere.
 
 Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s),
-``"envelope"`` (``{"groups", "limits", "sharpness"}``) and ``"margin"`` (``{"components",
-"speed", "radius"}``), physical units, beside ``"rho0"``)::
+``"envelope"`` (``{"groups", "limits", "sharpness"}``), ``"margin"`` (``{"components",
+"speed", "radius"}``), physical units, and ``"rest_at_target": true``, beside ``"rho0"``)::
 
     {
       "format": "clfgmr-model",
@@ -74,7 +74,7 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: under ``"model"``); models without them are written as version 1, which every clfgmr reads.
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-_V2_KEYS = ("decay_rate", "envelope", "margin")
+_V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target")
 FORMAT = "clfgmr-model"
 
 
@@ -208,6 +208,8 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["envelope"] = model.envelope.to_dict()
     if model.margin is not None:
         content["margin"] = model.margin.to_dict()
+    if model.rest_at_target:
+        content["rest_at_target"] = True
     out: dict[str, Any] = content
     return out
 
@@ -388,7 +390,11 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     for key, value in (("envelope", env_doc), ("margin", margin_doc)):
         if value is not None and not isinstance(value, dict):
             raise ModelFileError(f"{where}: '{key}' must be an object")
+    rest = content.get("rest_at_target", False)
+    if not isinstance(rest, bool):
+        raise ModelFileError(f"{where}: 'rest_at_target' must be true or false")
     envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
     margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
-                         decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin)
+                         decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
+                         rest_at_target=rest)

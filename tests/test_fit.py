@@ -204,8 +204,9 @@ def test_rest_at_target_makes_the_target_an_equilibrium():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FitWarning)
         model = fit(demos, quick_options(n_gaussians=3, rest_at_target=True))
+    assert model.rest_at_target  # the model re-imposes it on the numbers it evaluates (test_model.py)
     v0 = model.gmr_velocity(np.zeros(2))
-    assert np.abs(v0).max() < 1e-10 * np.abs(model.gmr_velocity(np.vstack(demos.positions))).max()
+    assert np.abs(v0).max() < 1e-14 * np.abs(model.gmr_velocity(np.vstack(demos.positions))).max()
     assert np.all(model.velocity(np.zeros(2)) == v0 + model.control(np.zeros(2)))
     end = model.rollout(np.array([p[0] for p in demos.positions]), 0.04, 1500)[:, -1]
     assert np.all(np.linalg.norm(end, axis=1) < 1e-6)

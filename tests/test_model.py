@@ -334,3 +334,53 @@ def test_repr_is_one_short_line(planted_fit):
         text = repr(obj)
         assert "\n" not in text and len(text) < 300 and "array" not in text, text
         assert all(w in text for w in words), text
+
+
+def _thin_at_target(seed=2, thin=1e-10):
+    """A regression GMM whose offsets make v_gmr(0) = 0 exactly in regression form, with a thin
+    Gaussian (covariance eigenvalue ``thin``) dominating the gating at the target."""
+    import casadi as ca
+
+    from clfgmr.gmr import RegressionGMM, responsibilities
+
+    rng = np.random.default_rng(seed)
+    d, k = 2, 4
+    mu = np.array([[0.0, 0.0], [1.0, 0.5], [-0.5, 1.0], [2.0, 2.0]])
+    w = []
+    for i in range(k):
+        th = rng.uniform(0, np.pi)
+        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        sig = rot @ np.diag([thin, 1.0] if i == 0 else [0.3, 0.5]) @ rot.T
+        w.append(np.tril(np.linalg.inv(np.linalg.cholesky(sig))))
+    priors = np.array([1e-3, 0.4, 0.3, 0.3]) / 1.001
+    gains, offsets = rng.normal(size=(k, d, d)) * 3, rng.normal(size=(k, d)) * 3
+    gamma = np.array(responsibilities(ca.DM.zeros(2, 1), ca.DM(priors), [ca.DM(m) for m in mu],
+                                      [ca.DM(x) for x in w])).reshape(-1, 1)
+    offsets = offsets - gamma @ (gamma.T @ offsets) / np.sum(gamma**2)
+    return RegressionGMM(priors, mu, np.array(w), gains, offsets, np.tile(np.eye(d) * 0.01, (k, 1, 1)))
+
+
+def test_a_model_that_rests_at_the_target_rests_there_whatever_its_covariances(tmp_path):
+    """The stored joint form's round trip to regression form loses the rest (v_gmr(0) = 0) when a
+    thin Gaussian dominates at the target; ``rest_at_target`` re-imposes it on the numbers the
+    model evaluates, survives the model file, and changes the field only by that rounding."""
+    from clfgmr import GuidanceModel, Scaling
+
+    reg = _thin_at_target()
+    args = (reg.to_joint(), np.eye(2), np.zeros((0, 2, 2)), np.zeros((0, 2)), Scaling(np.ones(2), 1.0), 0.1)
+    plain, rest = GuidanceModel(*args), GuidanceModel(*args, rest_at_target=True)
+    assert np.abs(plain.gmr_velocity(np.zeros(2))).max() > 1e-11  # the check can fail: the round trip loses it
+    assert np.abs(rest.velocity(np.zeros(2))).max() < 1e-15
+    x = np.random.default_rng(0).uniform(-3, 3, (500, 2))
+    np.testing.assert_allclose(rest.velocity(x), plain.velocity(x), atol=1e-8)
+    save_model(rest, tmp_path / "m.json")
+    back = load_model(tmp_path / "m.json")
+    assert back.rest_at_target and "rests at the target" in repr(back)
+    np.testing.assert_array_equal(back.velocity(x), rest.velocity(x))
+    save_model(plain, tmp_path / "p.json")
+    assert not load_model(tmp_path / "p.json").rest_at_target
+    doc = json.loads((tmp_path / "m.json").read_text())
+    doc["model"]["rest_at_target"] = "yes"
+    (tmp_path / "bad.json").write_text(json.dumps(rehash(doc)))
+    with pytest.raises(ModelFileError, match="'rest_at_target' must be true or false"):
+        load_model(tmp_path / "bad.json")

@@ -286,4 +286,4 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
     return GuidanceModel(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
-                         margin=margin)
+                         margin=margin, rest_at_target=layout.rest_at_target)
