@@ -173,7 +173,9 @@ class FitOptions:
         Fit from this many GMM warm starts (seeds ``random_state``, ``random_state + 1``, ...)
         through the CLF pre-fit and the subsampled joint stage, and finish on all data from the
         one whose closed loop reproduces the demonstrations best (mean squared distance of RK4
-        rollouts from each demo's start, internal units). Default 1: one warm start.
+        rollouts from each demo's start, internal units). Default 1: one warm start. With a
+        deterministic ``gmm_seeding`` the first is that start and the others are k-means starts
+        of seeds ``random_state + 1``, ... (the first of equal scores is kept).
     ipopt_options : mapping
         Extra Ipopt options (names without the ``ipopt.`` prefix). Unknown names are rejected.
     """

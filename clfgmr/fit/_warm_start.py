@@ -49,8 +49,8 @@ def phase_mixture(demos: Demonstrations, scaling: Scaling, n_gaussians: int, by:
     ``[x, v]``) of every demo's k-th piece, with a prior proportional to its samples.
 
     This is the time-based initialisation of the LfD literature (e.g. Calinon's GMR toolbox).
-    Unlike k-means it draws nothing at random and moves continuously with the data, so the seed
-    does not matter and a small change of the data gives a nearby start. A piece's covariance gets
+    Unlike k-means it draws nothing at random, so the seed does not matter, and a small change of
+    the data gives a nearby start (a sample more or less changes one piece by that sample). A piece's covariance gets
     a ridge of 1e-3 of the data's own variance per component, so a straight piece is not singular."""
     pieces: list[list[FloatArray]] = [[] for _ in range(n_gaussians)]
     for p, v, t in zip(demos.positions, demos.velocities, demos.times):
