@@ -4,6 +4,7 @@ against a `dask scheduler` with two `dask worker` processes, one of them killed 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -249,3 +250,21 @@ def test_the_sweep_figure_draws_each_row_where_it_belongs():
     assert points == [(5.0, 20.0)]  # the one configuration that leaves a random start out
     assert {t.get_text() for t in ax.get_legend().get_texts()} >= {"L = 0, rho0 = 0.1", "L = 1, rho0 = 0.1", "chosen"}
     assert "held-out SEA [m²]" in ax.get_ylabel() and list(ax.get_xticks()) == [3, 5]
+
+
+def test_an_em_runs_axis_sweeps_k_means_restarts():
+    """``sweep --gmm-init 1,10`` on an xy state (whose EM start is deterministic by default) sweeps
+    k-means restarts instead of failing on gmm_init > 1; an explicit --gmm-seeding is kept (and a
+    conflicting one is refused when the grid is built)."""
+    from clfgmr.cli import build_parser
+    from clfgmr.cli.sweep import base_options
+
+    parser = build_parser()
+    plain = parser.parse_args(["sweep", "log.csv", "--gmm-init", "1,10"])
+    assert base_options(plain, "xy", {"gmm_init": [1, 10]}).gmm_seeding == "kmeans"
+    assert base_options(plain, "xy", {"n_gaussians": [3]}).gmm_seeding == "time"
+    given = parser.parse_args(["sweep", "log.csv", "--gmm-init", "1,10", "--gmm-seeding", "phase"])
+    base = base_options(given, "xy", {"gmm_init": [1, 10]})
+    assert base.gmm_seeding == "phase"
+    with pytest.raises(ValueError, match="gmm_init=10 asks for EM runs"):
+        dataclasses.replace(base, gmm_init=10)

@@ -80,8 +80,7 @@ def add_common_arguments(p: Any) -> None:
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")
     p.add_argument("--corridor-heading", default=None, metavar="DEG|off",
                    help="with a heading state: also corrective samples turned this many degrees off the demos' "
-                        "heading, turning back within --corridor-time (default: "
-                        + (f"{math.degrees(g['corridor_heading']):g}" if g.get("corridor_heading") else "off") + ")")
+                        "heading, turning back within --corridor-time (default: off)")
     p.add_argument("--corridor-time", type=float, default=None, metavar="S",
                    help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
     p.add_argument("--seed", type=int, default=None,
@@ -232,7 +231,7 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
         if auto["note"]:
             out.write(f"  {auto['note']}\n")
     start = {"kmeans": "k-means", "time": "equal-duration pieces of the demos",
-             "phase": "equal-length pieces of the demos"}.get(s.get("gmm_seeding", "kmeans"), s.get("gmm_seeding"))
+             "phase": "equal-length pieces of the demos"}[s["gmm_seeding"]]
     out.write(f"K = {s['n_gaussians']} Gaussians (EM from {start}), L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",

@@ -11,6 +11,7 @@ from typing import Any, TextIO
 from .._files import check_writable
 from ..certify import FIT_POINTS, certify
 from ..errors import FitError, UsageError
+from ..fit import FitOptions
 from ..modelfile import model_hash, save_model
 from ..plot import save_figure, sweep_figure
 from ..selection import RULE, Selection, grid, write_outputs
@@ -19,7 +20,7 @@ from ._common import EXIT_OK, dumps, log_columns, parents, require_dask, rounded
 from ._progress import Reporter, dashboard_message
 from .fit import add_common_arguments, fit_options_of, prep_options_of
 
-__all__ = ["add", "run", "parse_ints", "parse_floats"]
+__all__ = ["add", "run", "base_options", "parse_ints", "parse_floats"]
 
 #: What the table, figure and model are called in the output folder.
 OUTPUTS = ("sweep.csv", "sweep.md", "sweep.png", "model.json")
@@ -93,6 +94,16 @@ def summary(selection: Selection, directory: Path, written: dict[str, str], sche
             "wall_time_s": selection.wall_time_s, "outputs": written}
 
 
+def base_options(args: argparse.Namespace, state: str, axes: dict[str, list[Any]]) -> FitOptions:
+    """The options every configuration starts from: ``fit``'s flags, and k-means as the EM start
+    when the grid has an EM-runs axis (``--gmm-init``: restarts are k-means restarts) and no
+    ``--gmm-seeding`` was given."""
+    base = fit_options_of(args, state)
+    if "gmm_init" in axes and args.gmm_seeding is None:
+        base = dataclasses.replace(base, gmm_seeding="kmeans")
+    return base
+
+
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     t0 = time.perf_counter()
     directory = Path(args.output) if args.output else Path(str(Path(args.demos[0]).with_suffix("")) + ".sweep")
@@ -118,9 +129,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     for name in OUTPUTS:  # refuse before any fit, not after an hour of them
         check_writable(directory / name, args.force)
     prep_opts = prep_options_of(args)
-    base = fit_options_of(args, prep_opts.state)
-    if "gmm_init" in axes and args.gmm_seeding is None:  # an EM-runs axis means k-means restarts
-        base = dataclasses.replace(base, gmm_seeding="kmeans")
+    base = base_options(args, prep_opts.state, axes)
     configs = grid(**axes)
     show = not (args.quiet or args.json)
     reporter = Reporter(err, show)

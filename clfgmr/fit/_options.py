@@ -52,7 +52,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "rollout_window": (Interval(float, 0, None, closed="neither"), None),
     "rollout_substeps": (Interval(int, 1, 50),),
     "corridor_time": (Interval(float, 0, None, closed="neither"),),
-    "corridor_heading": (Interval(float, 0, 3.2, closed="neither"), None),
+    "corridor_heading": (Interval(float, 0, math.pi, closed="neither"), None),
     "heading_component": (Interval(int, 0, None), None),
 }
 
@@ -135,7 +135,8 @@ class FitOptions:
     corridor_time : float
         The return time constant of the corrective samples, seconds (default 20).
     corridor_heading : float or None
-        With ``corridor_offset``: also add corrective samples turned by this angle (radians) to
+        With ``corridor_offset``: also add corrective samples turned by this angle (radians, in
+        (0, pi)) to
         either side of the demonstrated heading, whose heading rate turns back within about
         ``corridor_time`` (on ``heading_component``). None (default): none.
     heading_component : int or None
