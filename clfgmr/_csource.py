@@ -69,6 +69,12 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
     return [c_comment_text(s) for s in lines]
 
 
+def _rho0_data(model: GuidanceModel) -> str:
+    if model.rho0_data is None:
+        return ""
+    return f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data: rho0(x) = rho0 - (rho0 - rho0_data) psi(x))"
+
+
 def header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:
     guard = f"{prefix.upper()}_H"
     up = prefix.upper()
@@ -86,7 +92,7 @@ def header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:
     return f"""/* {prefix}.h -- learned guidance law exported by clfgmr {version}.
  *
  * Model sha256: {digest}
- * Gaussians K = {model.n_gaussians}, asymmetric terms L = {model.n_asym}, rho0 = {model.rho0!r}
+ * Gaussians K = {model.n_gaussians}, asymmetric terms L = {model.n_asym}, rho0 = {model.rho0!r}{_rho0_data(model)}
  *
 {frame}
  *

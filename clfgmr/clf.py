@@ -90,7 +90,7 @@ def sontag_control(v_hat: Sym, grad: Sym, rho0: float | Sym, extra: Sym | None =
     ----------
     v_hat : (d, n_points) open-loop field (GMR)
     grad : (d, n_points) b = grad V
-    rho0 : rho_0 > 0
+    rho0 : rho_0 > 0, a number or a (1, n_points) row (a gain that varies with the state)
     extra : (1, n_points) the extra decrease e(x) >= 0, optional
     """
     d = grad.shape[0]

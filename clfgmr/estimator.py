@@ -65,10 +65,11 @@ class GuidanceEstimator(BaseEstimator):  # type: ignore[misc]  # scikit-learn sh
 
     def __init__(self, n_gaussians: int = 5, n_asym: int = 1, rho0: float = 0.1, rest_at_target: bool = False,
                  decay_rate: float | str | None = None, random_state: int | None = 0,
-                 options: Mapping[str, Any] | None = None) -> None:
+                 options: Mapping[str, Any] | None = None, rho0_data: float | None = None) -> None:
         self.n_gaussians = n_gaussians
         self.n_asym = n_asym
         self.rho0 = rho0
+        self.rho0_data = rho0_data
         self.rest_at_target = rest_at_target
         self.decay_rate = decay_rate
         self.random_state = random_state
@@ -77,7 +78,7 @@ class GuidanceEstimator(BaseEstimator):  # type: ignore[misc]  # scikit-learn sh
     def fit_options(self) -> FitOptions:
         """The :class:`FitOptions` of the current parameters."""
         return FitOptions(**{**dict(self.options or {}), "n_gaussians": self.n_gaussians, "n_asym": self.n_asym,
-                             "rho0": self.rho0, "rest_at_target": self.rest_at_target,
+                             "rho0": self.rho0, "rho0_data": self.rho0_data, "rest_at_target": self.rest_at_target,
                              "decay_rate": self.decay_rate, "random_state": self.random_state})
 
     def fit(self, X: ArrayLike | Demonstrations, y: Any = None) -> GuidanceEstimator:  # noqa: N803 (scikit-learn's name)

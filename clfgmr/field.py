@@ -7,7 +7,10 @@ CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).
 The guidance is ``f = s(x) (v_gmr + u)`` with Sontag's ``u`` for the WSAQF energy ``V``:
 
 * ``u = -max(a + [lambda V] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`; ``lambda V``
-  only with a decay rate), so ``b . (v_gmr + u) = min(a, -[lambda V] - rho)``; with a disturbance
+  only with a decay rate), so ``b . (v_gmr + u) = min(a, -[lambda V] - rho)``; Sontag's gain is
+  ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x)`` in
+  ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`):
+  weaker on the data, where the GMR is the demonstrations' field, full strength away from them; with a disturbance
   :class:`Margin` ``u`` also gets ``u_m`` on the position components, so that the decrease is at
   least the margin's ``m(x)`` (:func:`_margin_correction`);
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
@@ -25,7 +28,7 @@ import casadi as ca
 from ._sym import Sym, positive_part
 from ._typing import FloatArray
 from .clf import energy, energy_gradient, sontag_control
-from .gmr import gmr_field
+from .gmr import coverage, gmr_field
 
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
            "envelope_for"]
@@ -56,6 +59,11 @@ class FieldParameters:
     def gmr(self, x: Sym) -> Sym:
         """The GMR field ``v_gmr(x)``, shape (d, n_points)."""
         return gmr_field(x, self.priors, self.mu_x, self.precision_chol, self.gains, self.offsets)
+
+    def coverage(self, x: Sym) -> Sym:
+        """How close ``x`` is to the GMR's Gaussians, in [0, 1], shape (1, n_points)
+        (:func:`clfgmr.gmr.coverage`)."""
+        return coverage(x, self.mu_x, self.precision_chol)
 
 
 @dataclass(frozen=True)
@@ -116,12 +124,14 @@ class Margin:
 class LoopSettings:
     """How the closed loop is formed besides its parameters: Sontag's ``rho0``, the decay rate
     ``lambda`` of V in internal time units (None: sign only), the disturbance :class:`Margin`
-    (None: none), the speed :class:`Envelope` (None: no envelope)."""
+    (None: none), the speed :class:`Envelope` (None: no envelope), Sontag's gain on the data
+    ``rho0_data`` (``0 < rho0_data <= rho0``; None: ``rho0`` everywhere)."""
 
     rho0: float
     decay: float | None = None
     envelope: Envelope | None = None
     margin: Margin | None = None
+    rho0_data: float | None = None
 
 
 @dataclass(frozen=True)
@@ -143,7 +153,10 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings) -> Clos
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
     decay = None if settings.decay is None else settings.decay * v
-    u = sontag_control(v_gmr, grad, settings.rho0, decay)
+    rho0: float | Sym = settings.rho0
+    if settings.rho0_data is not None:
+        rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * params.coverage(x)
+    u = sontag_control(v_gmr, grad, rho0, decay)
     if settings.margin is not None:
         u = u + _margin_correction(x, grad, v_gmr + u, settings.margin)
     f = v_gmr + u

@@ -40,7 +40,7 @@ from ._typing import FloatArray
 
 _EXP_FLOOR = -500.0
 
-__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities"]
+__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities", "coverage"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -233,6 +233,21 @@ def responsibilities(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[
     """gamma_k(x), shape (K, n_points), by log-sum-exp (no underflow far from every Gaussian)."""
     e = _shifted_exp(x, priors, mu_x, precision_chol)
     return e * ca.repmat(1 / ca.sum1(e), e.shape[0], 1)
+
+
+def coverage(x: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
+    """How close ``x`` is to the mixture's Gaussians, ``psi(x) = 1 - prod_k (1 - g_k(x))`` with
+    ``g_k = exp(-|W_k (x - mu_k^x)|^2 / 2)``, shape (1, n_points), in ``[0, 1]``: 1 at a
+    Gaussian's centre, 0.39 at one standard deviation (Mahalanobis) from a lone Gaussian, 0.011
+    at three (the priors do not enter: a thin Gaussian covers its samples as much as a wide
+    one). The exponent is floored as in :func:`responsibilities` (glibc's fast ``exp`` path).
+    """
+    n = x.shape[1]
+    out: Any = 1
+    for mu, w in zip(mu_x, precision_chol):
+        z = ca.mtimes(w, x - ca.repmat(mu, 1, n))
+        out = out * (1 - ca.exp(maximum(-0.5 * ca.sum1(z * z), _EXP_FLOOR)))
+    return 1 - out
 
 
 def gmr_field(

@@ -100,7 +100,8 @@ class DisturbanceMargin:
 
 
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
-                  scaling: Scaling, margin: DisturbanceMargin | None = None) -> LoopSettings:
+                  scaling: Scaling, margin: DisturbanceMargin | None = None,
+                  rho0_data: float | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
     share this, so the fitted field is the model's)."""
     decay = None if decay_rate is None else decay_rate / scaling.time_scale
@@ -112,7 +113,7 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
     if margin is not None:
         internal_margin = Margin(margin.components, tuple(float(scaling.position_scale[i]) for i in margin.components),
                                  margin.speed / scaling.time_scale, margin.radius)
-    return LoopSettings(rho0, decay, internal, internal_margin)
+    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data)
 
 
 @dataclass(frozen=True)
@@ -193,6 +194,11 @@ class GuidanceModel:
         ``rest_at_target`` parametrisation, applied again to the numbers), so ``v_gmr(0) = 0`` to
         rounding however ill-conditioned the stored covariances are (the joint form's round trip
         to regression form alone loses up to ~1e-6 of the field there).
+    rho0_data : float or None
+        Sontag's gain on the data, ``0 < rho0_data <= rho0``: the gain is ``rho0 - (rho0 -
+        rho0_data) psi(x)``, ``psi`` the coverage of the Gaussians (:func:`clfgmr.gmr.coverage`),
+        so the correction is weaker where the GMR is the demonstrations' field (None: ``rho0``
+        everywhere, the paper's).
     """
 
     gmm: GMMParameters
@@ -209,6 +215,8 @@ class GuidanceModel:
     envelope: SpeedEnvelope | None = field(default=None, kw_only=True)
     margin: DisturbanceMargin | None = field(default=None, kw_only=True)
     rest_at_target: bool = field(default=False, kw_only=True)
+    #: Sontag's gain on the data (rho0 away from it; None: rho0 everywhere), see clfgmr.field
+    rho0_data: float | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -227,6 +235,7 @@ class GuidanceModel:
         p_asym = np.array([check_spd(f"p_asym[{i}]", m) for i, m in enumerate(p_asym)]).reshape(-1, d, d)
         validate("rho0", self.rho0, Interval(float, 0, 1, closed="neither"))
         validate("decay_rate", self.decay_rate, Interval(float, 0, None, closed="neither"), None)
+        validate("rho0_data", self.rho0_data, Interval(float, 0, self.rho0, closed="right"), None)
         if self.envelope is not None and max(i for g in self.envelope.groups for i in g) >= d:
             raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
         if self.margin is not None and max(self.margin.components) >= d:
@@ -250,6 +259,7 @@ class GuidanceModel:
             state += f" in {self.state.frame.crs}"
         terms = ["rests at the target" if self.rest_at_target else "",
                  f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
+                 f"rho0 {self.rho0_data:g} on the data" if self.rho0_data is not None else "",
                  "speed envelope" if self.envelope is not None else "",
                  f"margin {self.margin.speed:g}" if self.margin is not None else ""]
         fit = ""
@@ -294,8 +304,8 @@ class GuidanceModel:
         )
 
     def loop_settings(self) -> LoopSettings:
-        """How the closed loop is formed, internal units (rho0, decay rate, envelope)."""
-        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin)
+        """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin)."""
+        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin, self.rho0_data)
 
     def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).

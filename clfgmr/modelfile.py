@@ -2,7 +2,8 @@
 
 Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s),
 ``"envelope"`` (``{"groups", "limits", "sharpness"}``), ``"margin"`` (``{"components",
-"speed", "radius"}``), physical units, and ``"rest_at_target": true``, beside ``"rho0"``)::
+"speed", "radius"}``), physical units, ``"rest_at_target": true`` and ``"rho0_data"`` (Sontag's
+gain on the data), beside ``"rho0"``)::
 
     {
       "format": "clfgmr-model",
@@ -74,7 +75,7 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: under ``"model"``); models without them are written as version 1, which every clfgmr reads.
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-_V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target")
+_V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 FORMAT = "clfgmr-model"
 
 
@@ -210,6 +211,8 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["margin"] = model.margin.to_dict()
     if model.rest_at_target:
         content["rest_at_target"] = True
+    if model.rho0_data is not None:
+        content["rho0_data"] = model.rho0_data
     out: dict[str, Any] = content
     return out
 
@@ -383,9 +386,10 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     state = _state_from_metadata(metadata, d, where)
     if version == 1 and any(k in content for k in _V2_KEYS):
         raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS)}")
-    decay = content.get("decay_rate")
-    if decay is not None and (not isinstance(decay, (int, float)) or isinstance(decay, bool)):
-        raise ModelFileError(f"{where}: 'decay_rate' must be a number")
+    decay, rho0_data = content.get("decay_rate"), content.get("rho0_data")
+    for key, number in (("decay_rate", decay), ("rho0_data", rho0_data)):
+        if number is not None and (not isinstance(number, (int, float)) or isinstance(number, bool)):
+            raise ModelFileError(f"{where}: '{key}' must be a number")
     env_doc, margin_doc = content.get("envelope"), content.get("margin")
     for key, value in (("envelope", env_doc), ("margin", margin_doc)):
         if value is not None and not isinstance(value, dict):
@@ -397,4 +401,4 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
-                         rest_at_target=rest)
+                         rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data))

@@ -58,14 +58,14 @@ def _build(model, tmp_path, prefix="clfgmr_model"):
     return result, Library(lib, prefix, model.n_dims)
 
 
-@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d", "random-3d-envelope-rate"])
+@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d", "random-3d-envelope-rate-gain"])
 def model(request, planted_fit):
     if request.param == "planted-2d":
         return planted_model()
     if request.param == "random-3d-K12":
         return random_model(3, 12, 1, seed=3)
-    if request.param == "random-3d-envelope-rate":
-        return dataclasses.replace(random_model(3, 6, 1, seed=4), decay_rate=0.05,
+    if request.param == "random-3d-envelope-rate-gain":  # every optional term of the field, rho0_data too
+        return dataclasses.replace(random_model(3, 6, 1, seed=4), decay_rate=0.05, rho0_data=0.02,
                                    envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)))
     return planted_fit[1]
 

@@ -22,7 +22,7 @@ from clfgmr import FitOptions, SpeedEnvelope, fit, load_model, save_model
 from clfgmr.field import Envelope
 from problems import toy
 
-from helpers import quick_options
+from helpers import quick_options, rehash
 
 
 def _vdot(model, x):
@@ -200,3 +200,88 @@ def test_margin_travels_in_the_model_file(tmp_path):
     assert json.loads((tmp_path / "m.json").read_text())["model"]["margin"] == {"components": [0, 1], "speed": 0.4,
                                                                                  "radius": 5.0}
     assert load_model(tmp_path / "m.json").margin == model.margin
+
+
+def _coverage_numpy(model, x):
+    """psi(x) of clfgmr.gmr.coverage in numpy, at physical states x (n, d)."""
+    reg = model.gmm.to_regression()
+    xi = x / model.scaling.position_scale
+    miss = np.ones(len(x))
+    for mu, w in zip(reg.mu_x, reg.precision_chol):
+        z = (xi - np.ravel(mu)) @ np.asarray(w).T
+        miss *= 1 - np.exp(-0.5 * np.sum(z * z, axis=1))
+    return 1 - miss
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_the_gain_on_the_data_is_sontag_with_the_gain_of_each_state(seed):
+    """f(x) with rho0_data equals, point by point, the paper's field with the constant gain
+    rho0 - (rho0 - rho0_data) psi(x) (psi from numpy): the composition is what it says."""
+    base = toy.random_model(2, 5, 1, seed=seed, rho0=0.4)
+    model = dataclasses.replace(base, rho0_data=0.04)
+    rng = np.random.default_rng(seed)
+    reg = model.gmm.to_regression()
+    centres = np.array([np.ravel(m) for m in reg.mu_x]) * model.scaling.position_scale
+    x = np.vstack([centres + rng.normal(scale=0.3, size=centres.shape) * model.scaling.position_scale,
+                   rng.uniform(-3, 3, (20, 2)) * model.scaling.position_scale])
+    gain = 0.4 - (0.4 - 0.04) * _coverage_numpy(model, x)
+    assert gain.min() < 0.2 and gain.max() > 0.39  # both regimes are sampled
+    f = model.velocity(x)
+    for xi, fi, g in zip(x, f, gain):
+        np.testing.assert_allclose(fi, dataclasses.replace(base, rho0=float(g)).velocity(xi), rtol=1e-10, atol=1e-14)
+    # the gain on the data equal to rho0 is the paper's field, bit for bit
+    np.testing.assert_array_equal(dataclasses.replace(base, rho0_data=0.4).velocity(x), base.velocity(x))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 4])
+def test_a_weaker_gain_on_the_data_keeps_the_decrease_and_the_rest(seed):
+    model = dataclasses.replace(toy.random_model(3, 6, 1, seed=seed, rho0=0.3), rho0_data=0.01, decay_rate=0.2)
+    x = _states(model, seed=seed)
+    vdot, v = _vdot(model, x)
+    assert np.all(vdot < 0) and np.all(v > 0)
+    assert np.all(vdot <= -0.2 * v * (1 - 1e-9))  # the rate is untouched by the gain
+    np.testing.assert_array_equal(model.velocity(np.zeros(3)), model.gmr_velocity(np.zeros(3)))  # u(0) = 0
+    # and it does bend the GMR less on the data than the full gain everywhere (not vacuous)
+    reg = model.gmm.to_regression()
+    centres = np.array([np.ravel(m) for m in reg.mu_x]) * model.scaling.position_scale
+    full = dataclasses.replace(model, rho0_data=None)
+    weak_u = np.linalg.norm(model.velocity(centres) - model.gmr_velocity(centres), axis=1)
+    full_u = np.linalg.norm(full.velocity(centres) - full.gmr_velocity(centres), axis=1)
+    assert np.all(weak_u <= full_u + 1e-15) and np.any(weak_u < 0.9 * full_u)
+
+
+def test_the_gain_on_the_data_travels_in_the_model_file_and_is_refused_above_rho0(tmp_path):
+    import json
+
+    from clfgmr.errors import ModelFileError
+
+    model = dataclasses.replace(toy.random_model(2, 4, 1, seed=3, rho0=0.3), rho0_data=0.03)
+    save_model(model, tmp_path / "m.json")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["schema_version"] == 2 and doc["model"]["rho0_data"] == 0.03
+    back = load_model(tmp_path / "m.json")
+    x = _states(model, n=200)
+    assert back.rho0_data == 0.03
+    np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
+    assert "0.03 on the data" in repr(back)
+    with pytest.raises(ValueError, match="rho0_data"):
+        dataclasses.replace(model, rho0_data=0.5)
+    with pytest.raises(ValueError, match="rho0_data must be at most rho0"):
+        FitOptions(rho0=0.1, rho0_data=0.2)
+    doc["model"]["rho0_data"] = "0.03"
+    (tmp_path / "bad.json").write_text(json.dumps(rehash(doc)))
+    with pytest.raises(ModelFileError, match="'rho0_data' must be a number"):
+        load_model(tmp_path / "bad.json")
+    doc["model"]["rho0_data"] = 0.9  # above rho0 = 0.3
+    (tmp_path / "above.json").write_text(json.dumps(rehash(doc)))
+    with pytest.raises(ModelFileError, match="rho0_data"):
+        load_model(tmp_path / "above.json")
+
+
+def test_fit_with_a_gain_on_the_data():
+    demos = toy.planted_demos()
+    model = fit(demos, quick_options(rho0=0.3, rho0_data=0.03))
+    assert model.rho0_data == 0.03 and model.metadata["fit_options"]["rho0_data"] == 0.03
+    x = _states(model, n=2000)
+    vdot, _ = _vdot(model, x)
+    assert np.all(vdot < 0)

@@ -102,3 +102,26 @@ def test_fit_gmm_starts_em_from_a_given_mixture():
     np.testing.assert_allclose(a.means[:, 0], [-2.0, 2.0], atol=0.1)  # EM kept the start's order
     with pytest.raises(ValueError, match="initial mixture"):
         fit_gmm(x, v, 3, 0, init=start)
+
+
+def test_coverage_is_one_minus_the_product_of_the_gaussians_misses():
+    """psi(x) = 1 - prod_k (1 - exp(-|W_k (x - mu_k)|^2 / 2)) against scipy's Mahalanobis
+    distance from the joint covariances' position blocks (an independent path from W_k)."""
+    from scipy.spatial.distance import mahalanobis
+
+    from clfgmr.gmr import coverage
+
+    params = random_gmm(4, 2, seed=5)
+    reg = params.to_regression()
+    x = np.random.default_rng(1).normal(scale=2.0, size=(50, 2))
+    got = np.array(coverage(ca.DM(x.T), [ca.DM(m) for m in reg.mu_x], [ca.DM(w) for w in reg.precision_chol])).ravel()
+    miss = np.ones(len(x))
+    for mean, cov in zip(params.means, params.covariances):
+        vi = np.linalg.inv(cov[:2, :2])
+        miss *= np.array([1 - np.exp(-0.5 * mahalanobis(xi, mean[:2], vi) ** 2) for xi in x])
+    np.testing.assert_allclose(got, 1 - miss, rtol=1e-12, atol=1e-15)
+    centre = np.array(coverage(ca.DM(params.means[0, :2]), [ca.DM(m) for m in reg.mu_x],
+                               [ca.DM(w) for w in reg.precision_chol])).ravel()
+    assert centre[0] == pytest.approx(1.0, abs=1e-15)  # at a centre one factor vanishes
+    far = np.array(coverage(ca.DM([[1e6], [1e6]]), [ca.DM(m) for m in reg.mu_x], [ca.DM(w) for w in reg.precision_chol]))
+    assert far.item() == 0.0

@@ -75,6 +75,9 @@ def add_common_arguments(p: Any) -> None:
                    help=f"require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: {g['decay_rate']})")
     p.add_argument("--margin", default=None, metavar="M_S|off",
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
+    p.add_argument("--rho0-data", default=None, metavar="RHO|off",
+                   help="Sontag's gain on the data, at most rho0: the correction bends the learned field less near "
+                        "the demos and keeps rho0 away from them (default: off, rho0 everywhere)")
     p.add_argument("--corridor", default=None, metavar="METRES|off",
                    help="corrective samples this far beside the demos, returning within --corridor-time "
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")
@@ -137,7 +140,8 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
-                           corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading))
+                           corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),
+                           rho0_data=_number_or_off(args.rho0_data, "--rho0-data", "a gain in (0, 1)"))
 
 
 def _degrees(text: str | None) -> float | str | None:
@@ -185,6 +189,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "n_gaussians": model.n_gaussians,
         "n_asym": model.n_asym,
         "rho0": model.rho0,
+        "rho0_data": model.rho0_data,
         "axis_weights": options.axis_weights,
         "gmm_init": options.gmm_init,
         "warm_starts": options.warm_starts,
@@ -232,7 +237,8 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
             out.write(f"  {auto['note']}\n")
     start = {"kmeans": "k-means", "time": "equal-duration pieces of the demos",
              "phase": "equal-length pieces of the demos"}[s["gmm_seeding"]]
-    out.write(f"K = {s['n_gaussians']} Gaussians (EM from {start}), L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}, "
+    out.write(f"K = {s['n_gaussians']} Gaussians (EM from {start}), L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}"
+              + (f" ({s['rho0_data']:g} on the data)" if s.get("rho0_data") is not None else "") + ", "
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
               f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",

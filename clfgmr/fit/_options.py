@@ -35,6 +35,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "subsample": (Interval(int, 1, None), None),
     "subsample_size": (Interval(int, 1, None),),
     "rho0": (Interval(float, 0, 1, closed="neither"),),
+    "rho0_data": (Interval(float, 0, 1, closed="neither"), None),
     "tol": (Interval(float, 0, None, closed="neither"),),
     "stall_tol": (Interval(float, 0, None),),
     "hessian": (Options(HESSIAN_MODES),),
@@ -69,6 +70,14 @@ class FitOptions:
         L, the number of asymmetric quadratic terms in V (0 gives a pure quadratic).
     rho0 : float
         Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
+    rho0_data : float or None
+        Sontag's gain on the data, in ``(0, rho0]``: the gain becomes ``rho0 - (rho0 -
+        rho0_data) psi(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
+        (:func:`clfgmr.gmr.coverage`; 1 at a centre, 0.01 at three standard deviations from
+        all), so the correction bends the GMR less where it is the demonstrations' field and
+        keeps ``rho0`` away from the data, where the GMR extrapolates. Any positive gain keeps
+        ``dV/dt < 0``. None (default): ``rho0`` everywhere, the paper's. On LASA (docs/benchmarks.md,
+        "Sontag's gain on the data") ``rho0=0.3, rho0_data=0.03`` halved the mean SEA.
     max_iter : int
         Ipopt iteration limit of each joint stage (the CLF pre-fit has its own limit of 200).
     tol : float
@@ -184,6 +193,7 @@ class FitOptions:
     n_gaussians: int = 5
     n_asym: int = 1
     rho0: float = 0.1
+    rho0_data: float | None = None
     max_iter: int = 1000
     tol: float = 1e-8
     stall_tol: float = 1e-3
@@ -228,6 +238,9 @@ class FitOptions:
                 raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
             object.__setattr__(self, "axis_weights", weights)
         validate_fields(self, _CONSTRAINTS)
+        if self.rho0_data is not None and self.rho0_data > self.rho0:
+            raise ValueError(f"rho0_data must be at most rho0 = {self.rho0:g} (the gain on the data is the weaker one), "
+                             f"got {self.rho0_data!r}")
         if self.corridor_heading is not None and (self.corridor_offset is None or self.heading_component is None):
             raise ValueError("corridor_heading needs corridor_offset (its taper and anchors) and heading_component")
         if self.gmm_init > 1 and self.gmm_seeding != "kmeans":
@@ -258,6 +271,7 @@ class FitOptions:
             "n_gaussians": self.n_gaussians,
             "n_asym": self.n_asym,
             "rho0": self.rho0,
+            "rho0_data": self.rho0_data,
             "random_state": self.random_state,
             "gmm_seeding": self.gmm_seeding,
             "hessian": self.hessian,

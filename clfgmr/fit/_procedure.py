@@ -113,7 +113,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         if max(comps) >= demos.n_dims:
             raise ValueError(f"margin_components {comps!r} name components beyond the {demos.n_dims} dimensions")
         margin = DisturbanceMargin(comps, options.disturbance_margin, options.margin_radius)
-    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin)
+    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     datasets = [(xs, vs)]
     step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / options.subsample_size))
@@ -286,4 +286,4 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
     return GuidanceModel(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
-                         margin=margin, rest_at_target=layout.rest_at_target)
+                         margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.rho0_data)
