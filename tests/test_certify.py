@@ -19,10 +19,10 @@ from problems import toy
 
 @pytest.fixture(scope="module")
 def guided():
-    """A random 3-D model with a decay rate and a speed envelope on two groups (structural
-    terms: the certificate must find them holding)."""
+    """A random 3-D model with a decay rate, a speed envelope on two groups and a weaker gain on
+    the data (structural terms: the certificate must find them holding)."""
     base = toy.random_model(3, 5, 1, seed=21)
-    return dataclasses.replace(base, decay_rate=0.2, envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)))
+    return dataclasses.replace(base, decay_rate=0.2, envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)), rho0_data=0.02)
 
 
 def test_the_structural_properties_pass_on_sampled_states(guided):
@@ -32,7 +32,7 @@ def test_the_structural_properties_pass_on_sampled_states(guided):
     assert cert.passed, [c for c in cert.checks if not c.passed]
     assert names["speed[0, 1]"].value <= 3.0 * (1 + 1e-12) and names["speed[2]"].value <= 0.5 * (1 + 1e-12)
     assert names["rate"].value >= 1.0 - 1e-9
-    assert cert.facts["spd"] and len(cert.facts["p0_eigenvalues"]) == 3
+    assert cert.facts["spd"] and len(cert.facts["p0_eigenvalues"]) == 3 and cert.facts["rho0_data"] == 0.02
     assert cert.n_points == 5000 + 500
     # the envelope binds somewhere in three times the box: the check is not vacuous
     assert names["speed[0, 1]"].value > 0.9 * 3.0

@@ -57,7 +57,8 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         out.write(f"model {args.model}: {cert.n_points} states over 3x the data box and near the target\n")
         f = cert.facts
         out.write(f"structure: P0 eigenvalues {', '.join(f'{v:.3g}' for v in f['p0_eigenvalues'])}; "
-                  f"rho0 {f['rho0']:g}; SPD {'yes' if f['spd'] else 'NO'}\n")
+                  f"rho0 {f['rho0']:g}" + (f" ({f['rho0_data']:g} on the data)" if f.get("rho0_data") is not None else "")
+                  + f"; SPD {'yes' if f['spd'] else 'NO'}\n")
         for line in summary_lines(cert):
             out.write("  " + line + "\n")
         s = cert.extra["steps"]
