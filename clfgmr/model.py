@@ -155,8 +155,11 @@ class FitResult:
 
     @property
     def stopped_by(self) -> str:
-        """What ended the fit: ``"stall rule"`` (clfgmr's, not an Ipopt status) or ``"Ipopt"``."""
-        return "stall rule" if self.status == "Stalled" else "Ipopt"
+        """What ended the fit: ``"stall rule"`` (clfgmr's, not an Ipopt status), ``"Levenberg-Marquardt"``
+        (clfgmr's loop, ``solver="lm"``) or ``"Ipopt"``."""
+        if self.status == "Stalled":
+            return "stall rule"
+        return "Levenberg-Marquardt" if self.status.startswith("LM_") else "Ipopt"
 
 
 #: Most numbers one :meth:`GuidanceModel.rollout` call returns (8 bytes each).

@@ -459,3 +459,37 @@ def test_gmm_seeding_is_validated_and_recorded():
     with pytest.raises(ValueError, match="gmm_seeding"):
         FitOptions(gmm_seeding="random")
     assert FitOptions(gmm_seeding="phase").provenance()["gmm_seeding"] == "phase"
+
+
+def test_the_levenberg_marquardt_loop_fits_a_planted_model_and_keeps_the_constraints():
+    """solver="lm": on demonstrations of a planted model the loop drives J to (nearly) zero from
+    the EM start, and the model it returns satisfies the equalities and bounds exactly."""
+    from clfgmr.fit._nlp import MAX_ASYM_CHOL, MIN_DIAG
+
+    demos = toy.planted_demos()
+    lm = fit(demos, quick_options(solver="lm"))
+    r = lm.fit_result
+    assert r.objective < 1e-3 * r.objective_warm_start
+    assert lm.metadata["fit_options"]["solver"] == "lm"
+    assert np.trace(lm.p0) == pytest.approx(lm.n_dims, rel=1e-12)  # trace(P0) = d in internal units
+    assert lm.gmm.priors.sum() == pytest.approx(1.0, rel=1e-12)
+    chol = np.linalg.cholesky(lm.p0)
+    assert np.all(np.diag(chol) >= MIN_DIAG * (1 - 1e-9))
+    for p in lm.p_asym:
+        assert np.all(np.abs(np.linalg.cholesky(p)) <= MAX_ASYM_CHOL * (1 + 1e-9))
+    # a different solver: not the Ipopt fit's numbers (the option is not ignored)
+    assert lm.fit_result.objective != fit(demos, quick_options()).fit_result.objective
+    with pytest.raises(ValueError, match="solver"):
+        quick_options(solver="newton")
+
+
+def test_the_levenberg_marquardt_statuses_name_their_solver():
+    from clfgmr.fit._ipopt import LIMIT, MESSAGES, SUCCESS
+    from clfgmr.model import FitResult
+
+    def result(status):
+        return FitResult(True, status, MESSAGES[status], 1, 1.0, 1.0, 1.0, 0.5, 0.1)
+
+    assert result("LM_Converged").stopped_by == "Levenberg-Marquardt" and "LM_Converged" in SUCCESS
+    assert result("LM_Maximum_Iterations").stopped_by == "Levenberg-Marquardt" and "LM_Maximum_Iterations" in LIMIT
+    assert result("Stalled").stopped_by == "stall rule" and result("Solve_Succeeded").stopped_by == "Ipopt"

@@ -157,6 +157,8 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     assert isinstance(args, argparse.Namespace)
     gain = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0", "0.3", "--rho0-data", "0.03"]), "xy")
     assert (gain.rho0, gain.rho0_data) == (0.3, 0.03) and fit_options_of(args, "xy").rho0_data is None
+    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--solver", "lm"]), "xy").solver == "lm"
+    assert fit_options_of(args, "xy").solver == "ipopt"
     with pytest.raises(UsageError, match="rho0_data must be at most rho0"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0-data", "0.5"]), "xy")
 

@@ -121,7 +121,7 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
                   f"checked in {c['wall_time_s']:.1f} s\n")
     if report["fit"]:
         f = report["fit"]
-        stop = "stopped by the stall rule" if f["stopped_by"] == "stall rule" else f"Ipopt: {f['fit_status']}"
+        stop = "stopped by the stall rule" if f["stopped_by"] == "stall rule" else f"{f['stopped_by']}: {f['fit_status']}"
         out.write(f"fit: J {f['J_gmr_alone']:.4g} (GMR alone) -> {f['J_final']:.4g}, {stop}, "
                   f"{f['iterations']} iterations, {f['fit_time_s']:.1f} s\n")
 

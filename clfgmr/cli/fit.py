@@ -15,7 +15,7 @@ from .. import vessel
 from .._files import check_writable
 from ..certify import FIT_POINTS, certify
 from ..errors import FitError, UsageError
-from ..fit import GMM_SEEDINGS, FitOptions
+from ..fit import GMM_SEEDINGS, SOLVERS, FitOptions
 from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
@@ -95,6 +95,9 @@ def add_common_arguments(p: Any) -> None:
     p.add_argument("--warm-starts", type=int, default=None, metavar="N",
                    help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
                         f"reproduces the demos best (default: {FitOptions().warm_starts})")
+    p.add_argument("--solver", choices=SOLVERS, default=None,
+                   help="who solves the joint stages: ipopt, or a projected Levenberg-Marquardt loop (faster on some "
+                        "logs, worse on others; docs/benchmarks.md) (default: ipopt)")
     p.add_argument("--max-iter", type=int, default=None,
                    help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -135,7 +138,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            rho0=getattr(args, "rho0", None), gmm_init=getattr(args, "gmm_init", None),
                            warm_starts=args.warm_starts, gmm_seeding=args.gmm_seeding,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
-                           max_iter=args.max_iter,
+                           max_iter=args.max_iter, solver=args.solver,
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
@@ -255,7 +258,8 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
     rule = s["stall_rule"]
     how = (f"stopped by clfgmr's stall rule (J improved by less than {rule['stall_tol']:g} over the last "
            f"{rule['stall_iter']} iterations), not by Ipopt's own convergence test"
-           if s["stopped_by"] == "stall rule" else f"Ipopt stopped: {s['ipopt_status']}")
+           if s["stopped_by"] == "stall rule" else f"Ipopt stopped: {s['ipopt_status']}" if s["stopped_by"] == "Ipopt"
+           else f"{s['stopped_by']} stopped: {s['fit_status']}")
     out.write(f"fit: {how}; {s['ipopt_iterations']} iterations, {s['fit_time_s']:.1f} s "
               f"(total {s['wall_time_s']:.1f} s)\n")
     out.write(f"model written to {s['model']} (sha256 {s['model_sha256'][:16]}...)\n")

@@ -29,7 +29,7 @@ from ..errors import FitError, FitWarning
 from ..model import FitResult, StageResult
 from ._layout import Layout
 from ._nlp import objective_function
-from ._options import GMM_SEEDINGS, FitOptions, FitProgress
+from ._options import GMM_SEEDINGS, SOLVERS, FitOptions, FitProgress
 from ._procedure import fit
 from ._warm_start import phase_mixture
 
@@ -45,4 +45,5 @@ __all__ = [
     "objective_function",
     "phase_mixture",
     "GMM_SEEDINGS",
+    "SOLVERS",
 ]

@@ -30,12 +30,16 @@ logger = logging.getLogger("clfgmr.fit")
 #: Cap of Ipopt's adaptive barrier parameter (see :func:`solve`).
 MU_MAX = 1e-3
 
-SUCCESS = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level", "Stalled"})
-LIMIT = frozenset({"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded"})
+SUCCESS = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level", "Stalled", "LM_Converged"})
+LIMIT = frozenset({"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded",
+                   "LM_Maximum_Iterations"})
 MESSAGES = {
     "Solve_Succeeded": "Ipopt converged to its tolerance",
     "Solved_To_Acceptable_Level": "Ipopt converged to its acceptable tolerance",
     "Stalled": "J stopped improving (stall rule)",
+    "LM_Converged": "the Levenberg-Marquardt loop found no step that lowers J",
+    "LM_Maximum_Iterations": "the Levenberg-Marquardt loop reached its iteration limit",
+    "LM_Invalid_Start": "J is not finite at the start of the Levenberg-Marquardt loop",
     "Maximum_Iterations_Exceeded": "iteration limit reached",
     "Maximum_WallTime_Exceeded": "wall-time limit reached",
     "Maximum_CpuTime_Exceeded": "CPU-time limit reached",

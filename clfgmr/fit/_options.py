@@ -12,7 +12,7 @@ import casadi as ca
 
 from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
 
-__all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS"]
+__all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS"]
 
 HessianMode = Literal["gauss-newton", "exact", "limited-memory"]
 HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory")
@@ -20,6 +20,8 @@ HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory")
 AXIS_WEIGHTS: tuple[str, ...] = ("uniform", "balanced")
 #: Where EM starts: k-means (the paper), or pieces of equal path length / duration of the demos.
 GMM_SEEDINGS: tuple[str, ...] = ("kmeans", "phase", "time")
+#: Who solves each stage: Ipopt (interior point) or clfgmr's projected Levenberg-Marquardt loop.
+SOLVERS: tuple[str, ...] = ("ipopt", "lm")
 
 #: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
 _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
@@ -39,6 +41,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "tol": (Interval(float, 0, None, closed="neither"),),
     "stall_tol": (Interval(float, 0, None),),
     "hessian": (Options(HESSIAN_MODES),),
+    "solver": (Options(SOLVERS),),
     "gn_damping": (Interval(float, 0, None, closed="neither"),),
     "clf_prefit": (bool,),
     "refit_experts": (bool,),
@@ -94,6 +97,14 @@ class FitOptions:
         (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or L-BFGS.
     gn_damping : float
         Relative Levenberg-Marquardt damping of the Gauss-Newton Hessian (> 0).
+    solver : {"ipopt", "lm"}
+        Who solves the joint stages: Ipopt (default) or a projected Levenberg-Marquardt loop on
+        the same Gauss-Newton matrix (:mod:`clfgmr.fit._lm`: steps in the tangent space of the
+        scale constraint, projected onto the equalities and clipped to the bounds; same stall
+        rule; ``hessian`` and ``gn_damping`` do not apply there). The CLF pre-fit stays with
+        Ipopt (the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
+        Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
+        one port model, slower and worse on another, so not the default.
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
@@ -199,6 +210,7 @@ class FitOptions:
     stall_tol: float = 1e-3
     stall_iter: int = 20
     hessian: HessianMode = "gauss-newton"
+    solver: str = "ipopt"
     gn_damping: float = 1e-2
     clf_prefit: bool = True
     refit_experts: bool = True
@@ -275,6 +287,7 @@ class FitOptions:
             "random_state": self.random_state,
             "gmm_seeding": self.gmm_seeding,
             "hessian": self.hessian,
+            "solver": self.solver,
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,
             "decay_rate": self.decay_rate,

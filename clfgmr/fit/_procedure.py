@@ -18,7 +18,7 @@ from ..demos import Demonstrations
 from ..errors import FitError, FitWarning, UsageError
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm
 from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
-from . import _ipopt, _nlp
+from . import _ipopt, _lm, _nlp
 from ._corridor import corridor_samples, heading_samples
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
@@ -79,6 +79,11 @@ def fit(
         return _fit(demos, options, progress)
 
 
+def _solver(options: FitOptions) -> Callable[..., tuple[StageResult, FloatArray]]:
+    """The stage solver ``options.solver`` names."""
+    return _lm.solve if options.solver == "lm" else _ipopt.solve
+
+
 def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProgress], None] | None) -> GuidanceModel:
 
     per_gaussian = 1 + 2 * demos.n_dims + demos.n_dims * (2 * demos.n_dims + 1)  # prior, mean, covariance of [x, v]
@@ -132,7 +137,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         xd, vd = datasets[i]
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
         stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows)
-        record, theta = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start, progress)
+        record, theta = _solver(options)(_nlp.build(layout, stage, theta, settings, weights), options, start, progress)
         return record, _nlp.project(layout, theta)
 
     def begin(gmm: GMMParameters) -> _Candidate:
@@ -202,13 +207,15 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     if status not in _ipopt.SUCCESS:
         if status in _ipopt.LIMIT and j_final < j_warm:
             warnings.warn(
-                f"Ipopt stopped at its limit ({status}) after {iterations} iterations; "
+                f"{'the Levenberg-Marquardt loop' if status.startswith('LM_') else 'Ipopt'} stopped at its limit "
+                f"({status}) after {iterations} iterations; "
                 f"J improved from {j_warm:.4g} to {j_final:.4g} and the model is returned",
                 FitWarning,
                 stacklevel=2,
             )
         else:
-            raise FitError(f"Ipopt failed: {status} ({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
+            raise FitError(f"{'the Levenberg-Marquardt loop' if status.startswith('LM_') else 'Ipopt'} failed: {status} "
+                           f"({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
                            status, result)
     model = _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin)
     x_all, _ = demos.stacked()
