@@ -20,7 +20,7 @@ import numpy as np
 
 from .._typing import FloatArray, IntArray
 from ..model import StageResult
-from ._nlp import ResidualJacobian, StageProblem
+from ._nlp import NormalEquations, ResidualJacobian, StageProblem
 from ._options import FitOptions, FitProgress
 
 __all__ = ["solve", "SUCCESS", "LIMIT", "MESSAGES", "MU_MAX"]
@@ -69,22 +69,10 @@ class _GaussNewtonHessian(ca.Callback):
         trace_index: int,
     ) -> None:
         ca.Callback.__init__(self)
-        jacobian = factors.jacobian
-        self._jacobian_fn, self.n_x, self.n_g = jacobian, n_x, n_g  # kept alive with the buffer
-        self._chain, self._chain_rows = factors.chain, factors.rows
-        self.scale, self.damping = 1.0 / n_samples, damping
+        self.normal = NormalEquations(factors, n_x, n_samples)
+        self.n_x, self.n_g, self.damping = n_x, n_g, damping
         self.trace_rows = trace_rows  # entries of R_0: the constraint |R_0|_F^2 = d has Hessian 2 I there
         self.trace_index = trace_index
-        # Evaluate the Jacobian straight into numpy memory (Function.buffer): converting the
-        # returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s).
-        self._x = np.zeros(n_x)
-        d = int(jacobian.size1_out(0))
-        # (d, n_x * N) column-major = (N, n_x, d) row-major
-        self._jac = np.zeros((int(jacobian.size2_out(0)) // n_x, n_x, d))
-        self._buffer, self._trigger = jacobian.buffer()
-        # CasADi's stubs want a size argument that its Python binding takes from the memoryview
-        self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
-        self._buffer.set_res(0, memoryview(self._jac))  # type: ignore[call-arg, arg-type]
         self.construct("clfgmr_gauss_newton", {})
 
     def get_n_in(self) -> int:
@@ -106,13 +94,7 @@ class _GaussNewtonHessian(ca.Callback):
         return ca.Sparsity.upper(self.n_x)
 
     def eval(self, arg: Sequence[ca.DM]) -> list[ca.DM]:
-        self._x[:] = np.asarray(arg[0]).reshape(-1)
-        self._trigger()
-        h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
-        if self._chain is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
-            g = np.eye(self.n_x)
-            g[self._chain_rows] = np.asarray(self._chain(self._x))
-            h = g.T @ h @ g
+        h = self.normal.matrix(np.asarray(arg[0]).reshape(-1))
         diag = np.diag(h).copy()
         h[np.diag_indices_from(h)] += self.damping * (diag + 1e-6 * max(float(diag.mean()), 1e-300))
         h *= float(arg[2])

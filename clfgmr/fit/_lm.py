@@ -24,48 +24,10 @@ import numpy as np
 
 from .._typing import FloatArray
 from ..model import StageResult
-from ._nlp import StageProblem
+from ._nlp import NormalEquations, StageProblem
 from ._options import FitOptions, FitProgress
 
 __all__ = ["solve"]
-
-
-class _Residuals:
-    """``theta -> r`` (samples' blocks, then windows') and ``theta -> (J_r^T J_r, J_r^T r)`` via
-    the stage's per-sample Jacobian, evaluated straight into numpy memory."""
-
-    def __init__(self, problem: StageProblem) -> None:
-        theta = problem.theta
-        self.n = problem.n_samples
-        self.r_fn = ca.Function("clfgmr_lm_residual", [theta], [problem.residual])
-        factors = problem.jacobian()
-        self.jac_fn, self.chain, self.rows = factors.jacobian, factors.chain, factors.rows
-        n_x = int(theta.shape[0])
-        d = int(self.jac_fn.size1_out(0))
-        self.n_x, self.d = n_x, d
-        self._x = np.zeros(n_x)
-        self._jac = np.zeros((int(self.jac_fn.size2_out(0)) // n_x, n_x, d))
-        self._buffer, self._trigger = self.jac_fn.buffer()
-        self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
-        self._buffer.set_res(0, memoryview(self._jac))  # type: ignore[call-arg, arg-type]
-
-    def residual(self, x: FloatArray) -> FloatArray:
-        return np.asarray(self.r_fn(x)).reshape(-1)
-
-    def objective(self, r: FloatArray) -> float:
-        return float(r @ r) / (2 * self.n)
-
-    def normal_equations(self, x: FloatArray, r: FloatArray) -> tuple[FloatArray, FloatArray]:
-        self._x[:] = x
-        self._trigger()
-        blocks = r.reshape(-1, self.d)  # vec of (d, n): sample-major, d per sample
-        h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) / self.n
-        g = np.tensordot(self._jac, blocks, axes=([0, 2], [0, 1])) / self.n
-        if self.chain is not None:  # J_theta = J_phi G
-            gm = np.eye(self.n_x)
-            gm[self.rows] = np.asarray(self.chain(x))
-            h, g = gm.T @ h @ gm, gm.T @ g
-        return h, g
 
 
 def solve(problem: StageProblem, options: FitOptions, start: float,
@@ -74,7 +36,13 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
     (projected) iterate, as :func:`clfgmr.fit._ipopt.solve` does."""
     name = problem.stage.name
     t0 = time.perf_counter()
-    res = _Residuals(problem)
+    r_fn = ca.Function("clfgmr_lm_residual", [problem.theta], [problem.residual])
+    normal = NormalEquations(problem.jacobian(), int(problem.theta.shape[0]), problem.n_samples)
+
+    def residual(x: FloatArray) -> tuple[FloatArray, float]:
+        r = np.asarray(r_fn(x)).reshape(-1)
+        return r, float(r @ r) / (2 * problem.n_samples)
+
     lbx, ubx = problem.lbx, problem.ubx
     rows = problem.trace_rows
 
@@ -82,16 +50,15 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
         return problem.project(np.clip(x, lbx, ubx))
 
     x = feasible(np.asarray(problem.x0, dtype=float))
-    r = res.residual(x)
-    f = res.objective(r)
+    r, f = residual(x)
     if not math.isfinite(f):
         return StageResult(stage=name, objective=f, status="LM_Invalid_Start", iterations=0,
                            time=time.perf_counter() - t0, history=(f,)), x
-    history, best = [f], [f]
+    history = [f]
     mu, nu = 1e-3, 2.0
     status = "LM_Maximum_Iterations"
     it = 0
-    h, g = res.normal_equations(x, r)
+    h, g = normal.with_gradient(x, r)
     while it < problem.stage.max_iter:
         it += 1
         diag = np.diag(h).copy()
@@ -108,31 +75,29 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
             nu *= 2.0
             continue
         if rows.size:  # the tangent space of |R_0|^2 = d
-            normal = np.zeros_like(x)
-            normal[rows] = x[rows]
-            step -= normal * float(normal @ step) / float(normal @ normal)
+            axis = np.zeros_like(x)
+            axis[rows] = x[rows]
+            step -= axis * float(axis @ step) / float(axis @ axis)
         trial = feasible(x + step)
-        r_trial = res.residual(trial)
-        f_trial = res.objective(r_trial)
+        r_trial, f_trial = residual(trial)
         predicted = -float(g @ step) - 0.5 * float(step @ (h @ step))
         if math.isfinite(f_trial) and f_trial < f:
             gain = (f - f_trial) / predicted if predicted > 0 else 1.0
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3)
             nu = 2.0
             x, r, f = trial, r_trial, f_trial
-            h, g = res.normal_equations(x, r)
+            h, g = normal.with_gradient(x, r)
         else:
             mu *= nu
             nu *= 2.0
-        history.append(f)
-        best.append(f)
+        history.append(f)  # the lowest J so far: only decreasing steps are kept
         if progress is not None:
             progress(FitProgress(name, it, f, time.perf_counter() - start))
         if mu > 1e12:
             status = "LM_Converged"  # no step lowers J: a (local) stationary point
             break
-        if options.stall_tol > 0 and len(best) > 3 * options.stall_iter:
-            past = best[-1 - options.stall_iter]
+        if options.stall_tol > 0 and len(history) > 3 * options.stall_iter:
+            past = history[-1 - options.stall_iter]
             if past - f <= options.stall_tol * abs(f):
                 status = "Stalled"
                 break

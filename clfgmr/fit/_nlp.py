@@ -26,7 +26,7 @@ from ..gmr import responsibilities
 from ._layout import Layout
 from ._options import FitOptions
 
-__all__ = ["Stage", "StageProblem", "ResidualJacobian", "Windows", "build", "residuals", "window_residuals",
+__all__ = ["Stage", "StageProblem", "ResidualJacobian", "NormalEquations", "Windows", "build", "residuals", "window_residuals",
            "objective_function", "axis_weights", "project", "bounds"]
 
 #: Lower bound of every diagonal entry of a triangular factor (W_k, R_0, R_l): SPD by construction.
@@ -129,6 +129,51 @@ class ResidualJacobian:
     jacobian: ca.Function
     chain: ca.Function | None = None
     rows: IntArray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+class NormalEquations:
+    """``theta -> (J_r^T J_r / N, J_r^T r / N)`` of a :class:`ResidualJacobian` (the Gauss-Newton
+    matrix and the gradient of ``J = |r|^2 / (2 N)``), shared by the Ipopt Hessian callback and
+    the Levenberg-Marquardt loop.
+
+    The Jacobian is evaluated straight into numpy memory (``Function.buffer``): converting the
+    returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s). With the
+    rest parametrisation ``J_theta = J_phi G`` and the matrix is ``G^T (J_phi^T J_phi) G`` (the
+    second derivatives of ``phi(theta)`` are left out, as Gauss-Newton leaves out those of the
+    residual).
+    """
+
+    def __init__(self, factors: ResidualJacobian, n_x: int, n_samples: int) -> None:
+        jacobian = factors.jacobian
+        self._jacobian_fn, self.n_x = jacobian, n_x  # kept alive with the buffer
+        self._chain, self._chain_rows = factors.chain, factors.rows
+        self.scale = 1.0 / n_samples
+        self._x = np.zeros(n_x)
+        self.d = int(jacobian.size1_out(0))
+        # (d, n_x * N) column-major = (N, n_x, d) row-major
+        self._jac = np.zeros((int(jacobian.size2_out(0)) // n_x, n_x, self.d))
+        self._buffer, self._trigger = jacobian.buffer()
+        # CasADi's stubs want a size argument that its Python binding takes from the memoryview
+        self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
+        self._buffer.set_res(0, memoryview(self._jac))  # type: ignore[call-arg, arg-type]
+
+    def matrix(self, x: FloatArray) -> FloatArray:
+        """``J_r^T J_r / N`` at ``x``."""
+        return self.with_gradient(x, None)[0]
+
+    def with_gradient(self, x: FloatArray, r: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+        """The matrix at ``x`` and the gradient ``J_r^T r / N`` for the residual ``r`` there
+        (``vec`` of the (d, n) residuals, samples' then windows'; None: an empty gradient)."""
+        self._x[:] = np.asarray(x).reshape(-1)
+        self._trigger()
+        h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
+        g = np.zeros(0) if r is None else np.tensordot(self._jac, r.reshape(-1, self.d), axes=([0, 2], [0, 1])) * self.scale
+        if self._chain is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
+            gm = np.eye(self.n_x)
+            gm[self._chain_rows] = np.asarray(self._chain(self._x))
+            h = gm.T @ h @ gm
+            g = g if r is None else gm.T @ g
+        return h, g
 
 
 def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings, weights: FloatArray | None,
