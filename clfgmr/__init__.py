@@ -29,7 +29,7 @@ from .errors import (
     UsageError,
 )
 from .fit import FitOptions, FitProgress, fit
-from .model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .modelfile import load_model, model_hash, save_model
 from .state import Frame, StateSpace, Target
 
@@ -44,6 +44,7 @@ __all__ = [
     "GuidanceModel",
     "SpeedEnvelope",
     "DisturbanceMargin",
+    "CorridorPull",
     "StateSpace",
     "Frame",
     "Target",

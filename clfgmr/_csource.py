@@ -64,6 +64,11 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
         m = model.margin
         lines.append(f"Disturbance margin: a disturbance below {m.speed:.6g} |x|^2/(|x|^2 + {m.radius:.6g}^2) (units/s) on "
                      f"x[{', '.join(str(i) for i in m.components)}] cannot stop V from decreasing.")
+    if model.pull is not None:
+        c = model.pull
+        lines.append(f"Corridor pull: back across the course of the nearest of {len(c.points)} pieces of the demonstrations "
+                     f"(x[{c.components[0]}], x[{c.components[1]}]) within about {c.time:.6g} s, at most the demonstrated "
+                     f"speed there, fading within {c.radius:.6g} of the target; added before Sontag's formula.")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
     return [c_comment_text(s) for s in lines]

@@ -156,6 +156,7 @@ def export_c(
                       **({"rho0_data": model.rho0_data} if model.rho0_data is not None else {}),
                       **({"decay_rate": model.decay_rate} if model.decay_rate is not None else {}),
                       **({"margin": model.margin.to_dict()} if model.margin is not None else {}),
+                      **({"corridor_pull": model.pull.summary()} if model.pull is not None else {}),
                       **({"envelope": model.envelope.to_dict()} if model.envelope is not None else {})},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}

@@ -4,10 +4,13 @@ Both the fit (symbolic parameters, internal units) and the fitted model (numeric
 build their field here, so the formula exists exactly once. States are ``(n_dims, n_points)``
 CasADi matrices, one column per point (see :mod:`clfgmr.gmr`).
 
-The guidance is ``f = s(x) (v_gmr + u)`` with Sontag's ``u`` for the WSAQF energy ``V``:
+The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF energy ``V``:
 
-* ``u = -max(a + [lambda V] + rho, 0) b / |b|^2`` (:func:`clfgmr.clf.sontag_control`; ``lambda V``
-  only with a decay rate), so ``b . (v_gmr + u) = min(a, -[lambda V] - rho)``; Sontag's gain is
+* with a corridor :class:`Pull` ``c(x)`` (parameter-free, from the demonstrations) the nominal
+  field is ``v_n = v_gmr + c``, else ``v_n = v_gmr``, and ``u = c + u_s``;
+* ``u_s = -max(a + [lambda V] + rho, 0) b / |b|^2`` with ``a = b . v_n`` (:func:`clfgmr.clf.sontag_control`;
+  ``lambda V`` only with a decay rate), so ``b . (v_n + u_s) = min(a, -[lambda V] - rho)``
+  whatever the pull; Sontag's gain is
   ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x)`` in
   ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`):
   weaker on the data, where the GMR is the demonstrations' field, full strength away from them; with a disturbance
@@ -25,13 +28,13 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from ._sym import Sym, positive_part
+from ._sym import Sym, maximum, positive_part
 from ._typing import FloatArray
 from .clf import energy, energy_gradient, sontag_control
-from .gmr import coverage, gmr_field
+from .gmr import EXP_FLOOR, coverage, gmr_field
 
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
-           "envelope_for"]
+           "envelope_for", "Pull"]
 
 
 @dataclass(frozen=True)
@@ -132,6 +135,52 @@ class LoopSettings:
     envelope: Envelope | None = None
     margin: Margin | None = None
     rho0_data: float | None = None
+    pull: Pull | None = None
+
+
+@dataclass(frozen=True)
+class Pull:
+    """The corridor pull of :class:`clfgmr.terms.CorridorPull` (physical pieces, see its
+    formula), evaluated for internal states: ``x`` is scaled to metres by ``position_scale``,
+    the pull computed there, and returned in internal velocity units (``velocity_scale``) on
+    the two ``components`` (0 on the others). It does not depend on the fitted parameters."""
+
+    components: tuple[int, int]
+    points: tuple[tuple[float, float], ...]
+    normals: tuple[tuple[float, float], ...]
+    caps: tuple[float, ...]
+    length: float
+    time: float
+    radius: float
+    position_scale: tuple[float, float]
+    velocity_scale: tuple[float, float]
+
+    def term(self, x: Sym) -> Sym:
+        """The pull at internal states ``x`` (d, n): (d, n)."""
+        i, j = self.components
+        xe, xn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
+        k = len(self.points)
+        q = ca.vertcat(*[-((xe - p[0]) ** 2 + (xn - p[1]) ** 2) / (2 * self.length**2) for p in self.points])
+        top = q[0, :]
+        for r in range(1, k):
+            top = maximum(top, q[r, :])
+        e: Sym = ca.exp(maximum(q - ca.repmat(top, k, 1), EXP_FLOOR))  # softmax numerators, the largest 1
+        g: Sym = e * ca.repmat(ca.exp(maximum(top, EXP_FLOOR)), k, 1)  # exp(q_j): each piece's own reach
+        reach: Sym = 1
+        for r in range(k):
+            reach = reach * (1 - g[r, :])
+        ce: Sym = 0
+        cn: Sym = 0
+        for r, (p, nrm, cap) in enumerate(zip(self.points, self.normals, self.caps)):
+            cross = nrm[0] * (p[0] - xe) + nrm[1] * (p[1] - xn)
+            mag = e[r, :] * cap * ca.tanh(cross / (cap * self.time))
+            ce, cn = ce + mag * nrm[0], cn + mag * nrm[1]
+        r2 = xe**2 + xn**2
+        fade = r2 / (r2 + self.radius**2) * (1 - reach) / ca.sum1(e)
+        rows = [ca.DM.zeros(1, x.shape[1]) for _ in range(x.shape[0])]
+        rows[i] = fade * ce / self.velocity_scale[0]
+        rows[j] = fade * cn / self.velocity_scale[1]
+        return ca.vertcat(*rows)
 
 
 @dataclass(frozen=True)
@@ -146,9 +195,12 @@ class ClosedLoop:
     energy: Sym
 
 
-def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings) -> ClosedLoop:
+def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: Sym | None = None) -> ClosedLoop:
     """The closed loop at states ``x`` (d, n_points): ``dV/dt = grad V . f = s min(a, -rho) < 0``
-    (``< -s lambda V`` with a decay rate) for every ``x != 0``, whatever the parameters."""
+    (``< -s lambda V`` with a decay rate) for every ``x != 0``, whatever the parameters.
+
+    ``pull``: the value of ``settings.pull.term(x)`` when the caller has it (it does not depend
+    on the parameters: the fit computes it once at its data)."""
     v_gmr = params.gmr(x)
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
@@ -156,7 +208,14 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings) -> Clos
     rho0: float | Sym = settings.rho0
     if settings.rho0_data is not None:
         rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * params.coverage(x)
-    u = sontag_control(v_gmr, grad, rho0, decay)
+    if settings.pull is None:
+        pull = None
+    elif pull is None:
+        pull = settings.pull.term(x)
+    nominal = v_gmr if pull is None else v_gmr + pull
+    u = sontag_control(nominal, grad, rho0, decay)
+    if pull is not None:
+        u = u + pull
     if settings.margin is not None:
         u = u + _margin_correction(x, grad, v_gmr + u, settings.margin)
     f = v_gmr + u

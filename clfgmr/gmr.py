@@ -38,7 +38,8 @@ from ._checks import check_spd
 from ._sym import Sym, maximum
 from ._typing import FloatArray
 
-_EXP_FLOOR = -500.0
+#: The floor of every exponent (see :func:`_shifted_exp`).
+EXP_FLOOR = -500.0
 
 __all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities", "coverage"]
 
@@ -226,7 +227,7 @@ def _shifted_exp(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]
     top = lw[0, :]
     for i in range(1, k):
         top = maximum(top, lw[i, :])
-    return ca.exp(maximum(lw - ca.repmat(top, k, 1), _EXP_FLOOR))
+    return ca.exp(maximum(lw - ca.repmat(top, k, 1), EXP_FLOOR))
 
 
 def responsibilities(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
@@ -246,7 +247,7 @@ def coverage(x: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
     out: Any = 1
     for mu, w in zip(mu_x, precision_chol):
         z = ca.mtimes(w, x - ca.repmat(mu, 1, n))
-        out = out * (1 - ca.exp(maximum(-0.5 * ca.sum1(z * z), _EXP_FLOOR)))
+        out = out * (1 - ca.exp(maximum(-0.5 * ca.sum1(z * z), EXP_FLOOR)))
     return 1 - out
 
 

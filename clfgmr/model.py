@@ -26,9 +26,10 @@ from .field import FieldParameters, LoopSettings, closed_loop
 from .gmr import GMMParameters, responsibilities
 from .integrate import METHODS, advance, compiled, rollout, step_function
 from .state import StateSpace
-from .terms import DisturbanceMargin, SpeedEnvelope, loop_settings
+from .terms import CorridorPull, DisturbanceMargin, SpeedEnvelope, loop_settings
 
-__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "FitResult", "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
+__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "FitResult", "StageResult", "FIELDS",
+           "STATE_KEYS", "loop_settings"]
 
 FUNCTION_NAME = "clfgmr_guidance"
 OUTPUT_NAMES = ("v", "v_gmr", "u", "V")
@@ -115,6 +116,8 @@ class GuidanceModel:
         Speed limits per component group, met everywhere by a smooth positive factor.
     margin : DisturbanceMargin or None
         Robustness to a current on some components.
+    pull : CorridorPull or None
+        A pull back to the demonstrated corridor, added to the GMR before Sontag's formula.
     rest_at_target : bool
         The field rests at the target: the regression offsets the model evaluates are the
         minimum-norm correction of the stored ones for the gating at the target (the fit's
@@ -144,6 +147,8 @@ class GuidanceModel:
     rest_at_target: bool = field(default=False, kw_only=True)
     #: Sontag's gain on the data (rho0 away from it; None: rho0 everywhere), see clfgmr.field
     rho0_data: float | None = field(default=None, kw_only=True)
+    #: the pull back to the demonstrated corridor (None: none), see clfgmr.terms.CorridorPull
+    pull: CorridorPull | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -165,6 +170,8 @@ class GuidanceModel:
         validate("rho0_data", self.rho0_data, Interval(float, 0, self.rho0, closed="right"), None)
         if self.envelope is not None and max(i for g in self.envelope.groups for i in g) >= d:
             raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
+        if self.pull is not None and max(self.pull.components) >= d:
+            raise ValueError(f"pull components {self.pull.components!r} name components beyond the {d} dimensions")
         if self.margin is not None and max(self.margin.components) >= d:
             raise ValueError(f"margin components {self.margin.components!r} name components beyond the {d} dimensions")
         clash = [k for k in STATE_KEYS if k in self.metadata]
@@ -188,7 +195,8 @@ class GuidanceModel:
                  f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
                  f"rho0 {self.rho0_data:g} on the data" if self.rho0_data is not None else "",
                  "speed envelope" if self.envelope is not None else "",
-                 f"margin {self.margin.speed:g}" if self.margin is not None else ""]
+                 f"margin {self.margin.speed:g}" if self.margin is not None else "",
+                 f"corridor pull {self.pull.time:g} s" if self.pull is not None else ""]
         fit = ""
         if self.fit_result is not None:
             fit = f", fit J={self.fit_result.objective:.4g} ({self.fit_result.status}, {self.fit_result.iterations} it)"
@@ -231,13 +239,15 @@ class GuidanceModel:
         )
 
     def loop_settings(self) -> LoopSettings:
-        """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin)."""
-        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin, self.rho0_data)
+        """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin, pull)."""
+        return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin, self.rho0_data,
+                             self.pull)
 
     def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).
 
-        ``v = s(x) (v_gmr + u)`` (``s = 1`` without an envelope); ``u`` is Sontag's term."""
+        ``v = s(x) (v_gmr + u)`` (``s = 1`` without an envelope); ``u`` is the correction: Sontag's term (with the
+        margin's), plus the corridor pull if the model has one."""
         s = self.scaling
         n = x.shape[1]
         xi = x * ca.repmat(ca.DM(1 / s.position_scale), 1, n)
@@ -294,7 +304,7 @@ class GuidanceModel:
         return self.evaluate(states)["v_gmr"]
 
     def control(self, states: ArrayLike) -> FloatArray:
-        """Sontag's correction ``u``, (n, d) -> (n, d)."""
+        """The correction ``u`` (Sontag's, with the margin's and the corridor pull if any), (n, d) -> (n, d)."""
         return self.evaluate(states)["u"]
 
     def energy(self, states: ArrayLike) -> FloatArray:

@@ -3,7 +3,9 @@
 Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s),
 ``"envelope"`` (``{"groups", "limits", "sharpness"}``), ``"margin"`` (``{"components",
 "speed", "radius"}``), physical units, ``"rest_at_target": true`` and ``"rho0_data"`` (Sontag's
-gain on the data), beside ``"rho0"``)::
+gain on the data), beside ``"rho0"``; version 3 adds ``"corridor_pull"`` (``{"components",
+"points", "normals", "caps", "length", "time", "radius"}``, physical units); a key this reader
+does not know is refused)::
 
     {
       "format": "clfgmr-model",
@@ -64,18 +66,25 @@ from ._typing import FloatArray
 from .demos import Scaling
 from .errors import ModelFileError, UsageError
 from .gmr import GMMParameters
-from .model import STATE_KEYS, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import STATE_KEYS, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .state import Frame, StateSpace
 
 __all__ = ["save_model", "load_model", "model_document", "model_from_document", "model_hash", "read_key",
            "sign_model_file", "SIGNATURE_ALGORITHM",
            "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
 
-#: Written for models with a decay rate or a speed envelope (``"decay_rate"``, ``"envelope"``
-#: under ``"model"``); models without them are written as version 1, which every clfgmr reads.
-SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+#: Written for models with a corridor pull (``"corridor_pull"`` under ``"model"``: a reader of
+#: versions 1-2 would not know the term, so it must refuse the file rather than evaluate another
+#: field); models with a decay rate, an envelope, a margin, the rest or ``rho0_data`` but no pull
+#: are version 2, models with none of them version 1, which every clfgmr reads.
+SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
+_V3_KEYS = ("corridor_pull",)
+#: Every key a model's content may hold (any other is refused: a term this clfgmr does not know
+#: would otherwise be dropped silently and another field evaluated).
+_KNOWN_KEYS = frozenset(("n_dims", "n_gaussians", "n_asym", "rho0", "scaling", "gmm", "clf", "metadata", "fit_result",
+                         *_V2_KEYS, *_V3_KEYS))
 FORMAT = "clfgmr-model"
 
 
@@ -213,6 +222,8 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["rest_at_target"] = True
     if model.rho0_data is not None:
         content["rho0_data"] = model.rho0_data
+    if model.pull is not None:
+        content["corridor_pull"] = model.pull.to_dict()
     out: dict[str, Any] = content
     return out
 
@@ -260,7 +271,9 @@ def model_document(model: GuidanceModel, *, key: bytes | None = None) -> dict[st
 
 
 def _version_of(content: dict[str, Any]) -> int:
-    return SCHEMA_VERSION if any(k in content for k in _V2_KEYS) else 1
+    if any(k in content for k in _V3_KEYS):
+        return 3
+    return 2 if any(k in content for k in _V2_KEYS) else 1
 
 
 def _array(doc: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> FloatArray:
@@ -384,14 +397,20 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
         raise ModelFileError(f"{where}: 'metadata' must be an object")
     metadata = dict(metadata)
     state = _state_from_metadata(metadata, d, where)
-    if version == 1 and any(k in content for k in _V2_KEYS):
-        raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS)}")
+    unknown = sorted(set(content) - _KNOWN_KEYS)
+    if unknown:
+        raise ModelFileError(f"{where}: unknown model key {unknown[0]!r} (a term this clfgmr does not know; "
+                             f"a newer clfgmr may have written the file)")
+    if version == 1 and any(k in content for k in _V2_KEYS + _V3_KEYS):
+        raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS + _V3_KEYS)}")
+    if version == 2 and any(k in content for k in _V3_KEYS):
+        raise ModelFileError(f"{where}: a version 2 file cannot hold {', '.join(_V3_KEYS)}")
     decay, rho0_data = content.get("decay_rate"), content.get("rho0_data")
     for key, number in (("decay_rate", decay), ("rho0_data", rho0_data)):
         if number is not None and (not isinstance(number, (int, float)) or isinstance(number, bool)):
             raise ModelFileError(f"{where}: '{key}' must be a number")
-    env_doc, margin_doc = content.get("envelope"), content.get("margin")
-    for key, value in (("envelope", env_doc), ("margin", margin_doc)):
+    env_doc, margin_doc, pull_doc = content.get("envelope"), content.get("margin"), content.get("corridor_pull")
+    for key, value in (("envelope", env_doc), ("margin", margin_doc), ("corridor_pull", pull_doc)):
         if value is not None and not isinstance(value, dict):
             raise ModelFileError(f"{where}: '{key}' must be an object")
     rest = content.get("rest_at_target", False)
@@ -399,6 +418,8 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
         raise ModelFileError(f"{where}: 'rest_at_target' must be true or false")
     envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
     margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
+    pull = CorridorPull.from_dict(pull_doc) if pull_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
-                         rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data))
+                         rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data),
+                         pull=pull)

@@ -134,6 +134,9 @@ def test_vessel_defaults_turn_the_guidance_terms_on_and_off_turns_each_off():
         False, None, None, None, None)
     assert fit_options_for("xy", rest_at_target=False, speed_envelope=2.0).speed_envelope == 2.0
     assert fit_options_for("polar").corridor_offset is None  # no east/north plane
+    assert fit_options_for("polar").corridor_pull is None and fit_options_for("polar").p0_floor == 0.2
+    assert (on.corridor_pull, on.p0_floor) == (10.0, 0.2)
+    assert fit_options_for("xy", corridor_pull=OFF).corridor_pull is None
     with pytest.raises(UsageError, match="speed_envelope"):
         fit_options_for("xy", speed_envelope="fast")
 
@@ -159,6 +162,13 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     assert (gain.rho0, gain.rho0_data) == (0.3, 0.03) and fit_options_of(args, "xy").rho0_data is None
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--solver", "lm"]), "xy").solver == "lm"
     assert fit_options_of(args, "xy").solver == "ipopt"
+    pulled = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "20", "--p0-floor", "0"]), "xy")
+    assert (pulled.corridor_pull, pulled.p0_floor) == (20.0, 0.0)
+    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "off"]), "xy").corridor_pull is None
+    with pytest.raises(UsageError, match="--pull: 'soon' is not a time in s or 'off'"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "soon"]), "xy")
+    with pytest.raises(UsageError, match="p0_floor"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--p0-floor", "1"]), "xy")
     with pytest.raises(UsageError, match="rho0_data must be at most rho0"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0-data", "0.5"]), "xy")
 

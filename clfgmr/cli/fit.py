@@ -86,6 +86,13 @@ def add_common_arguments(p: Any) -> None:
                         "heading, turning back within --corridor-time (default: off)")
     p.add_argument("--corridor-time", type=float, default=None, metavar="S",
                    help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
+    p.add_argument("--pull", default=None, metavar="S|off",
+                   help="pull a boat that is off the demonstrated paths back across their course within about S seconds, "
+                        "added to the learned field before Sontag's formula (default: "
+                        f"{g['corridor_pull']:g}; xy and xyh states)")
+    p.add_argument("--p0-floor", type=float, default=None, metavar="EPS",
+                   help="smallest eigenvalue of the quadratic part P0 of V (trace d): keeps V from flattening along a "
+                        f"direction, which makes the correction stiff there (default: {g['p0_floor']:g}; 0: the paper's)")
     p.add_argument("--seed", type=int, default=None,
                    help="random seed of the GMM warm start with --gmm-seeding kmeans, and of the extra --warm-starts "
                         f"(default: {fit_defaults.random_state})")
@@ -144,6 +151,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
                            corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),
+                           corridor_pull=_number_or_off(args.pull, "--pull", "a time in s"), p0_floor=args.p0_floor,
                            rho0_data=_number_or_off(args.rho0_data, "--rho0-data", "a gain in (0, 1)"))
 
 
@@ -203,6 +211,9 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "disturbance_margin_m_s": model.margin.speed if model.margin is not None else None,
         "corridor_offset_m": options.corridor_offset,
         "corridor_time_s": options.corridor_time if options.corridor_offset is not None else None,
+        "corridor_pull_s": model.pull.time if model.pull is not None else None,
+        "corridor_pull_pieces": len(model.pull.points) if model.pull is not None else None,
+        "p0_floor": options.p0_floor,
         "corridor_heading_deg": (math.degrees(options.corridor_heading)
                                  if options.corridor_heading is not None and options.corridor_offset is not None else None),
         "J_gmr_alone": r.objective_gmr,
@@ -248,7 +259,10 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else "",
               f"corrective samples {s['corridor_offset_m']:g} m beside the demos, back within {s['corridor_time_s']:g} s"
               + (f" and turned {s['corridor_heading_deg']:g} deg off their heading" if s.get("corridor_heading_deg") else "")
-              if s["corridor_offset_m"] else ""]
+              if s["corridor_offset_m"] else "",
+              f"a pull back to the demos' course within {s['corridor_pull_s']:g} s ({s['corridor_pull_pieces']} pieces)"
+              if s.get("corridor_pull_s") else "",
+              f"P0 eigenvalues at least {s['p0_floor']:g}" if s.get("p0_floor") else ""]
     if any(extras):
         out.write("guidance: " + ", ".join(e for e in extras if e) + "\n")
     if s["corridor_offset_m"]:

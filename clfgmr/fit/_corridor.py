@@ -26,7 +26,7 @@ import numpy as np
 from .._typing import FloatArray
 from ..demos import Demonstrations
 
-__all__ = ["corridor_samples", "heading_samples", "ANCHORS_PER_DEMO"]
+__all__ = ["corridor_samples", "heading_samples", "pull_pieces", "ANCHORS_PER_DEMO"]
 
 #: Anchors per demonstration (each gives two samples).
 ANCHORS_PER_DEMO = 150
@@ -76,3 +76,34 @@ def corridor_samples(demos: Demonstrations, delta: float, time: float,
             xs.append(xa + shift)
             vs.append(va - shift / time)
     return np.vstack(xs), np.vstack(vs)
+
+
+def pull_pieces(demos: Demonstrations, components: tuple[int, ...], spacing: float
+                ) -> tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...], tuple[float, ...]]:
+    """Points every ``spacing`` of arc length along each demonstration (in the plane of
+    ``components``, physical units) and the unit normals of the course there (the chord over
+    one spacing)."""
+    i, j = components
+    points: list[tuple[float, float]] = []
+    normals: list[tuple[float, float]] = []
+    speeds: list[float] = []
+    for x, tt in zip(demos.positions, demos.times):
+        xy = x[:, [i, j]]
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        s = np.r_[0.0, np.cumsum(seg)]
+        if s[-1] <= 0:
+            continue
+        n_pieces = max(1, int(s[-1] // spacing))
+        for c in (np.arange(n_pieces) + 0.5) * s[-1] / n_pieces:
+            a, b = max(c - spacing / 2, 0.0), min(c + spacing / 2, s[-1])
+            pa = np.array([np.interp(a, s, xy[:, 0]), np.interp(a, s, xy[:, 1])])
+            pb = np.array([np.interp(b, s, xy[:, 0]), np.interp(b, s, xy[:, 1])])
+            pc = np.array([np.interp(c, s, xy[:, 0]), np.interp(c, s, xy[:, 1])])
+            t = pb - pa
+            norm = float(np.linalg.norm(t))
+            if norm <= 0:
+                continue
+            points.append((float(pc[0]), float(pc[1])))
+            speeds.append(float((b - a) / max(np.interp(b, s, tt) - np.interp(a, s, tt), 1e-300)))
+            normals.append((float(-t[1] / norm), float(t[0] / norm)))
+    return tuple(points), tuple(normals), tuple(speeds)

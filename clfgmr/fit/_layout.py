@@ -37,6 +37,16 @@ class Layout:
     n_gaussians: int
     n_asym: int
     rest_at_target: bool = False
+    p0_floor: float = 0.0
+
+    def p0(self, r0: Sym) -> Sym:
+        """``P_0 = eps I + (1 - eps) R_0 R_0^T`` (``eps = p0_floor``; CasADi or numpy): with the fit's
+        ``|R_0|_F^2 = d`` its trace is ``d`` and every eigenvalue is at least ``eps``."""
+        eps = self.p0_floor
+        if isinstance(r0, np.ndarray):
+            return eps * np.eye(self.n_dims) + (1 - eps) * (r0 @ r0.T)
+        prod = ca.mtimes(r0, r0.T)
+        return prod if eps == 0 else eps * ca.DM.eye(self.n_dims) + (1 - eps) * prod
 
     @property
     def n_tri(self) -> int:
@@ -146,7 +156,7 @@ class Layout:
     @property
     def plain(self) -> Layout:
         """The same sizes without the rest parametrisation (the field of the effective vector)."""
-        return Layout(self.n_dims, self.n_gaussians, self.n_asym, False)
+        return Layout(self.n_dims, self.n_gaussians, self.n_asym, False, self.p0_floor)
 
     def effective(self, theta: Sym) -> Sym:
         """The vector the field is built from: ``theta`` itself, or with ``rest_at_target`` its
@@ -176,7 +186,7 @@ class Layout:
             precision_chol=sym["precision_chol"],
             gains=sym["gains"],
             offsets=sym["offsets"],
-            p0=ca.mtimes(r0, r0.T),
+            p0=self.p0(r0),
             p_asym=[ca.mtimes(r, r.T) for r in sym["p_chol"]],
             mu_asym=sym["mu_asym"],
         )

@@ -12,6 +12,7 @@ constraints); :func:`build` turns it into a :class:`StageProblem` for :mod:`._ip
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -21,7 +22,7 @@ import numpy as np
 from .._sym import Sym
 from .._threads import threads
 from .._typing import FloatArray, IntArray
-from ..field import FieldParameters, LoopSettings, closed_loop
+from ..field import FieldParameters, LoopSettings, Pull, closed_loop
 from ..gmr import responsibilities
 from ._layout import Layout
 from ._options import FitOptions
@@ -46,10 +47,11 @@ def _weighted(r: Sym, weights: FloatArray | None) -> Sym:
 
 
 def residuals(params: FieldParameters, x: Sym, v: Sym, settings: LoopSettings,
-              weights: FloatArray | None) -> tuple[Sym, Sym]:
+              weights: FloatArray | None, pull: Sym | None = None) -> tuple[Sym, Sym]:
     """THE residual: ``sqrt(w) * (v - f(x))`` of the closed loop and ``sqrt(w) * (v - v_gmr(x))``
-    of the GMR alone, each (d, n) for states ``x`` and velocities ``v`` (d, n), internal units."""
-    loop = closed_loop(x, params, settings)
+    of the GMR alone, each (d, n) for states ``x`` and velocities ``v`` (d, n), internal units
+    (``pull``: the corridor pull at ``x`` if known, see :func:`clfgmr.field.closed_loop`)."""
+    loop = closed_loop(x, params, settings, pull)
     return _weighted(v - loop.f, weights), _weighted(v - loop.v_gmr, weights)
 
 
@@ -98,10 +100,28 @@ def _columns(a: FloatArray) -> ca.DM:
     return ca.DM(np.ascontiguousarray(a.T))
 
 
+def _pull_at(settings: LoopSettings, x: FloatArray) -> ca.DM | None:
+    """The corridor pull at the samples x (n, d) as a (d, n) DM (None without one): it does not
+    depend on the parameters, so it is evaluated once per stage, not in every residual."""
+    if settings.pull is None:
+        return None
+    out: ca.DM = _pull_function(settings.pull, x.shape[1])(_columns(x))
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _pull_function(pull: Pull, n_dims: int) -> ca.Function:
+    """The pull of one state as an SX Function, mapped over columns on call (the same numbers
+    as the term on a DM of all samples, at a fraction of the cost: 7 evaluations on the bundled
+    log took 2.7 s as DM operations)."""
+    xs = ca.SX.sym("x", n_dims)
+    return ca.Function("clfgmr_pull", [xs], [pull.term(xs)])
+
+
 def residual(layout: Layout, theta: Sym, x: FloatArray, v: FloatArray, settings: LoopSettings,
              weights: FloatArray | None) -> Sym:
     """The closed-loop residual on data x, v (n, d), stacked ``vec`` (d N entries)."""
-    r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights)
+    r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights, _pull_at(settings, x))
     return ca.vec(r)
 
 
@@ -109,7 +129,8 @@ def objective_function(layout: Layout, x: FloatArray, v: FloatArray, settings: L
                        weights: FloatArray | None = None) -> ca.Function:
     """CasADi Function ``theta -> (J_closed_loop, J_gmr_alone)`` on data x, v (n, d), internal units."""
     theta = ca.MX.sym("theta", layout.size)
-    r_cl, r_gmr = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights)
+    r_cl, r_gmr = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights,
+                            _pull_at(settings, x))
     n = x.shape[0]
     return ca.Function("clfgmr_objective", [theta], [ca.sumsqr(r_cl) / (2 * n), ca.sumsqr(r_gmr) / (2 * n)],
                        ["theta"], ["J", "J_gmr"])
@@ -200,13 +221,17 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
         # the corrected offsets depend on the fixed head only: constants of this stage
         head = np.array(layout.effective(ca.DM(np.r_[fixed_head, np.zeros(n_free)]))).reshape(-1)[: fixed_head.size]
         full = ca.vertcat(ca.SX(ca.DM(head)), ts)
-    xi, vi = ca.SX.sym("x", d), ca.SX.sym("v", d)
-    r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights)
-    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi], [ca.densify(ca.jacobian(r, ts))])
+    xi, vi, ci = ca.SX.sym("x", d), ca.SX.sym("v", d), ca.SX.sym("pull", d)
+    pulled = settings.pull is not None
+    r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights, ci if pulled else None)
+    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci], [ca.densify(ca.jacobian(r, ts))])
     many = one.map(x.shape[0], "thread", min(2, threads()))
+    pull = _pull_at(settings, x)
+    if pull is None:
+        pull = ca.DM.zeros(d, x.shape[0])
 
     def blocks(p: ca.MX) -> ca.MX:
-        out = many(p, _columns(x), _columns(v))
+        out = many(p, _columns(x), _columns(v), pull)
         if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
             za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
             rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)

@@ -56,6 +56,9 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "rollout_window": (Interval(float, 0, None, closed="neither"), None),
     "rollout_substeps": (Interval(int, 1, 50),),
     "corridor_time": (Interval(float, 0, None, closed="neither"),),
+    "corridor_pull": (Interval(float, 0, None, closed="neither"), None),
+    "pull_spacing": (Interval(float, 0, None, closed="neither"), None),
+    "p0_floor": (Interval(float, 0, 1, closed="left"),),
     "corridor_heading": (Interval(float, 0, math.pi, closed="neither"), None),
     "heading_component": (Interval(int, 0, None), None),
 }
@@ -161,6 +164,21 @@ class FitOptions:
         ``corridor_time`` (on ``heading_component``). None (default): none.
     heading_component : int or None
         The heading component of the state (for ``corridor_heading``).
+    corridor_pull : float or None
+        Add a pull back to the demonstrated corridor to the GMR before Sontag's formula: across
+        the course of the nearest pieces of the demonstrations (in the plane of
+        ``corridor_components``) at the rate ``1 / corridor_pull`` (seconds), at most the
+        demonstrated speed there, fading within ``margin_radius`` of the target (see
+        :class:`clfgmr.CorridorPull`). It is fixed by the data, not fitted; the decrease of V
+        does not depend on it. None (default): none.
+    pull_spacing : float or None
+        The pull's pieces are this far apart along each demonstration and blend over this length
+        (units of the components); None: the demonstrations' median speed times ``corridor_pull``.
+    p0_floor : float
+        The quadratic part of V is ``P_0 = eps I + (1 - eps) R_0 R_0^T`` with trace ``d`` (internal
+        units), so its eigenvalues are at least ``eps`` (in [0, 1)). Without a floor (0, the
+        paper's) the fit can flatten V along a direction (eigenvalues 0.005 against 2 were seen),
+        where Sontag's correction then turns sharply and fixed-step rollouts chatter.
     rollout_weight : float or None
         Add short rollouts to J: from anchors along each demonstration, ``rollout_substeps``
         explicit Euler steps of the closed loop over ``rollout_window`` seconds, scored by their
@@ -215,6 +233,7 @@ class FitOptions:
     clf_prefit: bool = True
     refit_experts: bool = True
     rest_at_target: bool = False
+    p0_floor: float = 0.0
     subsample: int | None = None
     subsample_size: int = 300
     decay_rate: float | str | None = None
@@ -227,6 +246,8 @@ class FitOptions:
     corridor_components: tuple[int, ...] | None = None
     corridor_time: float = 20.0
     corridor_heading: float | None = None
+    corridor_pull: float | None = None
+    pull_spacing: float | None = None
     heading_component: int | None = None
     rollout_weight: float | None = None
     rollout_window: float | None = None
@@ -303,6 +324,9 @@ class FitOptions:
             "rollout_substeps": self.rollout_substeps,
             "corridor_time": self.corridor_time,
             "corridor_heading": self.corridor_heading,
+            "corridor_pull": self.corridor_pull,
+            "pull_spacing": self.pull_spacing,
+            "p0_floor": self.p0_floor,
         }
 
 

@@ -17,9 +17,9 @@ from .._typing import FloatArray
 from ..demos import Demonstrations
 from ..errors import FitError, FitWarning, UsageError
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm
-from ..model import DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
+from ..model import CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _lm, _nlp
-from ._corridor import corridor_samples, heading_samples
+from ._corridor import corridor_samples, heading_samples, pull_pieces
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
 from ._warm_start import WarmStart, initial_theta, refit_experts, warm_start
@@ -109,7 +109,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
             cx, cv = np.vstack([cx, hx]), np.vstack([cv, hv])
         extra = (cx / warm.scaling.position_scale, cv / warm.scaling.velocity_scale)
         xs, vs = np.vstack([xs, extra[0]]), np.vstack([vs, extra[1]])
-    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target)
+    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target, options.p0_floor)
     weights = _nlp.axis_weights(options, warm.v)
     decay_rate, envelope = _rate_and_envelope(demos, options)
     margin = None
@@ -118,7 +118,8 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         if max(comps) >= demos.n_dims:
             raise ValueError(f"margin_components {comps!r} name components beyond the {demos.n_dims} dimensions")
         margin = DisturbanceMargin(comps, options.disturbance_margin, options.margin_radius)
-    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data)
+    pull = _pull(demos, options)
+    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data, pull)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     datasets = [(xs, vs)]
     step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / options.subsample_size))
@@ -176,7 +177,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
                                           for seed in _seeds(options.random_state, options.warm_starts - 1)]
         for c in candidates:
             c.score = _reproduction_error(_model(layout, c.theta, warm, c.warm_reg, options, None, decay_rate,
-                                                 envelope, margin), demos)
+                                                 envelope, margin, pull), demos)
         kept = int(np.argmin([c.score for c in candidates]))  # the first of equal ones
         best = candidates[kept]
         logger.info("warm starts: reproduction errors %s, kept %d", [c.score for c in candidates], kept)
@@ -217,7 +218,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
             raise FitError(f"{'the Levenberg-Marquardt loop' if status.startswith('LM_') else 'Ipopt'} failed: {status} "
                            f"({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
                            status, result)
-    model = _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin)
+    model = _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin, pull)
     x_all, _ = demos.stacked()
     box = {"lo": [float(v) for v in x_all.min(axis=0)], "hi": [float(v) for v in x_all.max(axis=0)]}
     return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
@@ -275,9 +276,31 @@ def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[floa
     return decay, envelope
 
 
+def _pull(demos: Demonstrations, options: FitOptions) -> CorridorPull | None:
+    """The corridor pull of the options (None without ``corridor_pull``): pieces every
+    ``pull_spacing`` along the demos (default: the median speed times the return time, the
+    distance a boat covers while it returns), capped at the demonstrated speed there."""
+    if options.corridor_pull is None:
+        return None
+    comps = options.corridor_components or (0, 1)
+    if demos.n_dims < 2 or max(comps) >= demos.n_dims:
+        raise ValueError(f"corridor_components {comps!r} need a plane of the {demos.n_dims}-dimensional state")
+    spacing = options.pull_spacing
+    if spacing is None:
+        _, v = demos.stacked()
+        spacing = float(np.median(np.linalg.norm(v[:, list(comps)], axis=1))) * options.corridor_pull
+        if not spacing > 0:
+            raise ValueError("corridor_pull needs demonstrations that move in the plane of corridor_components")
+    points, normals, speeds = pull_pieces(demos, comps, spacing)
+    if not points:
+        raise ValueError("corridor_pull: the demonstrations do not move in the plane of corridor_components")
+    return CorridorPull(comps, points, normals, tuple(max(s, 1e-12) for s in speeds), spacing, options.corridor_pull,
+                        options.margin_radius)
+
+
 def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
            result: FitResult | None, decay_rate: float | None, envelope: SpeedEnvelope | None,
-           margin: DisturbanceMargin | None) -> GuidanceModel:
+           margin: DisturbanceMargin | None, pull: CorridorPull | None = None) -> GuidanceModel:
     """The model of the decision vector ``theta`` (internal units); the conditional covariances,
     which the field does not depend on, are the warm start's."""
     p = layout.unpack(theta)
@@ -291,6 +314,7 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     )
     r0 = p["p0_chol"]
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
-    return GuidanceModel(reg.to_joint(), r0 @ r0.T, p_asym, p["mu_asym"], warm.scaling, options.rho0,
+    return GuidanceModel(reg.to_joint(), layout.p0(r0), p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
-                         margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.rho0_data)
+                         margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.rho0_data,
+                         pull=pull)

@@ -50,6 +50,8 @@ GUIDANCE_DEFAULTS: Mapping[str, Any] = {
     "disturbance_margin": 0.4,
     "corridor_offset": 30.0,
     "corridor_time": 10.0,
+    "corridor_pull": 10.0,
+    "p0_floor": 0.2,
 }
 
 #: An override value that turns an optional term off (``fit_options_for("xy", speed_envelope=OFF)``).
