@@ -134,9 +134,10 @@ def test_vessel_defaults_turn_the_guidance_terms_on_and_off_turns_each_off():
         False, None, None, None, None)
     assert fit_options_for("xy", rest_at_target=False, speed_envelope=2.0).speed_envelope == 2.0
     assert fit_options_for("polar").corridor_offset is None  # no east/north plane
-    assert fit_options_for("polar").corridor_pull is None and fit_options_for("polar").p0_floor == 0.2
+    assert fit_options_for("polar").corridor_pull is None and fit_options_for("polar").p0_floor == 0.0
     assert (on.corridor_pull, on.p0_floor) == (10.0, 0.2)
     assert fit_options_for("xy", corridor_pull=OFF).corridor_pull is None
+    assert fit_options_for("xy", p0_floor=OFF).p0_floor == 0.0
     with pytest.raises(UsageError, match="speed_envelope"):
         fit_options_for("xy", speed_envelope="fast")
 

@@ -40,9 +40,11 @@ STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
 #: What makes the learned law one a boat can follow, on by default for vessel logs (each can be
 #: turned off with :data:`OFF`): rest at the berth, a rate (1 / the longest demo), a speed
 #: envelope of 1.25x the demos' largest speed and yaw rate, a margin against a current of
-#: 0.4 m/s, and corrective samples 30 m beside the demos that return within 10 s. Measured on
-#: the bundled log and the held-out basin scene, xy and xyh (docs/benchmarks.md, "Port
-#: benchmark"): they are what holds a 0.3 m/s current within 10 m of the berth.
+#: 0.4 m/s, corrective samples 30 m beside the demos that return within 10 s, a pull back
+#: across the demos' course within 10 s and a floor of 0.2 on the eigenvalues of P0 (the last
+#: two: xy and xyh). Measured on the bundled log and the held-out basin scene, xy and xyh
+#: (docs/benchmarks.md, "Port benchmark"): they are what holds a 0.3 m/s current within 10 m of
+#: the berth, and the pull and the floor what brings a boat started 30 m aside back to the path.
 GUIDANCE_DEFAULTS: Mapping[str, Any] = {
     "rest_at_target": True,
     "decay_rate": "auto",
@@ -71,8 +73,11 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     if state not in STATE_KINDS:
         raise UsageError(f"state must be one of {', '.join(STATE_KINDS)}, got {state!r}")
     layout = StateSpace.of_kind(state)
-    if layout.radial is not None:  # no east/north plane for the corrective samples
-        base: dict[str, Any] = {k: v for k, v in GUIDANCE_DEFAULTS.items() if not k.startswith("corridor")}
+    if layout.radial is not None:
+        # no east/north plane for the corrective samples and the pull; and the floor on P0 cost the
+        # polar model of the bundled log its fidelity (DTW per point 0.36-0.99 m against 0.07-0.09)
+        base: dict[str, Any] = {k: v for k, v in GUIDANCE_DEFAULTS.items()
+                                if not k.startswith("corridor") and k != "p0_floor"}
     else:
         base = dict(GUIDANCE_DEFAULTS)
     picked = {k: v for k, v in overrides.items() if v is not None}
@@ -82,6 +87,9 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     if "rest_at_target" in off:
         picked["rest_at_target"] = False
         off.discard("rest_at_target")
+    if "p0_floor" in off:  # no floor is a floor of 0
+        picked["p0_floor"] = 0.0
+        off.discard("p0_floor")
     chosen = {**base, **STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
               "margin_components": speed_groups(layout)[0],
               **({"corridor_components": tuple(layout.position)} if len(layout.position) == 2 else {}),
