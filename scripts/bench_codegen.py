@@ -1,6 +1,7 @@
 """Benchmark: one call of the exported C ``PREFIX_velocity`` versus Python/CasADi evaluation.
 
     python scripts/bench_codegen.py [--repeat 101] [--calls 20000] [--fitted]
+    python scripts/bench_codegen.py --model a.json b.json     # model files, e.g. with and without a term
 
 Prints, per model (2-D K=5 L=1 and 3-D K=12 L=1), the median time of one ``PREFIX_velocity``
 call measured inside a C loop (compiled with the Makefile's ``-O2`` and with ``-O3
@@ -99,7 +100,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=101)
     parser.add_argument("--calls", type=int, default=20000)
     parser.add_argument("--fitted", action="store_true", help="use fitted models instead of random ones")
+    parser.add_argument("--model", nargs="+", type=Path, metavar="FILE",
+                        help="time these model files instead (C and the CasADi batch; states in their data box + 20 %%)")
     args = parser.parse_args()
+    if args.model:
+        time_files(args.model, args.calls, args.repeat)
+        return
     cases = [("2-D K=5 L=1", 2, 5), ("3-D K=12 L=1", 3, 12)]
     rng = np.random.default_rng(0)
     print(f"median of {args.repeat} repeats; C: {args.calls} calls per repeat cycling over 1024 states in the data box + 20 %")
@@ -139,6 +145,36 @@ def main() -> None:
                 nump.append((time.perf_counter() - t0) / len(xb))
             print(f"{label:14s} {o2:7.1f}ns {o3:11.1f}ns {1e6 * statistics.median(single):11.1f}us"
                   f" {1e9 * statistics.median(batch):14.1f}ns {1e9 * statistics.median(nump):13.1f}ns")
+
+
+def time_files(paths: list[Path], calls: int, repeat: int) -> None:
+    """C -O2, C -O3 native and the CasADi batch per point for model files (whatever terms they
+    have: the field is the file's, so no independent numpy twin here)."""
+    from clfgmr import load_model
+
+    rng = np.random.default_rng(0)
+    print(f"median of {repeat} repeats; C: {calls} calls per repeat cycling over 1024 states in the data box + 20 %")
+    print(f"{'model':40s} {'C -O2':>9s} {'C -O3 native':>13s} {'CasADi batch/pt':>16s}")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for i, path in enumerate(paths):
+            model = load_model(path)
+            box = model.metadata.get("data_box")
+            if box is not None:
+                lo, hi = np.array(box["lo"]), np.array(box["hi"])
+            else:
+                lo, hi = -model.scaling.position_scale, model.scaling.position_scale
+            centre, half = (lo + hi) / 2, (hi - lo) / 2 * 1.2
+            states = centre + rng.uniform(-1, 1, (1024, model.n_dims)) * half
+            o2 = time_c(model, tmp, ["-std=c99", "-O2"], calls, repeat, f"o2_{i}", states)
+            o3 = time_c(model, tmp, ["-std=c99", "-O3", "-march=native"], calls, repeat, f"o3_{i}", states)
+            xb = centre + rng.uniform(-1, 1, (10000, model.n_dims)) * half
+            batch = []
+            for _ in range(max(3, repeat // 3)):
+                t0 = time.perf_counter()
+                model.velocity(xb)
+                batch.append((time.perf_counter() - t0) / len(xb))
+            print(f"{str(path)[-40:]:40s} {o2:7.1f}ns {o3:11.1f}ns {1e9 * statistics.median(batch):14.1f}ns")
 
 
 def fitted_model(d: int, k: int):

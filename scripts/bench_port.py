@@ -279,6 +279,50 @@ def fit_times(scenes: list[str], states: list[str], overrides: dict[str, Any], r
     return 0
 
 
+def run_case(scene: str, state: str, settings: list[str], starts: int, perturb: bool,
+             echo: bool = False) -> tuple[list[str], list[str]]:
+    """Fit and measure one scene and state (and its perturbations): the printed lines and the
+    lines of the doc table."""
+    overrides = dict(_option(item) for item in settings)
+    printed: list[str] = []
+    lines: list[str] = []
+
+    def say(text: str) -> None:
+        printed.append(text)
+        if echo:
+            print(text, flush=True)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = scene_log(scene, Path(tmp))
+        model, prep, wall = fit_scene(log, state, **overrides)
+        r = model.fit_result
+        variant = (" [" + " ".join(settings) + "]") if settings else ""
+        head = (f"scene {scene}, state {state}{variant}: fit {wall:.1f} s, J {r.objective:.4g} (GMR alone {r.objective_gmr:.4g}), "
+                f"status {r.status}, p = {prep.dt:g} s" if r else f"scene {scene}, state {state}")
+        say(head)
+        t0 = time.perf_counter()
+        m = measure(model, prep, starts)
+        table = rows(m)
+        lines += [f"**{head}**", "", "| item | value | holds |", "| --- | --- | --- |"]
+        lines += [f"| {a} | {b} | {c} |" for a, b, c in table]
+        for a, b, c in table:
+            say(f"  {a.replace(chr(92), ''):<58s} {b:<32s} {c.replace('*', '')}")
+        if perturb:
+            base_sea = np.array(m["sea_km2"])
+            for kind in ("target +1 cm", "every 100th sample dropped", "seed 1"):
+                plog, over = perturbed(log, prep, kind)
+                pmodel, pprep, _ = fit_scene(plog, state, **{**overrides, **over})
+                pm = measure(pmodel, pprep, min(starts, 200))
+                change = float(np.max(np.abs(np.array(pm["sea_km2"]) - base_sea) / base_sea))
+                held = "".join(k for k, v in verdicts(pm).items() if v and k != "6") or "none"
+                say(f"  8 {kind}: SEA change {100 * change:.0f} %, items holding: {held}")
+                lines.append(f"| 8 {kind}: largest SEA change; items 1-5 holding | {100 * change:.0f} %; {held} | "
+                             f"{'yes' if change < 0.1 else '**no**'} |")
+        say(f"  (measured in {time.perf_counter() - t0:.0f} s)")
+        lines.append("")
+    return printed, lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", choices=sorted(SCENES), default=["entry", "basin"])
@@ -286,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--starts", type=int, default=1000, help="random starts for item 3 (default: 1000)")
     parser.add_argument("--perturb", action="store_true", help="also item 8 (three refits per scene and state)")
     parser.add_argument("--no-write", action="store_true", help="print only; do not update docs/benchmarks.md")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="fit and measure N scenes and states at a time, in separate processes (default: 1)")
     parser.add_argument("--fit-only", action="store_true",
                         help="only time the fits: the defaults and the --set variant, alternately, side by side")
     parser.add_argument("--set", nargs="*", default=[], metavar="OPTION=VALUE",
@@ -295,38 +341,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.fit_only:
         return fit_times(args.scenes, args.states, overrides)
     command = "python scripts/bench_port.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    lines = [f"Command: `{command.strip()}` (2-core machine; a run takes several minutes per scene and state).", ""]
-    with tempfile.TemporaryDirectory() as tmp:
-        for scene in args.scenes:
-            log = scene_log(scene, Path(tmp))
-            for state in args.states:
-                model, prep, wall = fit_scene(log, state, **overrides)
-                r = model.fit_result
-                variant = (" [" + " ".join(args.set) + "]") if args.set else ""
-                head = (f"scene {scene}, state {state}{variant}: fit {wall:.1f} s, J {r.objective:.4g} (GMR alone {r.objective_gmr:.4g}), "
-                        f"status {r.status}, p = {prep.dt:g} s" if r else f"scene {scene}, state {state}")
-                print(head, flush=True)
-                t0 = time.perf_counter()
-                m = measure(model, prep, args.starts)
-                table = rows(m)
-                lines += [f"**{head}**", "", "| item | value | holds |", "| --- | --- | --- |"]
-                lines += [f"| {a} | {b} | {c} |" for a, b, c in table]
-                for a, b, c in table:
-                    print(f"  {a.replace(chr(92), ''):<58s} {b:<32s} {c.replace('*', '')}")
-                if args.perturb:
-                    base_sea = np.array(m["sea_km2"])
-                    for kind in ("target +1 cm", "every 100th sample dropped", "seed 1"):
-                        plog, over = perturbed(log, prep, kind)
-                        pmodel, pprep, _ = fit_scene(plog, state, **{**overrides, **over})
-                        pm = measure(pmodel, pprep, min(args.starts, 200))
-                        change = float(np.max(np.abs(np.array(pm["sea_km2"]) - base_sea) / base_sea))
-                        held = "".join(k for k, v in verdicts(pm).items() if v and k != "6") or "none"
-                        text = f"8 {kind}: SEA change {100 * change:.0f} %, items holding: {held}"
-                        print("  " + text, flush=True)
-                        lines.append(f"| 8 {kind}: largest SEA change; items 1-5 holding | {100 * change:.0f} %; {held} | "
-                                     f"{'yes' if change < 0.1 else '**no**'} |")
-                print(f"  (measured in {time.perf_counter() - t0:.0f} s)", flush=True)
-                lines.append("")
+    jobs = f"; {args.jobs} scenes and states at a time, fit times side by side" if args.jobs > 1 else ""
+    lines = [f"Command: `{command.strip()}` (2-core machine{jobs}; a run takes several minutes per scene and state).", ""]
+    cases = [(scene, state) for scene in args.scenes for state in args.states]
+    if args.jobs > 1:  # one (scene, state) per process; each fit keeps BLAS on one thread
+        import concurrent.futures
+        import multiprocessing
+
+        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(run_case, scene, state, args.set, args.starts, args.perturb) for scene, state in cases]
+            results = []
+            for f in futures:
+                printed, doc = f.result()
+                print("\n".join(printed), flush=True)
+                results.append(doc)
+    else:
+        results = []
+        for scene, state in cases:
+            printed, doc = run_case(scene, state, args.set, args.starts, args.perturb, echo=True)
+            results.append(doc)
+    for doc in results:
+        lines += doc
     if not args.no_write:
         text = DOC.read_text()
         block = START + "\n" + "\n".join(lines) + "\n" + END

@@ -180,7 +180,7 @@ def test_the_em_start_of_each_state_and_its_flags():
     from clfgmr import UsageError
     from clfgmr.cli import build_parser
     from clfgmr.cli.fit import fit_options_of
-    from clfgmr.vessel import fit_options_for
+    from clfgmr.vessel import OFF, fit_options_for
 
     assert fit_options_for("xy").gmm_seeding == "time"
     assert fit_options_for("xyh").gmm_seeding == "kmeans" and fit_options_for("polar").gmm_seeding == "kmeans"
@@ -195,7 +195,12 @@ def test_the_em_start_of_each_state_and_its_flags():
     turned = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--state", "xyh",
                                                "--corridor-heading", "20"]), "xyh")
     assert turned.corridor_heading == pytest.approx(math.radians(20)) and turned.heading_component == 2
-    assert fit_options_for("xyh").corridor_heading is None  # off by default
+    assert fit_options_for("xyh").corridor_heading == pytest.approx(math.radians(20))  # the xyh default
+    assert fit_options_for("xyh", corridor_heading=OFF).corridor_heading is None
+    # without the corrective samples there is nothing to turn: the default goes with them, an explicit ask is refused
+    assert fit_options_for("xyh", corridor_offset=OFF).corridor_heading is None
+    with pytest.raises(UsageError, match="corridor_heading needs corridor_offset"):
+        fit_options_for("xyh", corridor_offset=OFF, corridor_heading=0.3)
     with pytest.raises(UsageError, match="not an angle in"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--corridor-heading", "200"]), "xyh")
     with pytest.raises(UsageError, match="heading_component"):  # an xy state has no heading to turn

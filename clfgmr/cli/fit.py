@@ -83,7 +83,7 @@ def add_common_arguments(p: Any) -> None:
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")
     p.add_argument("--corridor-heading", default=None, metavar="DEG|off",
                    help="with a heading state: also corrective samples turned this many degrees off the demos' "
-                        "heading, turning back within --corridor-time (default: off)")
+                        "heading, turning back within --corridor-time (default: 20 for an xyh state)")
     p.add_argument("--corridor-time", type=float, default=None, metavar="S",
                    help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
     p.add_argument("--pull", default=None, metavar="S|off",

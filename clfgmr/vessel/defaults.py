@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -30,10 +31,14 @@ ARRIVAL_TOLERANCE_M = 5.0
 #: both port scenes it met item 4 of the port benchmark besides 1-3 and 6 (k-means: 1-3 and 6, and
 #: 1-2 on the held-out scene) and kept 1-4 under the data perturbations; on LASA mean SEA 430
 #: against 482 mm². With a heading it lost the held-out scene (0 % of random starts arrive), so
-#: ``xyh`` keeps k-means (docs/benchmarks.md, "Where EM starts").
+#: ``xyh`` keeps k-means (docs/benchmarks.md, "Where EM starts"). An ``xyh`` state also gets
+#: corrective samples turned 20 degrees off the demos' heading (``corridor_heading``): with the
+#: corridor pull and the floor on P0 they brought the held-out basin's heading model from items
+#: 1, 2, 5 to 1, 2, 3, 5 of the port benchmark and kept the bundled log's at 1-6 (before the pull
+#: they cost the bundled log its random starts; docs/benchmarks.md, "A pull back to the corridor").
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
     "xy": {"axis_weights": "uniform", "gmm_seeding": "time"},
-    "xyh": {"axis_weights": "balanced"},
+    "xyh": {"axis_weights": "balanced", "corridor_heading": math.radians(20.0)},
     "polar": {"axis_weights": "balanced"},
 }
 
@@ -90,7 +95,10 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
     if "p0_floor" in off:  # no floor is a floor of 0
         picked["p0_floor"] = 0.0
         off.discard("p0_floor")
-    chosen = {**base, **STATE_DEFAULTS[state], "speed_groups": speed_groups(layout),
+    defaults = dict(STATE_DEFAULTS[state])
+    if "corridor_offset" in off and "corridor_heading" not in picked:  # the turned samples go with the others
+        defaults.pop("corridor_heading", None)
+    chosen = {**base, **defaults, "speed_groups": speed_groups(layout),
               "margin_components": speed_groups(layout)[0],
               **({"corridor_components": tuple(layout.position)} if len(layout.position) == 2 else {}),
               **({"heading_component": layout.heading} if layout.heading is not None else {}),
