@@ -153,7 +153,7 @@ def test_sweep_on_a_cluster_survives_a_killed_worker(small_log, tmp_path):
         out = tmp_path / "sweep"
         sweep = subprocess.Popen([sys.executable, "-m", "clfgmr", "sweep", str(small_log), "-o", str(out),
                                   "--gaussians", "2,3", "--asym", "0,1", "--max-iter", "30", "--starts", "50",
-                                  "--scheduler", address, "--json"],
+                                  "--pull", "off", "--scheduler", address, "--json"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         killed = False
         for _ in range(1200):  # kill the first worker (its nanny and process) once the first fit is in
@@ -189,8 +189,9 @@ def test_sweep_on_a_cluster_survives_a_killed_worker(small_log, tmp_path):
 
 
 def test_fit_gaussians_auto_takes_the_sweeps_choice(small_log, tmp_path):
+    # the selection is under test, not the corridor pull (whose compiled rollout step takes ~4 s per model)
     code, out, err = run_cli("fit", small_log, "-o", tmp_path / "m.json", "--gaussians", "auto", "--scheduler", "serial",
-                             "--max-iter", "30", "--json")
+                             "--max-iter", "30", "--pull", "off", "--json")
     assert code == 0, err
     s = strict_json(out)
     auto = s["gaussians_auto"]
