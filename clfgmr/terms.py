@@ -155,7 +155,10 @@ def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
     """Finite (x, y) pairs, or a ValueError naming the first bad row."""
     out = []
     for k, row in enumerate(rows):
-        pair = tuple(float(v) for v in row)
+        try:
+            pair = tuple(float(v) for v in row)
+        except (TypeError, ValueError):
+            pair = ()
         if len(pair) != 2 or not all(math.isfinite(v) for v in pair):
             raise ValueError(f"{name}[{k}] must be two finite numbers, got {row!r}")
         out.append((pair[0], pair[1]))

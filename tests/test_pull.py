@@ -168,7 +168,7 @@ def test_model_files_carry_the_pull_in_version_3(tmp_path):
     (lambda d: d["model"]["corridor_pull"]["normals"].__setitem__(0, [1.0, 1.0]), "not a unit vector"),
     (lambda d: d["model"]["corridor_pull"]["caps"].pop(), "as many normals and caps as points"),
     (lambda d: d["model"]["corridor_pull"].__setitem__("time", -1), "pull time"),
-    (lambda d: d["model"]["corridor_pull"]["points"].__setitem__(2, [1.0, "x"]), "could not convert|points"),
+    (lambda d: d["model"]["corridor_pull"]["points"].__setitem__(2, [1.0, "x"]), r"pull points\[2\] must be two finite numbers"),
     (lambda d: d["model"].__setitem__("corridor_pull", [1]), "'corridor_pull' must be an object"),
 ])
 def test_bad_pulls_in_model_files_are_refused(tmp_path, edit, match):
@@ -217,5 +217,7 @@ def test_a_fit_with_a_pull_and_a_floor():
     r = (v - model.velocity(x)) / s.velocity_scale
     assert math.isclose(float(np.sum(r**2) / (2 * len(x))), model.fit_result.objective, rel_tol=1e-6)
     assert np.all(np.abs(model.velocity(np.zeros((1, 2)))) < 1e-12 * scale)
+    with pytest.raises(ValueError, match="more than 1000; give a longer corridor_pull"):
+        fit(demos, quick_options(corridor_pull=0.5, pull_spacing=1e-4, max_iter=5))
     with pytest.raises(ValueError, match="plane"):
         fit(Demonstrations.from_arrays([np.linspace([1.0], [0.0], 50)], dt=0.1), FitOptions(n_gaussians=1, corridor_pull=1.0))

@@ -80,9 +80,9 @@ def corridor_samples(demos: Demonstrations, delta: float, time: float,
 
 def pull_pieces(demos: Demonstrations, components: tuple[int, ...], spacing: float
                 ) -> tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...], tuple[float, ...]]:
-    """Points every ``spacing`` of arc length along each demonstration (in the plane of
-    ``components``, physical units) and the unit normals of the course there (the chord over
-    one spacing)."""
+    """Points every ``spacing`` (at least) of arc length along each demonstration, centred in
+    their stretch (in the plane of ``components``, physical units), the unit normals of the
+    course there (the chord over one spacing) and the demonstrated speed over that chord."""
     i, j = components
     points: list[tuple[float, float]] = []
     normals: list[tuple[float, float]] = []

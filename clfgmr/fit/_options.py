@@ -174,6 +174,7 @@ class FitOptions:
     pull_spacing : float or None
         The pull's pieces are this far apart along each demonstration and blend over this length
         (units of the components); None: the demonstrations' median speed times ``corridor_pull``.
+        At most 1000 pieces (each is evaluated at every call of the field).
     p0_floor : float
         The quadratic part of V is ``P_0 = eps I + (1 - eps) R_0 R_0^T`` with trace ``d`` (internal
         units), so its eigenvalues are at least ``eps`` (in [0, 1)). Without a floor (0, the

@@ -276,6 +276,11 @@ def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[floa
     return decay, envelope
 
 
+#: The most pieces a corridor pull may have (the bundled log has 100; each costs an exponential
+#: and a tanh at every evaluation of the field, ~50 ns in the generated C).
+MAX_PULL_PIECES = 1000
+
+
 def _pull(demos: Demonstrations, options: FitOptions) -> CorridorPull | None:
     """The corridor pull of the options (None without ``corridor_pull``): pieces every
     ``pull_spacing`` along the demos (default: the median speed times the return time, the
@@ -294,6 +299,9 @@ def _pull(demos: Demonstrations, options: FitOptions) -> CorridorPull | None:
     points, normals, speeds = pull_pieces(demos, comps, spacing)
     if not points:
         raise ValueError("corridor_pull: the demonstrations do not move in the plane of corridor_components")
+    if len(points) > MAX_PULL_PIECES:  # every piece is evaluated at every call of the field
+        raise ValueError(f"corridor_pull: pieces every {spacing:.3g} units give {len(points)} pieces, more than "
+                         f"{MAX_PULL_PIECES}; give a longer corridor_pull (return time) or pull_spacing")
     return CorridorPull(comps, points, normals, tuple(max(s, 1e-12) for s in speeds), spacing, options.corridor_pull,
                         options.margin_radius)
 
