@@ -277,7 +277,10 @@ def generate(directory: Path = DATA_DIR, scene: Scene = ENTRY) -> dict[str, Path
                     "fluctuation": f"+-{pct} %, periods {scene.current_periods_s[0]:g} s and {scene.current_periods_s[1]:g} s"},
         "files": {
             scene.entry_file: {"demos": list(runs), "samples": {k: int(v["t"].size) for k, v in runs.items()},
-                               "final_true_distance_m": {k: float(np.linalg.norm(v["true_en"][-1])) for k, v in runs.items()}},
+                               # to the millimetre: the last digits of a simulated
+                               # path differ between numpy versions (the CSV files, written rounded, do not)
+                               "final_true_distance_m": {k: round(float(np.linalg.norm(v["true_en"][-1])), 3)
+                                                         for k, v in runs.items()}},
             scene.engine_off_file: {"demos": labels, "samples": {k: int(v["t"].size) for k, v in drifts.items()},
                                     # one drift: the plain list the bundled metadata.json has always had
                                     "engine_off_s": offs[labels[0]] if len(labels) == 1 else offs},
