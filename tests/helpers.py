@@ -52,3 +52,12 @@ def run_cli(*argv):
     out, err = io.StringIO(), io.StringIO()
     code = main([str(a) for a in argv], stdout=out, stderr=err)
     return code, out.getvalue(), err.getvalue()
+
+
+def random_theta(layout, rng):
+    """A random decision vector of ``layout`` that is a valid field: positive priors and
+    diagonals of the triangular factors, the rest ~ N(0, 0.3²)."""
+    theta = 0.3 * rng.normal(size=layout.size)
+    theta[layout.slices()["priors"]] = rng.uniform(0.1, 1, layout.n_gaussians)
+    theta[layout.diagonal_mask()] = 1 + rng.uniform(size=int(layout.diagonal_mask().sum()))
+    return theta

@@ -13,7 +13,7 @@ import pytest
 from clfgmr import Demonstrations, FitError, FitOptions, FitWarning, fit
 from problems import toy
 
-from helpers import quick_options, random_box
+from helpers import quick_options, random_box, random_theta
 
 
 # --- options ------------------------------------------------------------------------------------
@@ -226,9 +226,7 @@ def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
     n, p = 40, lay.size
     x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
     settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)
-    theta = 0.3 * rng.normal(size=p)
-    theta[lay.slices()["priors"]] = rng.uniform(0.1, 1, 4)
-    theta[lay.diagonal_mask()] = 1 + rng.uniform(size=int(lay.diagonal_mask().sum()))
+    theta = random_theta(lay, rng)
     factors = _nlp.residual_jacobian(lay, x, v, settings, None)
     flat = np.asarray(factors.jacobian(theta))  # (d, P N): sample-major (d, P) blocks
     per_sample = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n)])
@@ -308,9 +306,7 @@ def test_rollout_window_jacobian_equals_the_residual_jacobian(rest):
     x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
     windows = _nlp.Windows(rng.uniform(-1, 1, (nw, 2)), rng.uniform(-1, 1, (nw, 2)), rng.uniform(0.1, 0.5, nw), 2.5, 3)
     settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=3).scaling, None)
-    theta = 0.3 * rng.normal(size=p)
-    theta[lay.slices()["priors"]] = rng.uniform(0.1, 1, 3)
-    theta[lay.diagonal_mask()] = 1 + rng.uniform(size=int(lay.diagonal_mask().sum()))
+    theta = random_theta(lay, rng)
     factors = _nlp.residual_jacobian(lay, x, v, settings, None, windows=windows)
     flat = np.asarray(factors.jacobian(theta))
     blocks = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n + nw)])

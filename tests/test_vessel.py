@@ -161,8 +161,15 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     assert isinstance(args, argparse.Namespace)
     gain = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0", "0.3", "--rho0-data", "0.03"]), "xy")
     assert (gain.rho0, gain.rho0_data) == (0.3, 0.03) and fit_options_of(args, "xy").rho0_data is None
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--solver", "lm"]), "xy").solver == "lm"
-    assert fit_options_of(args, "xy").solver == "ipopt"
+    ipopt = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--solver", "ipopt", "--core", "off"]), "xy")
+    assert (ipopt.solver, ipopt.core_spacing) == ("ipopt", None)
+    assert (fit_options_of(args, "xy").solver, fit_options_of(args, "xyh").core_spacing) == ("lm", 0.005)
+    assert (fit_options_of(args, "polar").solver, fit_options_of(args, "polar").core_spacing) == ("ipopt", None)
+    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "0.01"]), "xy").core_spacing == 0.01
+    with pytest.raises(UsageError, match="--core: 'fine' is not a block length or 'off'"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "fine"]), "xy")
+    with pytest.raises(UsageError, match="core_spacing"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "-1"]), "xy")
     pulled = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "20", "--p0-floor", "0"]), "xy")
     assert (pulled.corridor_pull, pulled.p0_floor) == (20.0, 0.0)
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "off"]), "xy").corridor_pull is None

@@ -104,8 +104,14 @@ def add_common_arguments(p: Any) -> None:
                    help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
                         f"reproduces the demos best (default: {FitOptions().warm_starts})")
     p.add_argument("--solver", choices=SOLVERS, default=None,
-                   help="who solves the joint stages: ipopt, or a projected Levenberg-Marquardt loop (faster on some "
-                        "logs, worse on others; docs/benchmarks.md) (default: ipopt)")
+                   help="who solves the joint stages: ipopt, or a projected Levenberg-Marquardt loop that only takes "
+                        "steps that lower J (default: lm for xy and xyh, with --core; ipopt for polar; "
+                        "docs/benchmarks.md)")
+    p.add_argument("--core", default=None, metavar="SPACING|off",
+                   help="solve the full-data stage on means of consecutive samples over blocks about SPACING long "
+                        "(internal units, where the data span [-1, 1]), each weighted by its count; J is reported on "
+                        "every sample; off: every sample (default: "
+                        f"{_core_default()})")
     p.add_argument("--max-iter", type=int, default=None,
                    help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -118,6 +124,15 @@ def add_common_arguments(p: Any) -> None:
                    help=f"Savitzky-Golay smoothing window in s (default: {prep_defaults.window_s:g})")
     p.add_argument("--blend", type=float, default=None,
                    help="length in s of the end-point correction (default: 1/4 of each demo, <= 60 s)")
+
+
+def _core_default() -> str:
+    """The default of ``--core`` by state, for its help."""
+    spacing = {state: fit_options_for(state).core_spacing for state in STATE_KINDS}
+    if len(set(spacing.values())) == 1:
+        value = next(iter(spacing.values()))
+        return "off" if value is None else f"{value:g}"
+    return ", ".join(f"{'off' if v is None else f'{v:g}'} for {k}" for k, v in spacing.items())
 
 
 def _gaussians(text: str) -> int | str:
@@ -147,6 +162,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            warm_starts=args.warm_starts, gmm_seeding=args.gmm_seeding,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            max_iter=args.max_iter, solver=args.solver,
+                           core_spacing=_number_or_off(args.core, "--core", "a block length"),
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),

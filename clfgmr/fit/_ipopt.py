@@ -65,7 +65,7 @@ class _GaussNewtonHessian(ca.Callback):
     """
 
     def __init__(
-        self, factors: ResidualJacobian, n_x: int, n_g: int, n_samples: int, damping: float, trace_rows: IntArray,
+        self, factors: ResidualJacobian, n_x: int, n_g: int, n_samples: float, damping: float, trace_rows: IntArray,
         trace_index: int,
     ) -> None:
         ca.Callback.__init__(self)

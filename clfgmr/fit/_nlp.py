@@ -46,6 +46,12 @@ def _weighted(r: Sym, weights: FloatArray | None) -> Sym:
     return r if weights is None else ca.repmat(ca.DM(np.sqrt(weights)), 1, r.shape[1]) * r
 
 
+def _counted(r: Sym, counts: FloatArray | None) -> Sym:
+    """``sqrt(n_i) r_i`` per column: a sample that stands for ``n_i`` merged ones (see
+    :mod:`._core`) weighs as much as they did."""
+    return r if counts is None else ca.repmat(ca.DM(np.sqrt(counts).reshape(1, -1)), r.shape[0], 1) * r
+
+
 def residuals(params: FieldParameters, x: Sym, v: Sym, settings: LoopSettings,
               weights: FloatArray | None, pull: Sym | None = None) -> tuple[Sym, Sym]:
     """THE residual: ``sqrt(w) * (v - f(x))`` of the closed loop and ``sqrt(w) * (v - v_gmr(x))``
@@ -119,10 +125,11 @@ def _pull_function(pull: Pull, n_dims: int) -> ca.Function:
 
 
 def residual(layout: Layout, theta: Sym, x: FloatArray, v: FloatArray, settings: LoopSettings,
-             weights: FloatArray | None) -> Sym:
-    """The closed-loop residual on data x, v (n, d), stacked ``vec`` (d N entries)."""
+             weights: FloatArray | None, counts: FloatArray | None = None) -> Sym:
+    """The closed-loop residual on data x, v (n, d), stacked ``vec`` (d N entries); ``counts``
+    (n,): how many samples each one stands for (None: one each)."""
     r, _ = residuals(layout.field_parameters(theta), _columns(x), _columns(v), settings, weights, _pull_at(settings, x))
-    return ca.vec(r)
+    return ca.vec(_counted(r, counts))
 
 
 def objective_function(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings,
@@ -164,7 +171,7 @@ class NormalEquations:
     residual).
     """
 
-    def __init__(self, factors: ResidualJacobian, n_x: int, n_samples: int) -> None:
+    def __init__(self, factors: ResidualJacobian, n_x: int, n_samples: float) -> None:
         jacobian = factors.jacobian
         self._jacobian_fn, self.n_x = jacobian, n_x  # kept alive with the buffer
         self._chain, self._chain_rows = factors.chain, factors.rows
@@ -198,7 +205,8 @@ class NormalEquations:
 
 
 def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings, weights: FloatArray | None,
-                      fixed_head: FloatArray | None = None, windows: Windows | None = None) -> ResidualJacobian:
+                      fixed_head: FloatArray | None = None, windows: Windows | None = None,
+                      counts: FloatArray | None = None) -> ResidualJacobian:
     """The residual Jacobian of the Gauss-Newton Hessian (see :class:`ResidualJacobian`).
 
     One SX function of a single sample, differentiated and ``map``-ped over the data (on two
@@ -209,7 +217,8 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     every gating parameter, is differentiated once per iteration (``chain``) instead of once per
     sample (measured on the held-out xyh log, 13908 samples: 0.31 s per evaluation with the
     correction inside, 0.22 s without). With ``fixed_head`` the first parameters are constants
-    and ``theta`` holds the rest (the CLF pre-fit).
+    and ``theta`` holds the rest (the CLF pre-fit). ``counts`` (n,) weigh the samples as in
+    :func:`residual`.
     """
     d = layout.n_dims
     plain = layout.plain
@@ -221,17 +230,20 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
         # the corrected offsets depend on the fixed head only: constants of this stage
         head = np.array(layout.effective(ca.DM(np.r_[fixed_head, np.zeros(n_free)]))).reshape(-1)[: fixed_head.size]
         full = ca.vertcat(ca.SX(ca.DM(head)), ts)
-    xi, vi, ci = ca.SX.sym("x", d), ca.SX.sym("v", d), ca.SX.sym("pull", d)
+    xi, vi, ci, ni = ca.SX.sym("x", d), ca.SX.sym("v", d), ca.SX.sym("pull", d), ca.SX.sym("sqrt_count")
     pulled = settings.pull is not None
     r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights, ci if pulled else None)
-    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci], [ca.densify(ca.jacobian(r, ts))])
+    if counts is not None:
+        r = ni * r
+    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts))])
     many = one.map(x.shape[0], "thread", min(2, threads()))
     pull = _pull_at(settings, x)
     if pull is None:
         pull = ca.DM.zeros(d, x.shape[0])
+    root = ca.DM(np.ones((1, x.shape[0])) if counts is None else np.sqrt(counts).reshape(1, -1))
 
     def blocks(p: ca.MX) -> ca.MX:
-        out = many(p, _columns(x), _columns(v), pull)
+        out = many(p, _columns(x), _columns(v), pull, root)
         if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
             za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
             rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
@@ -336,7 +348,8 @@ class Stage:
 
     ``name``: 'clf', 'joint_subsampled' or 'joint'; ``x``, ``v``: its data (n, d), internal
     units; ``free_from``: the first free parameter (0: all are free; ``layout.gmr_size``: the
-    Lyapunov parameters alone, the GMR held fixed).
+    Lyapunov parameters alone, the GMR held fixed); ``counts`` (n,): how many samples each row
+    stands for when the rows are block means (:mod:`._core`; None: one each).
     """
 
     name: str
@@ -345,6 +358,12 @@ class Stage:
     max_iter: int
     free_from: int = 0
     windows: Windows | None = None
+    counts: FloatArray | None = None
+
+    @property
+    def n_samples(self) -> float:
+        """How many samples the stage's data stand for (its rows, or the sum of ``counts``)."""
+        return float(self.x.shape[0]) if self.counts is None else float(np.sum(self.counts))
 
 
 @dataclass(frozen=True)
@@ -361,7 +380,7 @@ class StageProblem:
     stage: Stage
     theta: ca.MX
     residual: ca.MX
-    n_samples: int
+    n_samples: float
     constraints: ca.MX
     trace_index: int
     trace_rows: IntArray
@@ -382,7 +401,8 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSetting
         fixed = theta[:head]
         free = ca.MX.sym("clf", layout.size - head)
         theta_all = ca.MX.sym("theta", layout.size)
-        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, stage.x, stage.v, settings, weights)])
+        r_fn = ca.Function("r", [theta_all], [residual(layout, theta_all, stage.x, stage.v, settings, weights,
+                                                        stage.counts)])
         resid = r_fn(ca.vertcat(ca.DM(fixed), free))
         constraints = _scale_constraint(layout, free, -head)
 
@@ -390,12 +410,12 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSetting
             return project(layout, np.r_[fixed, x])[head:]
 
         def jacobian() -> ResidualJacobian:
-            return residual_jacobian(layout, stage.x, stage.v, settings, weights, fixed_head=fixed)
+            return residual_jacobian(layout, stage.x, stage.v, settings, weights, fixed_head=fixed, counts=stage.counts)
     else:
         free = ca.MX.sym("theta", layout.size)
         simplex = ca.sum1(free[layout.slices()["priors"]]) - 1
         constraints = ca.vertcat(simplex, _scale_constraint(layout, free, 0))
-        resid = residual(layout, free, stage.x, stage.v, settings, weights)
+        resid = residual(layout, free, stage.x, stage.v, settings, weights, stage.counts)
         if stage.windows is not None:
             resid = ca.vertcat(resid, stage.windows.residual(layout.field_parameters(free), settings, weights))  # type: ignore[assignment]
 
@@ -403,8 +423,9 @@ def build(layout: Layout, stage: Stage, theta: FloatArray, settings: LoopSetting
             return project(layout, x)
 
         def jacobian() -> ResidualJacobian:
-            return residual_jacobian(layout, stage.x, stage.v, settings, weights, windows=stage.windows)
+            return residual_jacobian(layout, stage.x, stage.v, settings, weights, windows=stage.windows,
+                                     counts=stage.counts)
 
-    n_terms = stage.x.shape[0] + (stage.windows.n if stage.windows is not None and not head else 0)
+    n_terms = stage.n_samples + (stage.windows.n if stage.windows is not None and not head else 0)
     return StageProblem(stage, free, resid, n_terms, constraints, int(constraints.shape[0]) - 1,
                         r0_rows, theta[head:], lbx[head:], ubx[head:], project_free, jacobian)

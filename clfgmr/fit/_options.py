@@ -36,6 +36,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "stall_iter": (Interval(int, 1, None),),
     "subsample": (Interval(int, 1, None), None),
     "subsample_size": (Interval(int, 1, None),),
+    "core_spacing": (Interval(float, 0, None, closed="neither"), None),
     "rho0": (Interval(float, 0, 1, closed="neither"),),
     "rho0_data": (Interval(float, 0, 1, closed="neither"), None),
     "tol": (Interval(float, 0, None, closed="neither"),),
@@ -107,7 +108,9 @@ class FitOptions:
         rule; ``hessian`` and ``gn_damping`` do not apply there). The CLF pre-fit stays with
         Ipopt (the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
         Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
-        one port model, slower and worse on another, so not the default.
+        one port model, slower and worse on another, so not the default of ``fit()``; with
+        ``core_spacing`` it is the vessel default for planar states ("A core set and the
+        Levenberg-Marquardt loop").
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
@@ -128,6 +131,13 @@ class FitOptions:
         iterations runs 10x cheaper and the full-data stage only polishes (see docs/benchmarks.md).
     subsample_size : int
         About how many samples the automatic subsample keeps (default 300).
+    core_spacing : float or None
+        Solve the full-data stage on block means of consecutive samples, each block
+        ``core_spacing`` long in path length (internal units, where the data span ``[-1, 1]``)
+        and weighted by its number of samples: the same least-squares J up to a constant and
+        a term of the block's length (:mod:`clfgmr.fit._core`), on fewer rows. J is still
+        reported on every sample. None (default): every sample. The vessel default for ``xy``
+        and ``xyh`` is 0.005 (4-6 m on the port logs; docs/benchmarks.md).
     decay_rate : None, "auto" or float
         Ask Sontag's switch for an exponential rate, ``dV/dt < -lambda V`` (1/s): ``"auto"``
         takes ``lambda = 1 / T`` with ``T`` the longest demonstration's duration (a decrease the
@@ -237,6 +247,7 @@ class FitOptions:
     p0_floor: float = 0.0
     subsample: int | None = None
     subsample_size: int = 300
+    core_spacing: float | None = None
     decay_rate: float | str | None = None
     speed_envelope: float | None = None
     speed_groups: tuple[tuple[int, ...], ...] | None = None
@@ -328,6 +339,7 @@ class FitOptions:
             "corridor_pull": self.corridor_pull,
             "pull_spacing": self.pull_spacing,
             "p0_floor": self.p0_floor,
+            "core_spacing": self.core_spacing,
         }
 
 

@@ -19,6 +19,7 @@ from ..errors import FitError, FitWarning, UsageError
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm
 from ..model import CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _lm, _nlp
+from ._core import block_means
 from ._corridor import corridor_samples, heading_samples, pull_pieces
 from ._layout import Layout
 from ._options import FitOptions, FitProgress
@@ -121,23 +122,32 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     pull = _pull(demos, options)
     settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data, pull)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
-    datasets = [(xs, vs)]
+    datasets: list[tuple[FloatArray, FloatArray, FloatArray | None]] = [(xs, vs, None)]
+    if options.core_spacing is not None:  # the full-data stage on block means (._core), J reported on all samples
+        scaling = warm.scaling
+        xc, vc, counts = block_means([p / scaling.position_scale for p in demos.positions],
+                                     [v / scaling.velocity_scale for v in demos.velocities],
+                                     [t * scaling.time_scale for t in demos.times], options.core_spacing)
+        if extra is not None:
+            xc, vc, counts = np.vstack([xc, extra[0]]), np.vstack([vc, extra[1]]), np.r_[counts, np.ones(len(extra[0]))]
+        if xc.shape[0] < xs.shape[0]:
+            datasets = [(xc, vc, counts)]
     step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / options.subsample_size))
     if step > 1:
         xsub, vsub = demos.subsample(step).stacked()
         xsub, vsub = xsub / warm.scaling.position_scale, vsub / warm.scaling.velocity_scale
         if extra is not None:  # the same share of corrective samples as in the full data
             xsub, vsub = np.vstack([xsub, extra[0][::step]]), np.vstack([vsub, extra[1][::step]])
-        datasets.insert(0, (xsub, vsub))
+        datasets.insert(0, (xsub, vsub, None))
     windows = None
     if options.rollout_weight is not None:
         za, zb, tw = rollout_windows(demos, options.rollout_window, warm.scaling)
         windows = _nlp.Windows(za, zb, tw, float(options.rollout_weight), options.rollout_substeps)
 
     def joint(i: int, theta: FloatArray) -> tuple[StageResult, FloatArray]:
-        xd, vd = datasets[i]
+        xd, vd, counts = datasets[i]
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
-        stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows)
+        stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows, counts=counts)
         record, theta = _solver(options)(_nlp.build(layout, stage, theta, settings, weights), options, start, progress)
         return record, _nlp.project(layout, theta)
 
@@ -153,8 +163,8 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         logger.info("warm start: J(GMR alone)=%.6g  J(closed loop)=%.6g  (EM gains: %s)", j_gmr, j_warm, j_em)
         records: list[StageResult] = []
         if options.clf_prefit and layout.size > layout.gmr_size:
-            xd, vd = datasets[0]
-            stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size)
+            xd, vd, counts = datasets[0]
+            stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size, counts=counts)
             record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
                                             progress)
             records.append(record)

@@ -22,6 +22,14 @@ __all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", 
 #: A rollout from a demo's start "arrives" when it ends this close to the berth (metres).
 ARRIVAL_TOLERANCE_M = 5.0
 
+#: How a planar vessel state's fit is solved: the full-data stage on block means of consecutive
+#: samples about 0.005 internal units long (4-6 m on the port logs: 11230-13908 samples become
+#: 777-2321 rows; ``fit/_core.py``) and the joint stages by the projected Levenberg-Marquardt
+#: loop, which only takes steps that lower J. Measured on both port scenes, xy and xyh
+#: (docs/benchmarks.md, "A core set and the Levenberg-Marquardt loop"): items 1-6 on three of the
+#: four models where Ipopt on every sample met them on two, at a third to a sixth of the fit time.
+FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
+
 #: What differs from :class:`clfgmr.FitOptions`' defaults, by state: the paper's rho0 = 0.1
 #: without the rest constraint for all; loss weights balanced when the state has a heading (its
 #: internal rate is ~50x the position rates on the bundled log). Measured on that log (xy, 200
@@ -37,8 +45,8 @@ ARRIVAL_TOLERANCE_M = 5.0
 #: 1, 2, 5 to 1, 2, 3, 5 of the port benchmark and kept the bundled log's at 1-6 (before the pull
 #: they cost the bundled log its random starts; docs/benchmarks.md, "A pull back to the corridor").
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
-    "xy": {"axis_weights": "uniform", "gmm_seeding": "time"},
-    "xyh": {"axis_weights": "balanced", "corridor_heading": math.radians(20.0)},
+    "xy": {"axis_weights": "uniform", "gmm_seeding": "time", **FAST_FIT},
+    "xyh": {"axis_weights": "balanced", "corridor_heading": math.radians(20.0), **FAST_FIT},
     "polar": {"axis_weights": "balanced"},
 }
 
