@@ -27,7 +27,7 @@ ARRIVAL_TOLERANCE_M = 5.0
 #: 777-2321 rows; ``fit/_core.py``) and the joint stages by the projected Levenberg-Marquardt
 #: loop, which only takes steps that lower J. Measured on both port scenes, xy and xyh
 #: (docs/benchmarks.md, "A core set and the Levenberg-Marquardt loop"): items 1-6 on three of the
-#: four models where Ipopt on every sample met them on two, at a third to a sixth of the fit time.
+#: four models where Ipopt on every sample met them on two, at 1/2 to 1/8 of the fit time.
 FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
 
 #: What differs from :class:`clfgmr.FitOptions`' defaults, by state: the paper's rho0 = 0.1
