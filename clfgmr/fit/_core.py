@@ -30,11 +30,7 @@ import numpy as np
 
 from .._typing import FloatArray
 
-__all__ = ["block_means", "DEFAULT_SPACING"]
-
-#: Block length in internal units (1/400 of the data's half-span; 2.5 m on a log reaching 1 km
-#: from the berth). See :class:`clfgmr.FitOptions` ``core_spacing``.
-DEFAULT_SPACING = 0.0025
+__all__ = ["block_means"]
 
 
 def block_means(positions: list[FloatArray], velocities: list[FloatArray], times: list[FloatArray],
