@@ -126,7 +126,7 @@ def test_a_linear_field_is_learned_exactly_from_the_blocks():
     assert model.metadata["fit_options"]["core_spacing"] == 0.02
 
 
-def test_the_reported_objective_is_that_of_every_sample():
+def test_the_reported_objective_is_that_of_every_sample(monkeypatch):
     """On the planted demos the core stage runs on fewer rows, yet FitResult.objective is J of
     the returned model on all samples (the stage's own J, of the block means, is lower by the
     blocks' scatter)."""
@@ -140,13 +140,10 @@ def test_the_reported_objective_is_that_of_every_sample():
         rows.append(stage.x.shape[0])
         return original(layout, stage, theta, settings, weights)
 
-    _nlp.build = spy
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FitWarning)
-            model = fit(demos, quick_options(n_gaussians=3, core_spacing=0.05, subsample=1))
-    finally:
-        _nlp.build = original
+    monkeypatch.setattr(_nlp, "build", spy)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, quick_options(n_gaussians=3, core_spacing=0.05, subsample=1))
     assert rows and max(rows) < demos.n_samples / 2
     r = model.fit_result
     x, v = demos.stacked()

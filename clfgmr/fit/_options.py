@@ -132,9 +132,10 @@ class FitOptions:
     subsample_size : int
         About how many samples the automatic subsample keeps (default 300).
     core_spacing : float or None
-        Solve the full-data stage on block means of consecutive samples, each block
-        ``core_spacing`` long in path length (internal units, where the data span ``[-1, 1]``)
-        and weighted by its number of samples: the same least-squares J up to a constant and
+        Solve the full-data stage on block means of consecutive samples, cut every ``m`` sample
+        periods with ``m`` the whole number nearest to ``core_spacing`` over the median speed
+        (so a block is about ``core_spacing`` long, internal units, where the data span
+        ``[-1, 1]``), each weighted by its number of samples: the same least-squares J up to a constant and
         a term of the block's length (:mod:`clfgmr.fit._core`), on fewer rows. J is still
         reported on every sample. None (default): every sample. The vessel default for ``xy``
         and ``xyh`` is 0.005 (4-6 m on the port logs; docs/benchmarks.md).
