@@ -50,6 +50,7 @@ from scipy.spatial import cKDTree
 
 from clfgmr import GuidanceModel
 from clfgmr.data import example_path
+from clfgmr.integrate import rk4_step
 from clfgmr.metrics import distance_to_target, evaluate_demos, swept_error_area
 from clfgmr.simulate import Disturbance, simulate
 from clfgmr.vessel import PreparedLog, PrepOptions, VesselLog, fit_log, fit_options_for, read_log
@@ -85,6 +86,42 @@ def _plane(x: np.ndarray) -> np.ndarray:
 def _first_within(dist: np.ndarray, radius: float) -> int | None:
     hit = np.nonzero(dist <= radius)[0]
     return int(hit[0]) if hit.size else None
+
+
+def _finite_or_inf(values: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(values), values, np.inf)
+
+
+def _current_runs(model: GuidanceModel, x0: np.ndarray, current: np.ndarray, duration: np.ndarray, dt: float,
+                  engine_off: np.ndarray | None, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """RK4 runs of :func:`clfgmr.simulate.simulate` from the rows of ``x0``, each in its constant
+    ``current`` for its ``duration``: uncompensated (``engine_off`` None) or compensated over
+    ground with the engine off for 30 s from ``engine_off``. Returns the end states and, for the
+    compensated runs, each run's largest distance to the demonstrated corridor (``tree``) after
+    the drift (zeros otherwise)."""
+    n_steps = np.ceil(duration / dt - 1e-9).astype(int)
+    x = np.array(x0, dtype=float)
+    gap = np.zeros(len(x))
+    with np.errstate(all="ignore"):
+        for k in range(int(n_steps.max())):
+            live = k < n_steps
+            if engine_off is None:
+                def rhs(s: np.ndarray) -> np.ndarray:
+                    return model.velocity(s) + current
+                step = rk4_step(lambda _t, s: rhs(s), x, dt)
+            else:
+                t = k * dt
+                off = (t >= engine_off) & (t < engine_off + 30.0)
+                step = np.where(off[:, None], x + dt * current, rk4_step(lambda _t, s: model.velocity(s), x, dt))
+            x = np.where(live[:, None], step, x)
+            if engine_off is not None:
+                after = live & ((k + 1) * dt >= engine_off + 30.0)
+                if after.any():
+                    ok = np.all(np.isfinite(x[after]), axis=1)
+                    dist = np.full(int(after.sum()), np.inf)
+                    dist[ok] = tree.query(_plane(x[after][ok]))[0]
+                    gap[after] = np.maximum(gap[after], dist)
+    return x, gap
 
 
 def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str, Any]:
@@ -153,24 +190,30 @@ def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str,
             fractions.append(float(np.mean(dist <= ARRIVAL_M)))
     out["random_fractions"] = fractions
 
-    # 4. currents
+    # 4. currents: every direction and demo start at once (the RK4 of clfgmr.simulate, batched;
+    # checked against simulate() on the first run of each kind)
     tree = cKDTree(_plane(x_all))
-    worst_uncomp, worst_comp_end, worst_corridor = 0.0, 0.0, 0.0
+    starts4, currents, t_off, dur4 = [], [], [], []
     for ex, ny in DIRECTIONS.values():
-        current = (0.3 * ex, 0.3 * ny)
-        for q, dur, label in zip(demos.positions, durations, demos.labels):
-            run = simulate(model, q[0], 3 * dur, 2 * p, Disturbance(current=current), label=label)
-            worst_uncomp = max(worst_uncomp, run.final_distance if np.isfinite(run.final_distance) else math.inf)
-            t0 = 0.25 * dur
-            drift = Disturbance(current=current, engine_off=(t0, t0 + 30.0), compensated=True)
-            run = simulate(model, q[0], 2 * dur, 2 * p, drift, label=label)
-            worst_comp_end = max(worst_comp_end, run.final_distance if np.isfinite(run.final_distance) else math.inf)
-            after = run.t >= t0 + 30.0
-            gap = tree.query(_plane(run.states[after]))[0] if np.all(np.isfinite(run.states[after])) else [math.inf]
-            worst_corridor = max(worst_corridor, float(np.max(gap)))
-    out["current_uncomp_end"] = worst_uncomp
-    out["current_comp_end"] = worst_comp_end
-    out["current_comp_corridor"] = worst_corridor
+        for q, dur in zip(demos.positions, durations):
+            c = np.zeros(d)
+            c[:2] = (0.3 * ex, 0.3 * ny)
+            starts4.append(q[0])
+            currents.append(c)
+            t_off.append(0.25 * dur)
+            dur4.append(dur)
+    x4, c4, t4, dur_arr = np.array(starts4), np.array(currents), np.array(t_off), np.array(dur4)
+    end, _ = _current_runs(model, x4, c4, 3 * dur_arr, 2 * p, None, tree)
+    end_c, gap = _current_runs(model, x4, c4, 2 * dur_arr, 2 * p, t4, tree)
+    run = simulate(model, x4[0], 3 * dur_arr[0], 2 * p, Disturbance(current=tuple(c4[0, :2])))
+    drift = simulate(model, x4[0], 2 * dur_arr[0], 2 * p,
+                     Disturbance(current=tuple(c4[0, :2]), engine_off=(t4[0], t4[0] + 30.0), compensated=True))
+    if not (np.allclose(run.states[-1], end[0], rtol=1e-9, atol=1e-9)
+            and np.allclose(drift.states[-1], end_c[0], rtol=1e-9, atol=1e-9)):
+        raise RuntimeError("the batched current runs differ from clfgmr.simulate: fix _current_runs")
+    out["current_uncomp_end"] = float(np.max(_finite_or_inf(distance_to_target(model, end))))
+    out["current_comp_end"] = float(np.max(_finite_or_inf(distance_to_target(model, end_c))))
+    out["current_comp_corridor"] = float(np.max(gap))
 
     # 5. corridor: starts 30 m to either side
     worst = 0.0
