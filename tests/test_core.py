@@ -37,7 +37,8 @@ def test_blocks_cover_every_sample_once_and_last_one_block_of_time():
     cuts = np.r_[0, np.cumsum(n).astype(int)]
     for k, (a, b) in enumerate(zip(cuts[:-2], cuts[1:-1])):  # every block but the target's lasts less than tau
         assert t[b - 1] - t[a] < tau
-        assert k == 0 or t[a] - t[a - 1] > 0 and np.floor(t[a] / tau) > np.floor(t[a - 1] / tau)  # cut at a bin edge
+        edge = np.floor((t[a] + dt / 2) / tau) > np.floor((t[a - 1] + dt / 2) / tau)
+        assert k == 0 or t[a] - t[a - 1] > 0 and edge  # cut at a bin edge, half a period off the clock
         np.testing.assert_allclose(xc[k], x[a:b].mean(axis=0), atol=1e-15)
         np.testing.assert_allclose(vc[k], v[a:b].mean(axis=0), atol=1e-15)
     assert len(n) < len(x) / 3
@@ -152,3 +153,59 @@ def test_the_reported_objective_is_that_of_every_sample(monkeypatch):
     assert r.stages[-1].objective < r.objective
     with pytest.raises(ValueError, match="core_spacing"):
         FitOptions(core_spacing=0.0)
+
+
+def test_blocks_of_a_number_of_periods():
+    """``periods=k`` cuts every k sample periods whatever the speed: on a regular clock the
+    blocks are the runs of k consecutive samples (the last sample alone); ``spacing`` with the
+    length m of block_length gives the same blocks as ``periods=m``."""
+    x, v, t = _curve(n=101)
+    xc, vc, n = core.block_means([x], [v], [t], periods=7)
+    assert n.sum() == 101 and n[-1] == 1 and np.all(n[:-2] == 7)
+    np.testing.assert_allclose(xc[3], x[21:28].mean(axis=0), atol=1e-15)
+    np.testing.assert_allclose(vc[3], v[21:28].mean(axis=0), atol=1e-15)
+    m = core.block_length([v], [t], 0.05)
+    for got, want in zip(core.block_means([x], [v], [t], 0.05), core.block_means([x], [v], [t], periods=m)):
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="one of spacing and periods"):
+        core.block_means([x], [v], [t], 0.05, periods=3)
+    with pytest.raises(ValueError, match="periods"):
+        core.block_means([x], [v], [t], periods=0)
+
+
+def test_the_subsampled_stage_fits_block_means_with_a_core_set(monkeypatch):
+    """With core_spacing the subsampled stage fits block means of ``subsample`` sample periods,
+    weighted by their counts (which sum to the number of samples); without it, every
+    ``subsample``-th sample of each demo and its last, unweighted."""
+    from clfgmr.fit import _nlp
+
+    demos = toy.planted_demos()
+    stages: list[_nlp.Stage] = []
+    original = _nlp.build
+
+    def spy(layout, stage, theta, settings, weights):
+        stages.append(stage)
+        return original(layout, stage, theta, settings, weights)
+
+    monkeypatch.setattr(_nlp, "build", spy)
+
+    def first_joint(options: FitOptions):
+        stages.clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FitWarning)
+            model = fit(demos, options)
+        return model, next(s for s in stages if s.name == "joint_subsampled")
+
+    model, sub = first_joint(quick_options(n_gaussians=3, core_spacing=0.05, subsample=10))
+    sc = model.scaling
+    xb, vb, nb = core.block_means([p / sc.position_scale for p in demos.positions],
+                                  [v / sc.velocity_scale for v in demos.velocities],
+                                  [t * sc.time_scale for t in demos.times], periods=10)
+    assert nb.sum() == demos.n_samples and np.max(nb) == 10 and len(nb) < demos.n_samples / 8
+    np.testing.assert_allclose(sub.x, xb, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(sub.v, vb, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(sub.counts, nb)
+    _, plain = first_joint(quick_options(n_gaussians=3, subsample=10))
+    xs, _ = demos.subsample(10).stacked()
+    assert plain.counts is None
+    np.testing.assert_allclose(plain.x, xs / sc.position_scale, rtol=1e-12)

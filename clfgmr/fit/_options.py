@@ -137,8 +137,14 @@ class FitOptions:
         (so a block is about ``core_spacing`` long, internal units, where the data span
         ``[-1, 1]``), each weighted by its number of samples: the same least-squares J up to a constant and
         a term of the block's length (:mod:`clfgmr.fit._core`), on fewer rows. J is still
-        reported on every sample. None (default): every sample. The vessel default for ``xy``
-        and ``xyh`` is 0.005 (4-6 m on the port logs; docs/benchmarks.md).
+        reported on every sample. With a core set the subsampled stage (``subsample``) fits
+        block means too, of blocks ``subsample`` sample periods long, rather than every
+        ``subsample``-th sample: each row then averages its block's noise, and dropping a sample or
+        moving the target by a centimetre changes its rows by as little, where a subsample keeps
+        other samples (on the port logs, with the vessel defaults, the largest change of a demo's
+        SEA under such perturbations went from 10-356 % to at most 15 %; docs/benchmarks.md).
+        None (default): every sample. The vessel default for ``xy`` and ``xyh`` is 0.005 (4-6 m
+        on the port logs).
     decay_rate : None, "auto" or float
         Ask Sontag's switch for an exponential rate, ``dV/dt < -lambda V`` (1/s): ``"auto"``
         takes ``lambda = 1 / T`` with ``T`` the longest demonstration's duration (a decrease the

@@ -124,16 +124,14 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     datasets: list[tuple[FloatArray, FloatArray, FloatArray | None]] = [(xs, vs, None)]
     if options.core_spacing is not None:  # the full-data stage on block means (._core), J reported on all samples
-        scaling = warm.scaling
-        xc, vc, counts = block_means([p / scaling.position_scale for p in demos.positions],
-                                     [v / scaling.velocity_scale for v in demos.velocities],
-                                     [t * scaling.time_scale for t in demos.times], options.core_spacing)
-        if extra is not None:
-            xc, vc, counts = np.vstack([xc, extra[0]]), np.vstack([vc, extra[1]]), np.r_[counts, np.ones(len(extra[0]))]
+        xc, vc, counts = _core_set(demos, warm, extra, spacing=options.core_spacing)
         if xc.shape[0] < xs.shape[0]:
             datasets = [(xc, vc, counts)]
     step = options.subsample if options.subsample is not None else max(1, round(demos.n_samples / options.subsample_size))
-    if step > 1:
+    if step > 1 and options.core_spacing is not None:  # block means of `step` sample periods (._core)
+        xsub, vsub, csub = _core_set(demos, warm, extra, periods=step)
+        datasets.insert(0, (xsub, vsub, csub))
+    elif step > 1:
         xsub, vsub = demos.subsample(step).stacked()
         xsub, vsub = xsub / warm.scaling.position_scale, vsub / warm.scaling.velocity_scale
         if extra is not None:  # the same share of corrective samples as in the full data
@@ -232,6 +230,20 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     x_all, _ = demos.stacked()
     box = {"lo": [float(v) for v in x_all.min(axis=0)], "hi": [float(v) for v in x_all.max(axis=0)]}
     return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
+
+
+def _core_set(demos: Demonstrations, warm: WarmStart, extra: tuple[FloatArray, FloatArray] | None,
+              spacing: float | None = None, periods: int | None = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Block means and counts of the demonstrations in internal units (:func:`._core.block_means`),
+    followed by the corrective samples ``extra``, each of count 1 (all of them: their share of J
+    is the full data's)."""
+    scaling = warm.scaling
+    xc, vc, counts = block_means([p / scaling.position_scale for p in demos.positions],
+                                 [v / scaling.velocity_scale for v in demos.velocities],
+                                 [t * scaling.time_scale for t in demos.times], spacing, periods=periods)
+    if extra is not None:
+        xc, vc, counts = np.vstack([xc, extra[0]]), np.vstack([vc, extra[1]]), np.r_[counts, np.ones(len(extra[0]))]
+    return xc, vc, counts
 
 
 @dataclasses.dataclass(eq=False)
