@@ -182,7 +182,7 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
 
 
 def test_the_em_start_of_each_state_and_its_flags():
-    """xy: EM from equal-duration pieces (no seed); with a heading: k-means. Asking for EM runs
+    """xy and xyh: EM from equal-duration pieces (no seed); polar: k-means. Asking for EM runs
     means k-means restarts; asking for both is refused."""
     from clfgmr import UsageError
     from clfgmr.cli import build_parser
@@ -190,7 +190,8 @@ def test_the_em_start_of_each_state_and_its_flags():
     from clfgmr.vessel import OFF, fit_options_for
 
     assert fit_options_for("xy").gmm_seeding == "time"
-    assert fit_options_for("xyh").gmm_seeding == "kmeans" and fit_options_for("polar").gmm_seeding == "kmeans"
+    assert fit_options_for("xyh").gmm_seeding == "time" and fit_options_for("polar").gmm_seeding == "kmeans"
+    assert fit_options_for("xyh", gmm_init=10).gmm_seeding == "kmeans"
     assert fit_options_for("xy", gmm_init=10).gmm_seeding == "kmeans"
     with pytest.raises(UsageError, match="gmm_init=10 asks for EM runs"):
         fit_options_for("xy", gmm_init=10, gmm_seeding="time")

@@ -27,26 +27,32 @@ ARRIVAL_TOLERANCE_M = 5.0
 #: 777-2321 rows; ``fit/_core.py``) and the joint stages by the projected Levenberg-Marquardt
 #: loop, which only takes steps that lower J. Measured on both port scenes, xy and xyh
 #: (docs/benchmarks.md, "A core set and the Levenberg-Marquardt loop"): items 1-6 on three of the
-#: four models where Ipopt on every sample met them on two, at 1/2 to 1/8 of the fit time.
+#: four models where Ipopt on every sample met them on two, at 1/2 to 1/8 of the fit time. The
+#: subsampled stage then fits coarser block means as well, which made the outcome robust: a
+#: demo's SEA moves by at most 15 % (was 10-356 %) when the target moves 1 cm, every 100th sample
+#: is dropped or the seed changes ("Block means in the subsampled stage").
 FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
 
 #: What differs from :class:`clfgmr.FitOptions`' defaults, by state: the paper's rho0 = 0.1
 #: without the rest constraint for all; loss weights balanced when the state has a heading (its
 #: internal rate is ~50x the position rates on the bundled log). Measured on that log (xy, 200
 #: random starts, integrated at twice the data period): rho0 0.1 / no rest: 100 % converge, SEA
-#: 3496/2292/4035 m²; rho0 0.3 / rest: 100 %, SEA 3761/2266/4446 m². An ``xy`` state's EM starts
-#: from equal-duration pieces of the demos (``gmm_seeding="time"``, deterministic: no seed): on
-#: both port scenes it met item 4 of the port benchmark besides 1-3 and 6 (k-means: 1-3 and 6, and
-#: 1-2 on the held-out scene) and kept 1-4 under the data perturbations; on LASA mean SEA 430
-#: against 482 mm². With a heading it lost the held-out scene (0 % of random starts arrive), so
-#: ``xyh`` keeps k-means (docs/benchmarks.md, "Where EM starts"). An ``xyh`` state also gets
-#: corrective samples turned 20 degrees off the demos' heading (``corridor_heading``): with the
-#: corridor pull and the floor on P0 they brought the held-out basin's heading model from items
-#: 1, 2, 5 to 1, 2, 3, 5 of the port benchmark and kept the bundled log's at 1-6 (before the pull
-#: they cost the bundled log its random starts; docs/benchmarks.md, "A pull back to the corridor").
+#: 3496/2292/4035 m²; rho0 0.3 / rest: 100 %, SEA 3761/2266/4446 m². A planar state's EM starts
+#: from equal-duration pieces of the demos (``gmm_seeding="time"``, deterministic: no seed). On
+#: ``xy`` it met item 4 of the port benchmark on both scenes besides 1-3 and 6, where k-means met
+#: 1-3 and 6 (docs/benchmarks.md, "Where EM starts"). On ``xyh`` it is the default since the
+#: subsampled stage fits block means (``core_spacing``): with k-means the held-out basin's heading
+#: model met items 1, 2, 3, 5 and its SEA moved by 93-356 % when the data were perturbed; from
+#: the pieces it meets 1, 2, 3, 5, 6 (item 4 at 21 m of 20) and moves by 0-15 %, and the bundled
+#: log's keeps 1-6 (docs/benchmarks.md, "Block means in the subsampled stage"). An ``xyh`` state
+#: also gets corrective samples turned 20 degrees off the demos' heading (``corridor_heading``):
+#: with the corridor pull and the floor on P0 they brought the held-out basin's heading model from
+#: items 1, 2, 5 to 1, 2, 3, 5 of the port benchmark and kept the bundled log's at 1-6 (before the
+#: pull they cost the bundled log its random starts; docs/benchmarks.md, "A pull back to the
+#: corridor").
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
     "xy": {"axis_weights": "uniform", "gmm_seeding": "time", **FAST_FIT},
-    "xyh": {"axis_weights": "balanced", "corridor_heading": math.radians(20.0), **FAST_FIT},
+    "xyh": {"axis_weights": "balanced", "gmm_seeding": "time", "corridor_heading": math.radians(20.0), **FAST_FIT},
     "polar": {"axis_weights": "balanced"},
 }
 
