@@ -288,7 +288,7 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               f"final {s['J_final']:.5g}\n")
     rule = s["stall_rule"]
     how = (f"stopped by clfgmr's stall rule (J improved by less than {rule['stall_tol']:g} over the last "
-           f"{rule['stall_iter']} iterations), not by Ipopt's own convergence test"
+           f"{rule['stall_iter']} iterations), not by the solver's own convergence test"
            if s["stopped_by"] == "stall rule" else f"Ipopt stopped: {s['ipopt_status']}" if s["stopped_by"] == "Ipopt"
            else f"{s['stopped_by']} stopped: {s['fit_status']}")
     out.write(f"fit: {how}; {s['ipopt_iterations']} iterations, {s['fit_time_s']:.1f} s "
