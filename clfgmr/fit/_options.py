@@ -125,10 +125,11 @@ class FitOptions:
         a residual velocity at the target that Sontag's term must cancel, which makes the closed
         loop discontinuous at the target and the final approach slow and step-dependent.
     subsample : int or None
-        Solve first on every ``subsample``-th sample of each demo, then refine on all data
-        (1 = off). ``None`` (default) picks the step that leaves about ``subsample_size``
-        samples: consecutive samples of a demonstration are nearly identical, so the bulk of the
-        iterations runs 10x cheaper and the full-data stage only polishes (see docs/benchmarks.md).
+        Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
+        means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
+        (default) picks the step that leaves about ``subsample_size`` samples: consecutive samples
+        of a demonstration are nearly identical, so the bulk of the iterations runs 10x cheaper and
+        the full-data stage only polishes (see docs/benchmarks.md).
     subsample_size : int
         About how many samples the automatic subsample keeps (default 300).
     core_spacing : float or None
