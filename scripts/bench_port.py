@@ -208,9 +208,11 @@ def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str,
     run = simulate(model, x4[0], 3 * dur_arr[0], 2 * p, Disturbance(current=tuple(c4[0, :2])))
     drift = simulate(model, x4[0], 2 * dur_arr[0], 2 * p,
                      Disturbance(current=tuple(c4[0, :2]), engine_off=(t4[0], t4[0] + 30.0), compensated=True))
-    if not (np.allclose(run.states[-1], end[0], rtol=1e-9, atol=1e-9)
-            and np.allclose(drift.states[-1], end_c[0], rtol=1e-9, atol=1e-9)):
-        raise RuntimeError("the batched current runs differ from clfgmr.simulate: fix _current_runs")
+    for ref, mine in ((run, end[0]), (drift, end_c[0])):  # a diverged run stops early in simulate(): inf here
+        same = (not np.all(np.isfinite(mine))) if ref.diverged_at is not None else np.allclose(ref.states[-1], mine,
+                                                                                               rtol=1e-9, atol=1e-9)
+        if not same:
+            raise RuntimeError("the batched current runs differ from clfgmr.simulate: fix _current_runs")
     out["current_uncomp_end"] = float(np.max(_finite_or_inf(distance_to_target(model, end))))
     out["current_comp_end"] = float(np.max(_finite_or_inf(distance_to_target(model, end_c))))
     out["current_comp_corridor"] = float(np.max(gap))

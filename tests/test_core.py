@@ -18,6 +18,22 @@ from helpers import quick_options, random_box, random_theta
 core = importlib.import_module("clfgmr.fit._core")
 
 
+@pytest.fixture
+def built_stages(monkeypatch):
+    """The stages the fit builds (``_nlp.build`` watched), in order."""
+    from clfgmr.fit import _nlp
+
+    stages: list = []
+    original = _nlp.build
+
+    def spy(layout, stage, theta, settings, weights):
+        stages.append(stage)
+        return original(layout, stage, theta, settings, weights)
+
+    monkeypatch.setattr(_nlp, "build", spy)
+    return stages
+
+
 def _curve(n: int = 400, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     t = np.linspace(0, 1, n)
@@ -127,25 +143,15 @@ def test_a_linear_field_is_learned_exactly_from_the_blocks():
     assert model.metadata["fit_options"]["core_spacing"] == 0.02
 
 
-def test_the_reported_objective_is_that_of_every_sample(monkeypatch):
+def test_the_reported_objective_is_that_of_every_sample(built_stages):
     """On the planted demos the core stage runs on fewer rows, yet FitResult.objective is J of
     the returned model on all samples (the stage's own J, of the block means, is lower by the
     blocks' scatter)."""
-    from clfgmr.fit import _nlp
-
     demos = toy.planted_demos()
-    rows: list[int] = []
-    original = _nlp.build
-
-    def spy(layout, stage, theta, settings, weights):
-        rows.append(stage.x.shape[0])
-        return original(layout, stage, theta, settings, weights)
-
-    monkeypatch.setattr(_nlp, "build", spy)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FitWarning)
         model = fit(demos, quick_options(n_gaussians=3, core_spacing=0.05, subsample=1))
-    assert rows and max(rows) < demos.n_samples / 2
+    assert built_stages and max(stage.x.shape[0] for stage in built_stages) < demos.n_samples / 2
     r = model.fit_result
     x, v = demos.stacked()
     internal = (v - model.velocity(x)) / model.scaling.velocity_scale
@@ -173,28 +179,18 @@ def test_blocks_of_a_number_of_periods():
         core.block_means([x], [v], [t], periods=0)
 
 
-def test_the_subsampled_stage_fits_block_means_with_a_core_set(monkeypatch):
+def test_the_subsampled_stage_fits_block_means_with_a_core_set(built_stages):
     """With core_spacing the subsampled stage fits block means of ``subsample`` sample periods,
     weighted by their counts (which sum to the number of samples); without it, every
     ``subsample``-th sample of each demo and its last, unweighted."""
-    from clfgmr.fit import _nlp
-
     demos = toy.planted_demos()
-    stages: list[_nlp.Stage] = []
-    original = _nlp.build
-
-    def spy(layout, stage, theta, settings, weights):
-        stages.append(stage)
-        return original(layout, stage, theta, settings, weights)
-
-    monkeypatch.setattr(_nlp, "build", spy)
 
     def first_joint(options: FitOptions):
-        stages.clear()
+        built_stages.clear()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FitWarning)
             model = fit(demos, options)
-        return model, next(s for s in stages if s.name == "joint_subsampled")
+        return model, next(s for s in built_stages if s.name == "joint_subsampled")
 
     model, sub = first_joint(quick_options(n_gaussians=3, core_spacing=0.05, subsample=10))
     sc = model.scaling

@@ -109,8 +109,9 @@ def add_common_arguments(p: Any) -> None:
                         "docs/benchmarks.md)")
     p.add_argument("--core", default=None, metavar="SPACING|off",
                    help="solve the full-data stage on means of consecutive samples over blocks about SPACING long "
-                        "(internal units, where the data span [-1, 1]), each weighted by its count; J is reported on "
-                        "every sample; off: every sample (default: "
+                        "(internal units, where the data span [-1, 1]), each weighted by its count, and the "
+                        "subsampled stage on means over coarser blocks; J is reported on every sample; off: every "
+                        "sample, and every n-th for the subsampled stage (default: "
                         f"{_core_default()})")
     p.add_argument("--max-iter", type=int, default=None,
                    help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
