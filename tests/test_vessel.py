@@ -134,7 +134,7 @@ def test_vessel_defaults_turn_the_guidance_terms_on_and_off_turns_each_off():
         False, None, None, None, None)
     assert fit_options_for("xy", rest_at_target=False, speed_envelope=2.0).speed_envelope == 2.0
     assert fit_options_for("polar").corridor_offset is None  # no east/north plane
-    assert fit_options_for("polar").corridor_pull is None and fit_options_for("polar").p0_floor == 0.0
+    assert fit_options_for("polar").corridor_pull is None and fit_options_for("polar").p0_floor == 0.2
     assert (on.corridor_pull, on.p0_floor) == (10.0, 0.2)
     assert fit_options_for("xy", corridor_pull=OFF).corridor_pull is None
     assert fit_options_for("xy", p0_floor=OFF).p0_floor == 0.0
@@ -164,7 +164,7 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     ipopt = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--solver", "ipopt", "--core", "off"]), "xy")
     assert (ipopt.solver, ipopt.core_spacing) == ("ipopt", None)
     assert (fit_options_of(args, "xy").solver, fit_options_of(args, "xyh").core_spacing) == ("lm", 0.005)
-    assert (fit_options_of(args, "polar").solver, fit_options_of(args, "polar").core_spacing) == ("ipopt", None)
+    assert (fit_options_of(args, "polar").solver, fit_options_of(args, "polar").core_spacing) == ("lm", 0.005)
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "0.01"]), "xy").core_spacing == 0.01
     with pytest.raises(UsageError, match="--core: 'fine' is not a block length or 'off'"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "fine"]), "xy")
@@ -182,7 +182,7 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
 
 
 def test_the_em_start_of_each_state_and_its_flags():
-    """xy and xyh: EM from equal-duration pieces (no seed); polar: k-means. Asking for EM runs
+    """Every vessel state: EM from equal-duration pieces (no seed). Asking for EM runs
     means k-means restarts; asking for both is refused."""
     from clfgmr import UsageError
     from clfgmr.cli import build_parser
@@ -190,7 +190,7 @@ def test_the_em_start_of_each_state_and_its_flags():
     from clfgmr.vessel import OFF, fit_options_for
 
     assert fit_options_for("xy").gmm_seeding == "time"
-    assert fit_options_for("xyh").gmm_seeding == "time" and fit_options_for("polar").gmm_seeding == "kmeans"
+    assert fit_options_for("xyh").gmm_seeding == "time" and fit_options_for("polar").gmm_seeding == "time"
     assert fit_options_for("xyh", gmm_init=10).gmm_seeding == "kmeans"
     assert fit_options_for("xy", gmm_init=10).gmm_seeding == "kmeans"
     with pytest.raises(UsageError, match="gmm_init=10 asks for EM runs"):

@@ -92,8 +92,7 @@ def add_common_arguments(p: Any) -> None:
                         f"{g['corridor_pull']:g}; xy and xyh states)")
     p.add_argument("--p0-floor", type=float, default=None, metavar="EPS",
                    help="smallest eigenvalue of the quadratic part P0 of V (trace d): keeps V from flattening along a "
-                        f"direction, which makes the correction stiff there (default: {g['p0_floor']:g} for xy and xyh, 0 for "
-                        "polar; 0: the paper's)")
+                        f"direction, which makes the correction stiff there (default: {g['p0_floor']:g}; 0: the paper's)")
     p.add_argument("--seed", type=int, default=None,
                    help="random seed of the GMM warm start with --gmm-seeding kmeans, and of the extra --warm-starts "
                         f"(default: {fit_defaults.random_state})")

@@ -109,7 +109,7 @@ class FitOptions:
         Ipopt (the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
         Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
         one port model, slower and worse on another, so not the default of ``fit()``; with
-        ``core_spacing`` it is the vessel default for planar states ("A core set and the
+        ``core_spacing`` it is the vessel default for every state ("A core set and the
         Levenberg-Marquardt loop").
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
@@ -144,7 +144,7 @@ class FitOptions:
         moving the target by a centimetre changes its rows by as little, where a subsample keeps
         other samples (on the port logs, with the vessel defaults, the largest change of a demo's
         SEA under such perturbations went from 10-356 % to at most 15 %; docs/benchmarks.md).
-        None (default): every sample. The vessel default for ``xy`` and ``xyh`` is 0.005 (4-6 m
+        None (default): every sample. The vessel default is 0.005 (4-6 m
         on the port logs).
     decay_rate : None, "auto" or float
         Ask Sontag's switch for an exponential rate, ``dV/dt < -lambda V`` (1/s): ``"auto"``

@@ -22,7 +22,7 @@ __all__ = ["STATE_DEFAULTS", "GUIDANCE_DEFAULTS", "OFF", "ARRIVAL_TOLERANCE_M", 
 #: A rollout from a demo's start "arrives" when it ends this close to the berth (metres).
 ARRIVAL_TOLERANCE_M = 5.0
 
-#: How a planar vessel state's fit is solved: the full-data stage on block means of consecutive
+#: How a vessel state's fit is solved: the full-data stage on block means of consecutive
 #: samples about 0.005 internal units long (4-6 m on the port logs: 11230-13908 samples become
 #: 777-2321 rows; ``fit/_core.py``) and the joint stages by the projected Levenberg-Marquardt
 #: loop, which only takes steps that lower J. Measured on both port scenes, xy and xyh
@@ -49,21 +49,27 @@ FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
 #: with the corridor pull and the floor on P0 they brought the held-out basin's heading model from
 #: items 1, 2, 5 to 1, 2, 3, 5 of the port benchmark and kept the bundled log's at 1-6 (before the
 #: pull they cost the bundled log its random starts; docs/benchmarks.md, "A pull back to the
-#: corridor").
+#: corridor"). A ``polar`` state is fitted as the planar ones are (core set, the loop, EM from time
+#: pieces, the floor on P0): on both port scenes it then meets items 1-3 of the port benchmark,
+#: under every perturbation of item 8 too, where Ipopt on every sample from k-means without the
+#: floor missed item 1 on both (arrival 1.5-1.7x the demos' radial speed) and item 3 on the basin,
+#: and the loop without the floor left a refit stuck 163 m out in a stiff field that RK4 at the
+#: log's period cannot cross (docs/benchmarks.md, "The polar state").
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
     "xy": {"axis_weights": "uniform", "gmm_seeding": "time", **FAST_FIT},
     "xyh": {"axis_weights": "balanced", "gmm_seeding": "time", "corridor_heading": math.radians(20.0), **FAST_FIT},
-    "polar": {"axis_weights": "balanced"},
+    "polar": {"axis_weights": "balanced", "gmm_seeding": "time", **FAST_FIT},
 }
 
 #: What makes the learned law one a boat can follow, on by default for vessel logs (each can be
 #: turned off with :data:`OFF`): rest at the berth, a rate (1 / the longest demo), a speed
 #: envelope of 1.25x the demos' largest speed and yaw rate, a margin against a current of
-#: 0.4 m/s, corrective samples 30 m beside the demos that return within 10 s, a pull back
-#: across the demos' course within 10 s and a floor of 0.2 on the eigenvalues of P0 (the last
-#: two: xy and xyh). Measured on the bundled log and the held-out basin scene, xy and xyh
+#: 0.4 m/s, corrective samples 30 m beside the demos that return within 10 s and a pull back
+#: across the demos' course within 10 s (these two: xy and xyh), and a floor of 0.2 on the
+#: eigenvalues of P0. Measured on the bundled log and the held-out basin scene, xy and xyh
 #: (docs/benchmarks.md, "Port benchmark"): they are what holds a 0.3 m/s current within 10 m of
-#: the berth, and the pull and the floor what brings a boat started 30 m aside back to the path.
+#: the berth, and the pull and the floor what brings a boat started 30 m aside back to the path;
+#: for polar, the floor is what keeps its field smooth enough for RK4 at the log's period.
 GUIDANCE_DEFAULTS: Mapping[str, Any] = {
     "rest_at_target": True,
     "decay_rate": "auto",
@@ -93,10 +99,8 @@ def fit_options_for(state: str, **overrides: Any) -> FitOptions:
         raise UsageError(f"state must be one of {', '.join(STATE_KINDS)}, got {state!r}")
     layout = StateSpace.of_kind(state)
     if layout.radial is not None:
-        # no east/north plane for the corrective samples and the pull; and the floor on P0 cost the
-        # polar model of the bundled log its fidelity (DTW per point 0.36-0.99 m against 0.07-0.09)
-        base: dict[str, Any] = {k: v for k, v in GUIDANCE_DEFAULTS.items()
-                                if not k.startswith("corridor") and k != "p0_floor"}
+        # no east/north plane for the corrective samples and the pull
+        base: dict[str, Any] = {k: v for k, v in GUIDANCE_DEFAULTS.items() if not k.startswith("corridor")}
     else:
         base = dict(GUIDANCE_DEFAULTS)
     picked = {k: v for k, v in overrides.items() if v is not None}
