@@ -234,3 +234,24 @@ def test_the_default_xy_fit_does_not_depend_on_the_seed(small_log, tmp_path):
         assert code == 0, err
         kmeans.append(load_model(tmp_path / f"k{seed}.json").velocity(x))
     assert np.abs(kmeans[0] - kmeans[1]).max() > 1e-3
+
+
+def test_a_polar_model_of_the_bundled_log_arrives_at_the_demos_pace():
+    """Items 1 and 3 of the port benchmark for a polar state, with the vessel defaults: every
+    rollout from a demo's start comes within 5 m of the berth within 1.3x that demo's duration,
+    and its rate of approach there is at most 1.2x the demo's own (the polar defaults before the
+    core set, the loop and the floor on P0 arrived at 1.58-1.74x)."""
+    from clfgmr.data import example_path
+    from clfgmr.metrics import distance_to_target
+    from clfgmr.vessel import PrepOptions, fit_log, read_log
+
+    model, prep = fit_log(read_log([example_path("entry")]), PrepOptions(state="polar"))
+    demos, dt = prep.demos, prep.dt
+    n = max(int(math.ceil(1.3 * (t[-1] - t[0]) / dt)) for t in demos.times)
+    paths = model.rollout(np.array([q[0] for q in demos.positions]), dt, n)
+    for q, v, t, path in zip(demos.positions, demos.velocities, demos.times, paths):
+        within = np.nonzero(distance_to_target(model, path) <= 5.0)[0]
+        assert within.size and within[0] * dt <= 1.3 * (t[-1] - t[0]), "no arrival within 1.3x the demo"
+        i_demo = int(np.nonzero(distance_to_target(model, q) <= 5.0)[0][0])
+        radial_model = abs(float(model.velocity(path[within[0]])[0]))
+        assert radial_model <= 1.2 * abs(float(v[i_demo, 0])), (radial_model, float(v[i_demo, 0]))
