@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Port benchmark: is the learned law one a boat can follow? (issue "A guidance law a boat can follow")
 
-    python scripts/bench_port.py                          # both scenes, xy and xyh, writes docs/benchmarks.md
+    python scripts/bench_port.py                          # both scenes, xy, xyh and polar, writes docs/benchmarks.md
     python scripts/bench_port.py --scenes entry --states xy --starts 200 --no-write   # a quick look
     python scripts/bench_port.py --perturb                # + item 8 (target +1 cm, every 100th sample dropped, seed 1)
     python scripts/bench_port.py --fit-only --set rest_at_target=true   # fit times: defaults vs the variant, alternately
@@ -416,8 +416,8 @@ def run_case(scene: str, state: str, settings: list[str], starts: int, perturb: 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", choices=sorted(SCENES), default=["entry", "basin"])
-    parser.add_argument("--states", nargs="+", choices=["xy", "xyh", "polar"], default=["xy", "xyh"],
-                        help="states to fit (default: xy xyh; polar's table is a block of its own in the doc)")
+    parser.add_argument("--states", nargs="+", choices=["xy", "xyh", "polar"], default=["xy", "xyh", "polar"],
+                        help="states to fit (default: all three; polar's table is a block of its own in the doc)")
     parser.add_argument("--starts", type=int, default=1000, help="random starts for item 3 (default: 1000)")
     parser.add_argument("--perturb", action="store_true", help="also item 8 (three refits per scene and state)")
     parser.add_argument("--no-write", action="store_true", help="print only; do not update docs/benchmarks.md")
