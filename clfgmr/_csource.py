@@ -77,10 +77,7 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
 def _rho0_data(model: GuidanceModel) -> str:
     if model.rho0_data is None:
         return ""
-    if model.rho0_data_rule == "coverage":
-        return f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data: rho0(x) = rho0 - (rho0 - rho0_data) psi(x))"
-    return (f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data where the GMR goes down V:"
-            "\n *  rho0(x) = rho0 - (rho0 - rho0_data) psi(x) w(x), w the descent weight of clfgmr.field)")
+    return f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data: rho0(x) = rho0 - (rho0 - rho0_data) psi(x))"
 
 
 def header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:

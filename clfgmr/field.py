@@ -11,13 +11,9 @@ The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF
 * ``u_s = -max(a + [lambda V] + rho, 0) b / |b|^2`` with ``a = b . v_n`` (:func:`clfgmr.clf.sontag_control`;
   ``lambda V`` only with a decay rate), so ``b . (v_n + u_s) = min(a, -[lambda V] - rho)``
   whatever the pull; Sontag's gain is
-  ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x) w(x)`` in
-  ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`)
-  and ``w`` the :func:`descent_weight` of ``v_n`` (rule ``"descent"``; ``w = 1`` for the rule
-  ``"coverage"`` of model files written before it): weaker on the data where the nominal field
-  goes down V, full strength away from the data and where it climbs V (there Sontag's term
-  decides the motion: with the weak gain the closed loop crept at ``rho0_data`` times the
-  decrease it needs, measured on LASA's Leaf_1); with a disturbance
+  ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x)`` in
+  ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`):
+  weaker on the data, where the GMR is the demonstrations' field, full strength away from them; with a disturbance
   :class:`Margin` ``u`` also gets ``u_m`` on the position components, so that the decrease is at
   least the margin's ``m(x)`` (:func:`_margin_correction`);
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
@@ -38,12 +34,7 @@ from .clf import energy, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field
 
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
-           "envelope_for", "Pull", "descent_weight", "RHO0_DATA_RULES"]
-
-#: Where the gain on the data applies: ``"descent"`` (weak on the data where the nominal field goes
-#: down V, see :func:`descent_weight`), ``"coverage"`` (weak on the data wherever; the rule of
-#: model files written before ``"descent"``, which load with it).
-RHO0_DATA_RULES = ("descent", "coverage")
+           "envelope_for", "Pull"]
 
 
 @dataclass(frozen=True)
@@ -137,8 +128,7 @@ class LoopSettings:
     """How the closed loop is formed besides its parameters: Sontag's ``rho0``, the decay rate
     ``lambda`` of V in internal time units (None: sign only), the disturbance :class:`Margin`
     (None: none), the speed :class:`Envelope` (None: no envelope), Sontag's gain on the data
-    ``rho0_data`` (``0 < rho0_data <= rho0``; None: ``rho0`` everywhere) and where it applies,
-    ``rho0_data_rule`` (:data:`RHO0_DATA_RULES`)."""
+    ``rho0_data`` (``0 < rho0_data <= rho0``; None: ``rho0`` everywhere)."""
 
     rho0: float
     decay: float | None = None
@@ -146,7 +136,6 @@ class LoopSettings:
     margin: Margin | None = None
     rho0_data: float | None = None
     pull: Pull | None = None
-    rho0_data_rule: str = "descent"
 
 
 @dataclass(frozen=True)
@@ -216,17 +205,14 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
     decay = None if settings.decay is None else settings.decay * v
+    rho0: float | Sym = settings.rho0
+    if settings.rho0_data is not None:
+        rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * params.coverage(x)
     if settings.pull is None:
         pull = None
     elif pull is None:
         pull = settings.pull.term(x)
     nominal = v_gmr if pull is None else v_gmr + pull
-    rho0: float | Sym = settings.rho0
-    if settings.rho0_data is not None:
-        weak = params.coverage(x)
-        if settings.rho0_data_rule == "descent":
-            weak = weak * descent_weight(nominal, grad)
-        rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * weak
     u = sontag_control(nominal, grad, rho0, decay)
     if pull is not None:
         u = u + pull
@@ -236,17 +222,6 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     if settings.envelope is not None:
         f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)
     return ClosedLoop(v_gmr, u, f, grad, v)
-
-
-def descent_weight(v: Sym, grad: Sym) -> Sym:
-    """``w = |b|^4 / (max(a, 0)^2 + |b|^4)`` with ``a = b . v``, ``b = grad V`` (1, n): 1 where
-    ``v`` goes down V or along its level set, falling towards 0 where it climbs V steeply (``a >>
-    |b|^2``, the scale of Sontag's own ``sqrt(a^2 + |b|^4)``); 1 at ``b = 0``. Continuous, in
-    ``[0, 1]``."""
-    g2 = ca.sum1(grad * grad)
-    climb = positive_part(ca.sum1(grad * v))
-    zero = g2 == 0
-    return (g2 * g2 + zero) / (climb * climb + g2 * g2 + zero)
 
 
 def _margin_correction(x: Sym, grad: Sym, f: Sym, margin: Margin) -> Sym:

@@ -167,8 +167,7 @@ def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
 
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
                   scaling: Scaling, margin: DisturbanceMargin | None = None,
-                  rho0_data: float | None = None, pull: CorridorPull | None = None,
-                  rho0_data_rule: str = "descent") -> LoopSettings:
+                  rho0_data: float | None = None, pull: CorridorPull | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
     share this, so the fitted field is the model's)."""
     decay = None if decay_rate is None else decay_rate / scaling.time_scale
@@ -187,4 +186,4 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
         internal_pull = Pull((i, j), pull.points, pull.normals, pull.caps, pull.length, pull.time, pull.radius,
                              (float(scaling.position_scale[i]), float(scaling.position_scale[j])),
                              (float(vs[i]), float(vs[j])))
-    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data, internal_pull, rho0_data_rule)
+    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data, internal_pull)

@@ -213,47 +213,22 @@ def _coverage_numpy(model, x):
     return 1 - miss
 
 
-def _descent_weight_numpy(model, x):
-    """w(x) of clfgmr.field.descent_weight in numpy, internal units, for a model without a pull:
-    |b|^4 / (max(b . v_gmr, 0)^2 + |b|^4) with b = grad V (CasADi's exact gradient)."""
-    xs = ca.SX.sym("x", model.n_dims)
-    grad = ca.Function("g", [xs], [ca.jacobian(model.expressions(xs)["V"], xs)]).map(len(x))
-    jac = np.array(grad(ca.DM(np.ascontiguousarray(x.T))))  # (1, n d): the rows of every point side by side
-    b = jac.reshape(len(x), model.n_dims) * model.scaling.position_scale  # d V / d x_internal
-    v = model.gmr_velocity(x) / model.scaling.velocity_scale
-    g2 = np.sum(b * b, axis=1)
-    climb = np.maximum(np.sum(b * v, axis=1), 0.0)
-    return g2**2 / (climb**2 + g2**2)
-
-
 @pytest.mark.parametrize("seed", [0, 2])
 def test_the_gain_on_the_data_is_sontag_with_the_gain_of_each_state(seed):
     """f(x) with rho0_data equals, point by point, the paper's field with the constant gain
-    rho0 - (rho0 - rho0_data) psi(x) w(x) (psi, w from numpy; w = 1 for the coverage rule of
-    older files): the composition is what it says, and where the GMR climbs V the gain is back to
-    rho0 (w -> 0)."""
+    rho0 - (rho0 - rho0_data) psi(x) (psi from numpy): the composition is what it says."""
     base = toy.random_model(2, 5, 1, seed=seed, rho0=0.4)
     model = dataclasses.replace(base, rho0_data=0.04)
-    assert model.rho0_data_rule == "descent"
     rng = np.random.default_rng(seed)
     reg = model.gmm.to_regression()
     centres = np.array([np.ravel(m) for m in reg.mu_x]) * model.scaling.position_scale
     x = np.vstack([centres + rng.normal(scale=0.3, size=centres.shape) * model.scaling.position_scale,
-                   rng.uniform(-3, 3, (20, 2)) * model.scaling.position_scale,
-                   rng.uniform(-0.1, 0.1, (60, 2)) * model.scaling.position_scale])  # near the target v_gmr climbs V
-    psi, w = _coverage_numpy(model, x), _descent_weight_numpy(model, x)
-    assert w.min() < 0.05 and np.sum(w > 0.999) > 5  # climbing and descending states are sampled
-    for rule, gain in (("descent", 0.4 - (0.4 - 0.04) * psi * w), ("coverage", 0.4 - (0.4 - 0.04) * psi)):
-        assert gain.min() < 0.2 and gain.max() > 0.39  # both regimes are sampled
-        f = dataclasses.replace(model, rho0_data_rule=rule).velocity(x)
-        for xi, fi, g in zip(x, f, gain):
-            np.testing.assert_allclose(fi, dataclasses.replace(base, rho0=float(g)).velocity(xi), rtol=1e-8, atol=1e-12)
-    climbing = x[(psi > 0.5) & (w < 0.05)]  # on the data and climbing: (nearly) the full gain
-    assert len(climbing)
-    full = dataclasses.replace(base, rho0=0.4).velocity(climbing)
-    off_descent = np.linalg.norm(model.velocity(climbing) - full, axis=1)
-    off_coverage = np.linalg.norm(dataclasses.replace(model, rho0_data_rule="coverage").velocity(climbing) - full, axis=1)
-    assert np.all(off_descent < 0.2 * off_coverage)
+                   rng.uniform(-3, 3, (20, 2)) * model.scaling.position_scale])
+    gain = 0.4 - (0.4 - 0.04) * _coverage_numpy(model, x)
+    assert gain.min() < 0.2 and gain.max() > 0.39  # both regimes are sampled
+    f = model.velocity(x)
+    for xi, fi, g in zip(x, f, gain):
+        np.testing.assert_allclose(fi, dataclasses.replace(base, rho0=float(g)).velocity(xi), rtol=1e-10, atol=1e-14)
     # the gain on the data equal to rho0 is the paper's field, bit for bit
     np.testing.assert_array_equal(dataclasses.replace(base, rho0_data=0.4).velocity(x), base.velocity(x))
 
@@ -283,34 +258,12 @@ def test_the_gain_on_the_data_travels_in_the_model_file_and_is_refused_above_rho
     model = dataclasses.replace(toy.random_model(2, 4, 1, seed=3, rho0=0.3), rho0_data=0.03)
     save_model(model, tmp_path / "m.json")
     doc = json.loads((tmp_path / "m.json").read_text())
-    assert doc["schema_version"] == 4 and doc["model"]["rho0_data"] == 0.03
-    assert doc["model"]["rho0_data_rule"] == "descent"
+    assert doc["schema_version"] == 2 and doc["model"]["rho0_data"] == 0.03
     back = load_model(tmp_path / "m.json")
     x = _states(model, n=200)
-    assert back.rho0_data == 0.03 and back.rho0_data_rule == "descent"
+    assert back.rho0_data == 0.03
     np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
     assert "0.03 on the data" in repr(back)
-    # a file of the earlier rule (version 2, no rule key) loads with it and evaluates as it was fitted
-    old = dataclasses.replace(model, rho0_data_rule="coverage")
-    save_model(old, tmp_path / "old.json")
-    old_doc = json.loads((tmp_path / "old.json").read_text())
-    assert old_doc["schema_version"] == 2 and "rho0_data_rule" not in old_doc["model"]
-    old_back = load_model(tmp_path / "old.json")
-    assert old_back.rho0_data_rule == "coverage" and "coverage rule" in repr(old_back)
-    np.testing.assert_array_equal(old_back.velocity(x), old.velocity(x))
-    assert not np.allclose(old_back.velocity(x), model.velocity(x))  # the two rules are two fields
-    for version, rule, message in ((3, "descent", "a version 3 file cannot hold"),
-                                   (4, "sideways", "'rho0_data_rule' must be one of descent, coverage")):
-        bad_doc = json.loads(json.dumps(doc))
-        bad_doc["schema_version"], bad_doc["model"]["rho0_data_rule"] = version, rule
-        (tmp_path / "bad_rule.json").write_text(json.dumps(rehash(bad_doc)))
-        with pytest.raises(ModelFileError, match=message):
-            load_model(tmp_path / "bad_rule.json")
-    orphan = json.loads(json.dumps(doc))
-    del orphan["model"]["rho0_data"]
-    (tmp_path / "orphan.json").write_text(json.dumps(rehash(orphan)))
-    with pytest.raises(ModelFileError, match="'rho0_data_rule' without 'rho0_data'"):
-        load_model(tmp_path / "orphan.json")
     with pytest.raises(ValueError, match="rho0_data"):
         dataclasses.replace(model, rho0_data=0.5)
     with pytest.raises(ValueError, match="rho0_data must be at most rho0"):

@@ -77,8 +77,7 @@ def add_common_arguments(p: Any) -> None:
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
     p.add_argument("--rho0-data", default=None, metavar="RHO|off",
                    help="Sontag's gain on the data, at most rho0: the correction bends the learned field less near "
-                        "the demos where it goes down V, and keeps rho0 away from them and where it climbs V "
-                        "(default: off, rho0 everywhere)")
+                        "the demos and keeps rho0 away from them (default: off, rho0 everywhere)")
     p.add_argument("--corridor", default=None, metavar="METRES|off",
                    help="corrective samples this far beside the demos, returning within --corridor-time "
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")

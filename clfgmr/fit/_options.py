@@ -79,13 +79,10 @@ class FitOptions:
         Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
     rho0_data : float or None
         Sontag's gain on the data, in ``(0, rho0]``: the gain becomes ``rho0 - (rho0 -
-        rho0_data) psi(x) w(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
+        rho0_data) psi(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
         (:func:`clfgmr.gmr.coverage`; 1 at a centre, 0.01 at three standard deviations from
-        all) and ``w`` in [0, 1] the :func:`clfgmr.field.descent_weight` of the GMR (1 where it
-        goes down V, towards 0 where it climbs V), so the correction bends the GMR less where it
-        is the demonstrations' field and descends, and keeps ``rho0`` away from the data, where
-        the GMR extrapolates, and where it climbs V, where Sontag's term decides the motion (with
-        the weak gain there the closed loop crept: LASA's Leaf_1). Any positive gain keeps
+        all), so the correction bends the GMR less where it is the demonstrations' field and
+        keeps ``rho0`` away from the data, where the GMR extrapolates. Any positive gain keeps
         ``dV/dt < 0``. None (default): ``rho0`` everywhere, the paper's. On LASA (docs/benchmarks.md,
         "Sontag's gain on the data") ``rho0=0.3, rho0_data=0.03`` halved the mean SEA.
     max_iter : int
