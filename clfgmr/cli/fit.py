@@ -98,20 +98,19 @@ def add_common_arguments(p: Any) -> None:
                         f"(default: {fit_defaults.random_state})")
     p.add_argument("--gmm-seeding", choices=GMM_SEEDINGS, default=None,
                    help="where EM starts: kmeans (random, --seed), or pieces of equal path length (phase) or "
-                        "duration (time) along the demos, deterministic (default: time for an xy state, else kmeans)")
+                        f"duration (time) along the demos, deterministic (default: {_default_by_state('gmm_seeding')})")
     p.add_argument("--warm-starts", type=int, default=None, metavar="N",
                    help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
                         f"reproduces the demos best (default: {FitOptions().warm_starts})")
     p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="who solves the joint stages: ipopt, or a projected Levenberg-Marquardt loop that only takes "
-                        "steps that lower J (default: lm for xy and xyh, with --core; ipopt for polar; "
-                        "docs/benchmarks.md)")
+                        f"steps that lower J (default: {_default_by_state('solver')}, with --core; docs/benchmarks.md)")
     p.add_argument("--core", default=None, metavar="SPACING|off",
                    help="solve the full-data stage on means of consecutive samples over blocks about SPACING long "
                         "(internal units, where the data span [-1, 1]), each weighted by its count, and the "
                         "subsampled stage on means over coarser blocks; J is reported on every sample; off: every "
                         "sample, and every n-th for the subsampled stage (default: "
-                        f"{_core_default()})")
+                        f"{_default_by_state('core_spacing')})")
     p.add_argument("--max-iter", type=int, default=None,
                    help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -126,13 +125,14 @@ def add_common_arguments(p: Any) -> None:
                    help="length in s of the end-point correction (default: 1/4 of each demo, <= 60 s)")
 
 
-def _core_default() -> str:
-    """The default of ``--core`` by state, for its help."""
-    spacing = {state: fit_options_for(state).core_spacing for state in STATE_KINDS}
-    if len(set(spacing.values())) == 1:
-        value = next(iter(spacing.values()))
-        return "off" if value is None else f"{value:g}"
-    return ", ".join(f"{'off' if v is None else f'{v:g}'} for {k}" for k, v in spacing.items())
+def _default_by_state(option: str) -> str:
+    """The vessel default of a fit option by state, for a flag's help ("0.005", or "x for xy, y for polar")."""
+    def shown(v: Any) -> str:
+        return "off" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+    text = {state: shown(getattr(fit_options_for(state), option)) for state in STATE_KINDS}
+    if len(set(text.values())) == 1:
+        return next(iter(text.values()))
+    return ", ".join(f"{v} for {k}" for k, v in text.items())
 
 
 def _gaussians(text: str) -> int | str:
