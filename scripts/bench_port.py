@@ -153,6 +153,7 @@ def measure(model: GuidanceModel, prep: PreparedLog, n_starts: int) -> dict[str,
 
     radial = model.state.radial
     polar = radial is not None
+    out["planar"] = not polar  # items 4-6 need the east/north plane
 
     # 1. rest
     out["f0"] = float(np.linalg.norm(model.velocity(np.zeros(d))))
@@ -281,7 +282,7 @@ def verdicts(m: dict[str, Any]) -> dict[str, bool]:
         "2": m["speed_ratio"] <= 1 + 1e-9 and (m["yaw_ratio"] is None or m["yaw_ratio"] <= 1 + 1e-9),
         "3": m["time_ratio"] <= 1.3 and min(m["random_fractions"]) == 1.0,
     }
-    if m["corridor_sea_ratio"] is None:  # a polar state: items 4-6 are about the east/north plane
+    if not m["planar"]:  # a polar state: items 4-6 are about the east/north plane
         return out
     out["4"] = m["current_uncomp_end"] <= 10 and m["current_comp_end"] <= 5 and m["current_comp_corridor"] <= 20
     out["5"] = m["corridor_sea_ratio"] <= 2
@@ -306,7 +307,7 @@ def rows(m: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("3 time to 5 m / demo duration (worst)", f"{m['time_ratio']:.2f}", mark("3")),
         ("3 random starts within 5 m: RK4 p, 2p; Euler p, 2p", " / ".join(f"{100 * v:.0f} %" for v in fr), ""),
     ]
-    if "4" not in ok:  # a polar state
+    if not m["planar"]:  # a polar state
         return table + [
             ("4-5 currents, starts aside", "n/a: they act on east/north, which a polar state does not have", ""),
             ("6 DTW per point of the distance, per demo [m] (SEA needs the plane)", " / ".join(f"{v:.2f}" for v in m["dtw"]), ""),
