@@ -71,13 +71,20 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
                      f"speed there, fading within {c.radius:.6g} of the target; added before Sontag's formula.")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
+    if model.control_step is not None:
+        st = model.control_step
+        lines.append(f"Control step: the decrease beats {st.gain:.6g} x the second-order growth of V over an explicit "
+                     f"Euler step of {st.period:.6g} s along the nominal field (call velocity at that period).")
     return [c_comment_text(s) for s in lines]
 
 
 def _rho0_data(model: GuidanceModel) -> str:
     if model.rho0_data is None:
         return ""
-    return f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data: rho0(x) = rho0 - (rho0 - rho0_data) psi(x))"
+    if model.rho0_data_rule == "coverage":
+        return f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data: rho0(x) = rho0 - (rho0 - rho0_data) psi(x))"
+    return (f"\n * (Sontag's gain falls to rho0_data = {model.rho0_data!r} on the data where the GMR goes down V:"
+            "\n *  rho0(x) = rho0 - (rho0 - rho0_data) psi(x) w(x), w the descent weight of clfgmr.field)")
 
 
 def header(model: GuidanceModel, prefix: str, digest: str, version: str) -> str:

@@ -204,6 +204,7 @@ def _facts(model: GuidanceModel) -> dict[str, Any]:
         "spd": bool(eig0.min() > 0 and all(min(e) > 0 for e in eig_l)),
         "rho0": model.rho0,
         "rho0_data": model.rho0_data,
+        "rho0_data_rule": model.rho0_data_rule if model.rho0_data is not None else None,
         "decay_rate_per_s": model.decay_rate,
         "speed_envelope": model.envelope.to_dict() if model.envelope is not None else None,
         "disturbance_margin": model.margin.to_dict() if model.margin is not None else None,

@@ -37,7 +37,7 @@ import casadi as ca
 
 from ._sym import Sym, maximum, positive_part
 
-__all__ = ["energy", "energy_gradient", "sontag_control"]
+__all__ = ["energy", "energy_gradient", "energy_curvature", "sontag_control"]
 
 
 def _sigma(x: Sym, p: Sym, mu: Sym) -> Sym:
@@ -69,6 +69,26 @@ def energy_gradient(x: Sym, p0: Sym, p_asym: list[Sym], mu_asym: list[Sym]) -> S
     for p, mu in zip(p_asym, mu_asym):
         active = positive_part(_sigma(x, p, mu))
         out = out + 2 * ca.repmat(active, d, 1) * ca.mtimes(p, 2 * x - ca.repmat(mu, 1, n))
+    return out
+
+
+def energy_curvature(x: Sym, v: Sym, p0: Sym, p_asym: list[Sym], mu_asym: list[Sym]) -> Sym:
+    """A continuous upper bound of ``v^T hess V(x) v``, shape (1, n_points), for symmetric P_l::
+
+        2 v^T P_0 v + sum_l [ 2 (v . P_l (2 x - mu_l))^2 + 4 max(sigma_l, 0) v^T P_l v ]
+
+    The exact second derivative has ``2 [sigma_l > 0] (v . P_l (2x - mu_l))^2`` in place of the
+    middle term, which jumps where ``sigma_l`` crosses 0; dropping the indicator (``<= 1``) keeps
+    the bound continuous and equal to the exact value wherever every ``sigma_l > 0`` (and for
+    ``L = 0``). It is what a step ``h`` of explicit Euler adds to V at second order:
+    ``V(x + h v) = V(x) + h grad V . v + (h^2 / 2) v^T hess V v + O(h^3)``.
+    """
+    n = x.shape[1]
+    out = 2 * ca.sum1(v * ca.mtimes(p0, v))
+    for p, mu in zip(p_asym, mu_asym):
+        sigma = positive_part(_sigma(x, p, mu))
+        slope = ca.sum1(v * ca.mtimes(p, 2 * x - ca.repmat(mu, 1, n)))
+        out = out + 2 * slope * slope + 4 * sigma * ca.sum1(v * ca.mtimes(p, v))
     return out
 
 

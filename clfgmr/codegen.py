@@ -153,10 +153,12 @@ def export_c(
                       "relative_to_target": True},
             "frame": jsonable(model.state.frame.to_dict()) if model.state.frame is not None else None,
             "model": {"n_gaussians": model.n_gaussians, "n_asym": model.n_asym, "rho0": model.rho0,
-                      **({"rho0_data": model.rho0_data} if model.rho0_data is not None else {}),
+                      **({"rho0_data": model.rho0_data, "rho0_data_rule": model.rho0_data_rule}
+                         if model.rho0_data is not None else {}),
                       **({"decay_rate": model.decay_rate} if model.decay_rate is not None else {}),
                       **({"margin": model.margin.to_dict()} if model.margin is not None else {}),
                       **({"corridor_pull": model.pull.summary()} if model.pull is not None else {}),
+                      **({"control_step": model.control_step.to_dict()} if model.control_step is not None else {}),
                       **({"envelope": model.envelope.to_dict()} if model.envelope is not None else {})},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}

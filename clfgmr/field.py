@@ -8,12 +8,16 @@ The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF
 
 * with a corridor :class:`Pull` ``c(x)`` (parameter-free, from the demonstrations) the nominal
   field is ``v_n = v_gmr + c``, else ``v_n = v_gmr``, and ``u = c + u_s``;
-* ``u_s = -max(a + [lambda V] + rho, 0) b / |b|^2`` with ``a = b . v_n`` (:func:`clfgmr.clf.sontag_control`;
-  ``lambda V`` only with a decay rate), so ``b . (v_n + u_s) = min(a, -[lambda V] - rho)``
-  whatever the pull; Sontag's gain is
-  ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x)`` in
-  ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`):
-  weaker on the data, where the GMR is the demonstrations' field, full strength away from them; with a disturbance
+* ``u_s = -max(a + e + rho, 0) b / |b|^2`` with ``a = b . v_n`` (:func:`clfgmr.clf.sontag_control`),
+  ``e = [lambda V] + [e_h]`` (``lambda V`` only with a decay rate, ``e_h`` only with a
+  :class:`StepGuard`), so ``b . (v_n + u_s) = min(a, -e - rho)`` whatever the pull; Sontag's gain is
+  ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x) w(x)`` in
+  ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`)
+  and ``w`` the :func:`descent_weight` of ``v_n`` (rule ``"descent"``; ``w = 1`` for the rule
+  ``"coverage"`` of model files written before it): weaker on the data where the nominal field
+  goes down V, full strength away from the data and where it climbs V (there Sontag's term
+  decides the motion: with the weak gain the closed loop crept at ``rho0_data`` times the
+  decrease it needs, measured on LASA's Leaf_1); with a disturbance
   :class:`Margin` ``u`` also gets ``u_m`` on the position components, so that the decrease is at
   least the margin's ``m(x)`` (:func:`_margin_correction`);
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
@@ -30,11 +34,16 @@ import casadi as ca
 
 from ._sym import Sym, maximum, positive_part
 from ._typing import FloatArray
-from .clf import energy, energy_gradient, sontag_control
+from .clf import energy, energy_curvature, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field
 
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
-           "envelope_for", "Pull"]
+           "envelope_for", "Pull", "descent_weight", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard"]
+
+#: Where the gain on the data applies: ``"descent"`` (weak on the data where the nominal field goes
+#: down V, see :func:`descent_weight`), ``"coverage"`` (weak on the data wherever; the rule of
+#: model files written before ``"descent"``, which load with it).
+RHO0_DATA_RULES = ("descent", "coverage")
 
 
 @dataclass(frozen=True)
@@ -124,11 +133,50 @@ class Margin:
 
 
 @dataclass(frozen=True)
+class StepGuard:
+    """Asks the decrease to beat what a fixed step adds to V, internal units.
+
+    Explicit Euler at step ``h`` changes V by ``h b . f + (h^2 / 2) f^T hess V f + O(h^3)``: where
+    the decrease ``b . f`` is weak (a field that circles the target, a weak Sontag gain) the second
+    term wins and the discrete iteration cycles or creeps outward although ``dV/dt < 0``. The
+    guard's term, added to Sontag's switch as an extra decrease, is
+
+        e = gain (h / 2) c(x, v_n),   q = |b| |x| / h,   e_h = e q / (e + q)  (<= min(e, q)),
+
+    ``c`` the continuous bound :func:`clfgmr.clf.energy_curvature` along the nominal field ``v_n``
+    and ``|x|`` the internal norm. Then ``b . f <= -e_h - rho``: the first-order decrease of a step
+    is at least ``gain`` times the second-order growth of one along ``v_n`` wherever a step is short
+    against the distance to the target (``e << q``: ``h |v_n|`` below about ``|x|``, all the way to
+    the target for a field at rest there). ``q`` caps the extra speed towards the target at
+    ``|x| / h``, the distance one step covers, so ``e_h / |b| <= |x| / h``: ``u`` stays
+    continuous and at rest at the target however fast ``v_n`` is there. Where the nominal field
+    already goes down V faster the term changes nothing.
+
+    ``step`` is ``h`` in internal time (the period the law will be run at, times the time scale),
+    ``gain`` the factor.
+    """
+
+    step: float
+    gain: float
+
+    def term(self, x: Sym, v: Sym, grad: Sym, params: FieldParameters) -> Sym:
+        """``e_h`` at internal states ``x`` (d, n) for the nominal field ``v`` and ``grad V`` (d, n): (1, n)."""
+        e = (0.5 * self.gain * self.step) * energy_curvature(x, v, params.p0, params.p_asym, params.mu_asym)
+        r2 = ca.sum1(x * x)
+        g2 = ca.sum1(grad * grad)
+        q = ca.sqrt(g2 * r2 + (g2 * r2 == 0)) * (g2 * r2 > 0) / self.step  # |b| |x| / h, derivative finite at 0
+        total = e + q
+        return e * q / (total + (total == 0))
+
+
+@dataclass(frozen=True)
 class LoopSettings:
     """How the closed loop is formed besides its parameters: Sontag's ``rho0``, the decay rate
     ``lambda`` of V in internal time units (None: sign only), the disturbance :class:`Margin`
     (None: none), the speed :class:`Envelope` (None: no envelope), Sontag's gain on the data
-    ``rho0_data`` (``0 < rho0_data <= rho0``; None: ``rho0`` everywhere)."""
+    ``rho0_data`` (``0 < rho0_data <= rho0``; None: ``rho0`` everywhere) and where it applies,
+    ``rho0_data_rule`` (:data:`RHO0_DATA_RULES`), the corridor :class:`Pull` and the
+    :class:`StepGuard` (None: none)."""
 
     rho0: float
     decay: float | None = None
@@ -136,6 +184,8 @@ class LoopSettings:
     margin: Margin | None = None
     rho0_data: float | None = None
     pull: Pull | None = None
+    rho0_data_rule: str = "descent"
+    step: StepGuard | None = None
 
 
 @dataclass(frozen=True)
@@ -205,15 +255,22 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
     decay = None if settings.decay is None else settings.decay * v
-    rho0: float | Sym = settings.rho0
-    if settings.rho0_data is not None:
-        rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * params.coverage(x)
     if settings.pull is None:
         pull = None
     elif pull is None:
         pull = settings.pull.term(x)
     nominal = v_gmr if pull is None else v_gmr + pull
-    u = sontag_control(nominal, grad, rho0, decay)
+    rho0: float | Sym = settings.rho0
+    if settings.rho0_data is not None:
+        weak = params.coverage(x)
+        if settings.rho0_data_rule == "descent":
+            weak = weak * descent_weight(nominal, grad)
+        rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * weak
+    extra = decay
+    if settings.step is not None:
+        guard = settings.step.term(x, nominal, grad, params)
+        extra = guard if extra is None else extra + guard
+    u = sontag_control(nominal, grad, rho0, extra)
     if pull is not None:
         u = u + pull
     if settings.margin is not None:
@@ -222,6 +279,23 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     if settings.envelope is not None:
         f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)
     return ClosedLoop(v_gmr, u, f, grad, v)
+
+
+#: The climb speed at which the descent weight is 1/2, internal units (a tenth of the
+#: demonstrations' RMS speed, which is internal velocity 1: see :meth:`clfgmr.Scaling.from_data`).
+DESCENT_SPEED = 0.1
+
+
+def descent_weight(v: Sym, grad: Sym) -> Sym:
+    """``w = 1 / (1 + (max(a_n, 0) / c)^2)`` with ``a_n = b . v / |b|`` the speed at which ``v``
+    climbs V (``b = grad V``) and ``c`` = :data:`DESCENT_SPEED` (1, n): 1 where ``v`` goes down V
+    or along its level set, 1/2 where it climbs at ``c``, towards 0 where it climbs faster; 1 at
+    ``b = 0``. In ``(0, 1]``, continuous wherever ``b != 0`` (and at the target for a field at
+    rest there, where ``a_n = O(|x|)``)."""
+    g2 = ca.sum1(grad * grad)
+    zero = g2 == 0
+    climb = positive_part(ca.sum1(grad * v)) / ca.sqrt(g2 + zero) / DESCENT_SPEED
+    return 1 / (1 + climb * climb)
 
 
 def _margin_correction(x: Sym, grad: Sym, f: Sym, margin: Margin) -> Sym:

@@ -18,17 +18,17 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._checks import Interval, check_spd, is_integer, validate
+from ._checks import Interval, Options, check_spd, is_integer, validate
 from ._sym import Sym
 from ._typing import FloatArray
 from .demos import Scaling
-from .field import FieldParameters, LoopSettings, closed_loop
+from .field import RHO0_DATA_RULES, FieldParameters, LoopSettings, closed_loop
 from .gmr import GMMParameters, responsibilities
 from .integrate import METHODS, advance, compiled, rollout, step_function
 from .state import StateSpace
-from .terms import CorridorPull, DisturbanceMargin, SpeedEnvelope, loop_settings
+from .terms import ControlStep, CorridorPull, DisturbanceMargin, SpeedEnvelope, loop_settings
 
-__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "FitResult", "StageResult", "FIELDS",
+__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "FitResult", "StageResult", "FIELDS",
            "STATE_KEYS", "loop_settings"]
 
 FUNCTION_NAME = "clfgmr_guidance"
@@ -126,9 +126,16 @@ class GuidanceModel:
         to regression form alone loses up to ~1e-6 of the field there).
     rho0_data : float or None
         Sontag's gain on the data, ``0 < rho0_data <= rho0``: the gain is ``rho0 - (rho0 -
-        rho0_data) psi(x)``, ``psi`` the coverage of the Gaussians (:func:`clfgmr.gmr.coverage`),
-        so the correction is weaker where the GMR is the demonstrations' field (None: ``rho0``
-        everywhere, the paper's).
+        rho0_data) psi(x) w(x)``, ``psi`` the coverage of the Gaussians (:func:`clfgmr.gmr.coverage`)
+        and ``w`` the :func:`clfgmr.field.descent_weight` of the nominal field, so the
+        correction is weaker where the GMR is the demonstrations' field and goes down V (None:
+        ``rho0`` everywhere, the paper's).
+    rho0_data_rule : {"descent", "coverage"}
+        ``"descent"`` (default): as above; ``"coverage"``: ``w = 1``, the rule of model files
+        written before ``"descent"`` (they load with it and evaluate as they were fitted).
+    control_step : ControlStep or None
+        The fixed step the law will be run at: the decrease also beats that step's second-order
+        growth of V along the nominal field (:class:`clfgmr.field.StepGuard`; None: no such term).
     """
 
     gmm: GMMParameters
@@ -147,8 +154,11 @@ class GuidanceModel:
     rest_at_target: bool = field(default=False, kw_only=True)
     #: Sontag's gain on the data (rho0 away from it; None: rho0 everywhere), see clfgmr.field
     rho0_data: float | None = field(default=None, kw_only=True)
+    rho0_data_rule: str = field(default="descent", kw_only=True)
     #: the pull back to the demonstrated corridor (None: none), see clfgmr.terms.CorridorPull
     pull: CorridorPull | None = field(default=None, kw_only=True)
+    #: the step the law will be run at (None: none), see clfgmr.terms.ControlStep
+    control_step: ControlStep | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -168,6 +178,7 @@ class GuidanceModel:
         validate("rho0", self.rho0, Interval(float, 0, 1, closed="neither"))
         validate("decay_rate", self.decay_rate, Interval(float, 0, None, closed="neither"), None)
         validate("rho0_data", self.rho0_data, Interval(float, 0, self.rho0, closed="right"), None)
+        validate("rho0_data_rule", self.rho0_data_rule, Options(RHO0_DATA_RULES))
         if self.envelope is not None and max(i for g in self.envelope.groups for i in g) >= d:
             raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
         if self.pull is not None and max(self.pull.components) >= d:
@@ -193,10 +204,12 @@ class GuidanceModel:
             state += f" in {self.state.frame.crs}"
         terms = ["rests at the target" if self.rest_at_target else "",
                  f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
-                 f"rho0 {self.rho0_data:g} on the data" if self.rho0_data is not None else "",
+                 (f"rho0 {self.rho0_data:g} on the data" + (" (coverage rule)" if self.rho0_data_rule == "coverage" else ""))
+                 if self.rho0_data is not None else "",
                  "speed envelope" if self.envelope is not None else "",
                  f"margin {self.margin.speed:g}" if self.margin is not None else "",
-                 f"corridor pull {self.pull.time:g} s" if self.pull is not None else ""]
+                 f"corridor pull {self.pull.time:g} s" if self.pull is not None else "",
+                 f"control step {self.control_step.period:g} s" if self.control_step is not None else ""]
         fit = ""
         if self.fit_result is not None:
             fit = f", fit J={self.fit_result.objective:.4g} ({self.fit_result.status}, {self.fit_result.iterations} it)"
@@ -239,9 +252,9 @@ class GuidanceModel:
         )
 
     def loop_settings(self) -> LoopSettings:
-        """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin, pull)."""
+        """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin, pull, step)."""
         return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin, self.rho0_data,
-                             self.pull)
+                             self.pull, self.rho0_data_rule, self.control_step)
 
     def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).

@@ -4,7 +4,10 @@ Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s)
 ``"envelope"`` (``{"groups", "limits", "sharpness"}``), ``"margin"`` (``{"components",
 "speed", "radius"}``), physical units, ``"rest_at_target": true`` and ``"rho0_data"`` (Sontag's
 gain on the data), beside ``"rho0"``; version 3 adds ``"corridor_pull"`` (``{"components",
-"points", "normals", "caps", "length", "time", "radius"}``, physical units); a key this reader
+"points", "normals", "caps", "length", "time", "radius"}``, physical units); version 4 adds
+``"rho0_data_rule": "descent"`` (where the gain on the data applies, :data:`clfgmr.field.RHO0_DATA_RULES`;
+a file with ``"rho0_data"`` and without it is of the earlier rule, ``"coverage"``, and loads with
+it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); a key this reader
 does not know is refused)::
 
     {
@@ -65,26 +68,31 @@ from ._integrity import (
 from ._typing import FloatArray
 from .demos import Scaling
 from .errors import ModelFileError, UsageError
+from .field import RHO0_DATA_RULES
 from .gmr import GMMParameters
-from .model import STATE_KEYS, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import STATE_KEYS, ControlStep, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
 from .state import Frame, StateSpace
 
 __all__ = ["save_model", "load_model", "model_document", "model_from_document", "model_hash", "read_key",
            "sign_model_file", "SIGNATURE_ALGORITHM",
            "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
 
-#: Written for models with a corridor pull (``"corridor_pull"`` under ``"model"``: a reader of
-#: versions 1-2 would not know the term, so it must refuse the file rather than evaluate another
-#: field); models with a decay rate, an envelope, a margin, the rest or ``rho0_data`` but no pull
-#: are version 2, models with none of them version 1, which every clfgmr reads.
-SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+#: Written for models with the gain on the data under the descent rule (``"rho0_data_rule"``: a
+#: reader of versions 1-3 would evaluate the coverage rule, another field, so it must refuse the
+#: file) or with a control step (``"control_step"``: a term versions 1-3 do not know); models with
+#: a corridor pull (``"corridor_pull"`` under ``"model"``: a reader of versions 1-2 would not know
+#: the term) are version 3; models with a decay rate, an envelope, a margin, the rest or
+#: ``rho0_data`` (coverage rule) but no pull are version 2, models with none of them version 1,
+#: which every clfgmr reads.
+SCHEMA_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 _V3_KEYS = ("corridor_pull",)
+_V4_KEYS = ("rho0_data_rule", "control_step")
 #: Every key a model's content may hold (any other is refused: a term this clfgmr does not know
 #: would otherwise be dropped silently and another field evaluated).
 _KNOWN_KEYS = frozenset(("n_dims", "n_gaussians", "n_asym", "rho0", "scaling", "gmm", "clf", "metadata", "fit_result",
-                         *_V2_KEYS, *_V3_KEYS))
+                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS))
 FORMAT = "clfgmr-model"
 
 
@@ -222,8 +230,12 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["rest_at_target"] = True
     if model.rho0_data is not None:
         content["rho0_data"] = model.rho0_data
+        if model.rho0_data_rule != "coverage":  # the coverage rule is what versions 2-3 meant
+            content["rho0_data_rule"] = model.rho0_data_rule
     if model.pull is not None:
         content["corridor_pull"] = model.pull.to_dict()
+    if model.control_step is not None:
+        content["control_step"] = model.control_step.to_dict()
     out: dict[str, Any] = content
     return out
 
@@ -271,6 +283,8 @@ def model_document(model: GuidanceModel, *, key: bytes | None = None) -> dict[st
 
 
 def _version_of(content: dict[str, Any]) -> int:
+    if any(k in content for k in _V4_KEYS):
+        return 4
     if any(k in content for k in _V3_KEYS):
         return 3
     return 2 if any(k in content for k in _V2_KEYS) else 1
@@ -401,25 +415,33 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     if unknown:
         raise ModelFileError(f"{where}: unknown model key {unknown[0]!r} (a term this clfgmr does not know; "
                              f"a newer clfgmr may have written the file)")
-    if version == 1 and any(k in content for k in _V2_KEYS + _V3_KEYS):
-        raise ModelFileError(f"{where}: a version 1 file cannot hold {', '.join(_V2_KEYS + _V3_KEYS)}")
-    if version == 2 and any(k in content for k in _V3_KEYS):
-        raise ModelFileError(f"{where}: a version 2 file cannot hold {', '.join(_V3_KEYS)}")
+    later = {1: _V2_KEYS + _V3_KEYS + _V4_KEYS, 2: _V3_KEYS + _V4_KEYS, 3: _V4_KEYS}.get(version, ())
+    if any(k in content for k in later):
+        raise ModelFileError(f"{where}: a version {version} file cannot hold {', '.join(later)}")
     decay, rho0_data = content.get("decay_rate"), content.get("rho0_data")
     for key, number in (("decay_rate", decay), ("rho0_data", rho0_data)):
         if number is not None and (not isinstance(number, (int, float)) or isinstance(number, bool)):
             raise ModelFileError(f"{where}: '{key}' must be a number")
     env_doc, margin_doc, pull_doc = content.get("envelope"), content.get("margin"), content.get("corridor_pull")
-    for key, value in (("envelope", env_doc), ("margin", margin_doc), ("corridor_pull", pull_doc)):
+    step_doc = content.get("control_step")
+    for key, value in (("envelope", env_doc), ("margin", margin_doc), ("corridor_pull", pull_doc),
+                       ("control_step", step_doc)):
         if value is not None and not isinstance(value, dict):
             raise ModelFileError(f"{where}: '{key}' must be an object")
+    rule = content.get("rho0_data_rule", "coverage")
+    if rule not in RHO0_DATA_RULES:
+        raise ModelFileError(f"{where}: 'rho0_data_rule' must be one of {', '.join(RHO0_DATA_RULES)}, got {rule!r}")
+    if "rho0_data_rule" in content and rho0_data is None:
+        raise ModelFileError(f"{where}: 'rho0_data_rule' without 'rho0_data'")
     rest = content.get("rest_at_target", False)
     if not isinstance(rest, bool):
         raise ModelFileError(f"{where}: 'rest_at_target' must be true or false")
     envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
     margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
     pull = CorridorPull.from_dict(pull_doc) if pull_doc is not None else None
+    step = ControlStep.from_dict(step_doc) if step_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
                          rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data),
-                         pull=pull)
+                         rho0_data_rule=rule if rho0_data is not None else "descent", pull=pull,
+                         control_step=step)

@@ -1,7 +1,8 @@
 """The guidance terms in physical units, and the internal-units settings of the closed loop.
 
 :class:`SpeedEnvelope` (speed limits per group of components), :class:`DisturbanceMargin`
-(robustness to a current) and :class:`CorridorPull` (back to the demonstrated corridor) are what
+(robustness to a current), :class:`CorridorPull` (back to the demonstrated corridor) and
+:class:`ControlStep` (the fixed step the law will be run at) are what
 a model stores and a user gives; :func:`loop_settings` turns them, with Sontag's gains and the
 decay rate, into the :class:`clfgmr.field.LoopSettings` that both the fit and the fitted model
 build their field from (so the fitted field is the model's). :mod:`clfgmr.model` re-exports them.
@@ -16,9 +17,9 @@ from typing import Any
 
 from ._checks import Interval, index_groups, indices, is_integer, validate
 from .demos import Scaling
-from .field import LoopSettings, Margin, Pull, envelope_for
+from .field import LoopSettings, Margin, Pull, StepGuard, envelope_for
 
-__all__ = ["SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "loop_settings"]
+__all__ = ["SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "loop_settings"]
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,34 @@ class DisturbanceMargin:
     @classmethod
     def from_dict(cls, doc: Mapping[str, Any]) -> DisturbanceMargin:
         return cls(tuple(doc["components"]), float(doc["speed"]), float(doc["radius"]))
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """The fixed step the law will be run at, physical units: ``period`` seconds of explicit
+    Euler (a controller's sample period; RK4 at the same step adds less). The closed loop then
+    asks for the extra decrease ``e_h`` of :class:`clfgmr.field.StepGuard` (``gain`` times the
+    second-order growth of V over one step along the nominal field, capped so that ``u`` stays
+    continuous at the target), so that the discrete iteration goes down V where the continuous
+    one barely does. ``dV/dt`` only gets more negative: every structural property holds with or
+    without it."""
+
+    period: float
+    gain: float = 4.0
+
+    def __post_init__(self) -> None:
+        validate("control period", self.period, Interval(float, 0, None, closed="neither"))
+        validate("control gain", self.gain, Interval(float, 0, None, closed="neither"))
+        object.__setattr__(self, "period", float(self.period))
+        object.__setattr__(self, "gain", float(self.gain))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The model-file (and C manifest) form."""
+        return {"period": self.period, "gain": self.gain}
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> ControlStep:
+        return cls(float(doc["period"]), float(doc["gain"]))
 
 
 @dataclass(frozen=True)
@@ -167,7 +196,8 @@ def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
 
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
                   scaling: Scaling, margin: DisturbanceMargin | None = None,
-                  rho0_data: float | None = None, pull: CorridorPull | None = None) -> LoopSettings:
+                  rho0_data: float | None = None, pull: CorridorPull | None = None,
+                  rho0_data_rule: str = "descent", step: ControlStep | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
     share this, so the fitted field is the model's)."""
     decay = None if decay_rate is None else decay_rate / scaling.time_scale
@@ -186,4 +216,5 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
         internal_pull = Pull((i, j), pull.points, pull.normals, pull.caps, pull.length, pull.time, pull.radius,
                              (float(scaling.position_scale[i]), float(scaling.position_scale[j])),
                              (float(vs[i]), float(vs[j])))
-    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data, internal_pull)
+    guard = None if step is None else StepGuard(step.period * scaling.time_scale, step.gain)
+    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data, internal_pull, rho0_data_rule, guard)

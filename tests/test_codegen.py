@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from clfgmr import CorridorPull, OutputExistsError, SpeedEnvelope, model_hash
+from clfgmr import ControlStep, CorridorPull, OutputExistsError, SpeedEnvelope, model_hash
 from clfgmr.codegen import ERROR_CODES, STRICT_CFLAGS, ExportError, compile_c, export_c, find_c_compiler
 from problems.toy import planted_model, random_model
 
@@ -64,7 +64,7 @@ def model(request, planted_fit):
         return planted_model()
     if request.param == "random-3d-K12":
         return random_model(3, 12, 1, seed=3)
-    if request.param == "random-3d-envelope-rate-gain":  # every optional term of the field, rho0_data too
+    if request.param == "random-3d-envelope-rate-gain":  # every optional term of the field, rho0_data and the step too
         base = random_model(3, 6, 1, seed=4)
         scale = base.scaling.position_scale
         pull = CorridorPull((0, 1), tuple((float(a * scale[0]), float(b * scale[1])) for a, b in
@@ -72,7 +72,7 @@ def model(request, planted_fit):
                             ((0.6, 0.8), (0.0, 1.0), (-0.8, 0.6), (1.0, 0.0)), (1.5, 2.0, 0.7, 1.1),
                             length=float(0.3 * scale[0]), time=0.8, radius=float(0.05 * scale[0]))
         return dataclasses.replace(base, decay_rate=0.05, rho0_data=0.02, pull=pull,
-                                   envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)))
+                                   envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)), control_step=ControlStep(0.1))
     return planted_fit[1]
 
 

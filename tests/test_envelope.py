@@ -213,22 +213,46 @@ def _coverage_numpy(model, x):
     return 1 - miss
 
 
+def _descent_weight_numpy(model, x):
+    """w(x) of clfgmr.field.descent_weight in numpy, internal units, for a model without a pull:
+    1 / (1 + (max(b . v_gmr, 0) / (|b| c))^2) with b = grad V (CasADi's exact gradient), c = 0.1."""
+    xs = ca.SX.sym("x", model.n_dims)
+    grad = ca.Function("g", [xs], [ca.jacobian(model.expressions(xs)["V"], xs)]).map(len(x))
+    jac = np.array(grad(ca.DM(np.ascontiguousarray(x.T))))  # (1, n d): the rows of every point side by side
+    b = jac.reshape(len(x), model.n_dims) * model.scaling.position_scale  # d V / d x_internal
+    v = model.gmr_velocity(x) / model.scaling.velocity_scale
+    climb = np.maximum(np.sum(b * v, axis=1), 0.0) / np.linalg.norm(b, axis=1) / 0.1
+    return 1 / (1 + climb**2)
+
+
 @pytest.mark.parametrize("seed", [0, 2])
 def test_the_gain_on_the_data_is_sontag_with_the_gain_of_each_state(seed):
     """f(x) with rho0_data equals, point by point, the paper's field with the constant gain
-    rho0 - (rho0 - rho0_data) psi(x) (psi from numpy): the composition is what it says."""
+    rho0 - (rho0 - rho0_data) psi(x) w(x) (psi, w from numpy; w = 1 for the coverage rule of
+    older files): the composition is what it says, and where the GMR climbs V the gain is back to
+    rho0 (w -> 0)."""
     base = toy.random_model(2, 5, 1, seed=seed, rho0=0.4)
     model = dataclasses.replace(base, rho0_data=0.04)
+    assert model.rho0_data_rule == "descent"
     rng = np.random.default_rng(seed)
     reg = model.gmm.to_regression()
     centres = np.array([np.ravel(m) for m in reg.mu_x]) * model.scaling.position_scale
     x = np.vstack([centres + rng.normal(scale=0.3, size=centres.shape) * model.scaling.position_scale,
-                   rng.uniform(-3, 3, (20, 2)) * model.scaling.position_scale])
-    gain = 0.4 - (0.4 - 0.04) * _coverage_numpy(model, x)
-    assert gain.min() < 0.2 and gain.max() > 0.39  # both regimes are sampled
-    f = model.velocity(x)
-    for xi, fi, g in zip(x, f, gain):
-        np.testing.assert_allclose(fi, dataclasses.replace(base, rho0=float(g)).velocity(xi), rtol=1e-10, atol=1e-14)
+                   rng.uniform(-3, 3, (20, 2)) * model.scaling.position_scale,
+                   rng.uniform(-0.1, 0.1, (60, 2)) * model.scaling.position_scale])  # near the target v_gmr climbs V
+    psi, w = _coverage_numpy(model, x), _descent_weight_numpy(model, x)
+    assert w.min() < 0.2 and np.sum(w > 0.999) > 5  # climbing and descending states are sampled
+    for rule, gain in (("descent", 0.4 - (0.4 - 0.04) * psi * w), ("coverage", 0.4 - (0.4 - 0.04) * psi)):
+        assert gain.min() < 0.2 and gain.max() > 0.39  # both regimes are sampled
+        f = dataclasses.replace(model, rho0_data_rule=rule).velocity(x)
+        for xi, fi, g in zip(x, f, gain):
+            np.testing.assert_allclose(fi, dataclasses.replace(base, rho0=float(g)).velocity(xi), rtol=1e-8, atol=1e-12)
+    climbing = x[(psi > 0.5) & (w < 0.25)]  # on the data and climbing: (nearly) the full gain
+    assert len(climbing)
+    full = dataclasses.replace(base, rho0=0.4).velocity(climbing)
+    off_descent = np.linalg.norm(model.velocity(climbing) - full, axis=1)
+    off_coverage = np.linalg.norm(dataclasses.replace(model, rho0_data_rule="coverage").velocity(climbing) - full, axis=1)
+    assert np.all(off_descent < 0.4 * off_coverage)
     # the gain on the data equal to rho0 is the paper's field, bit for bit
     np.testing.assert_array_equal(dataclasses.replace(base, rho0_data=0.4).velocity(x), base.velocity(x))
 
@@ -258,12 +282,34 @@ def test_the_gain_on_the_data_travels_in_the_model_file_and_is_refused_above_rho
     model = dataclasses.replace(toy.random_model(2, 4, 1, seed=3, rho0=0.3), rho0_data=0.03)
     save_model(model, tmp_path / "m.json")
     doc = json.loads((tmp_path / "m.json").read_text())
-    assert doc["schema_version"] == 2 and doc["model"]["rho0_data"] == 0.03
+    assert doc["schema_version"] == 4 and doc["model"]["rho0_data"] == 0.03
+    assert doc["model"]["rho0_data_rule"] == "descent"
     back = load_model(tmp_path / "m.json")
     x = _states(model, n=200)
-    assert back.rho0_data == 0.03
+    assert back.rho0_data == 0.03 and back.rho0_data_rule == "descent"
     np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
     assert "0.03 on the data" in repr(back)
+    # a file of the earlier rule (version 2, no rule key) loads with it and evaluates as it was fitted
+    old = dataclasses.replace(model, rho0_data_rule="coverage")
+    save_model(old, tmp_path / "old.json")
+    old_doc = json.loads((tmp_path / "old.json").read_text())
+    assert old_doc["schema_version"] == 2 and "rho0_data_rule" not in old_doc["model"]
+    old_back = load_model(tmp_path / "old.json")
+    assert old_back.rho0_data_rule == "coverage" and "coverage rule" in repr(old_back)
+    np.testing.assert_array_equal(old_back.velocity(x), old.velocity(x))
+    assert not np.allclose(old_back.velocity(x), model.velocity(x))  # the two rules are two fields
+    for version, rule, message in ((3, "descent", "a version 3 file cannot hold"),
+                                   (4, "sideways", "'rho0_data_rule' must be one of descent, coverage")):
+        bad_doc = json.loads(json.dumps(doc))
+        bad_doc["schema_version"], bad_doc["model"]["rho0_data_rule"] = version, rule
+        (tmp_path / "bad_rule.json").write_text(json.dumps(rehash(bad_doc)))
+        with pytest.raises(ModelFileError, match=message):
+            load_model(tmp_path / "bad_rule.json")
+    orphan = json.loads(json.dumps(doc))
+    del orphan["model"]["rho0_data"]
+    (tmp_path / "orphan.json").write_text(json.dumps(rehash(orphan)))
+    with pytest.raises(ModelFileError, match="'rho0_data_rule' without 'rho0_data'"):
+        load_model(tmp_path / "orphan.json")
     with pytest.raises(ValueError, match="rho0_data"):
         dataclasses.replace(model, rho0_data=0.5)
     with pytest.raises(ValueError, match="rho0_data must be at most rho0"):
@@ -285,3 +331,156 @@ def test_fit_with_a_gain_on_the_data():
     x = _states(model, n=2000)
     vdot, _ = _vdot(model, x)
     assert np.all(vdot < 0)
+
+
+# -- the control step (clfgmr.ControlStep, clfgmr.field.StepGuard) ------------------------------------------------
+
+def test_the_curvature_bound_is_the_exact_second_derivative_where_every_term_is_active():
+    """energy_curvature against CasADi's exact Hessian: equal where every sigma_l > 0 (and for
+    L = 0), never below it elsewhere (the indicator it drops is at most 1)."""
+    from clfgmr.clf import energy, energy_curvature
+
+    model = toy.random_model(3, 4, 2, seed=2)
+    params = model.field_parameters()
+    xs, vs = ca.SX.sym("x", 3), ca.SX.sym("v", 3)
+    v_expr = energy(xs, params.p0, params.p_asym, params.mu_asym)
+    exact = ca.Function("exact", [xs, vs], [ca.mtimes([vs.T, ca.hessian(v_expr, xs)[0], vs])])
+    bound = ca.Function("bound", [xs, vs], [energy_curvature(xs, vs, params.p0, params.p_asym, params.mu_asym)])
+    sigma = ca.Function("sigma", [xs], [ca.vertcat(*[ca.mtimes([xs.T, p, xs - m]) for p, m in
+                                                     zip(params.p_asym, params.mu_asym)])])
+    rng = np.random.default_rng(0)
+    n_active = 0
+    for _ in range(400):
+        x, v = rng.normal(size=3) * 0.1, rng.normal(size=3)
+        e, b = float(exact(x, v)), float(bound(x, v))
+        if np.all(np.array(sigma(x)) > 0):
+            n_active += 1
+            assert b == pytest.approx(e, rel=1e-12, abs=1e-12)
+        else:
+            assert b >= e - 1e-12
+    assert 50 < n_active < 400  # both cases were met
+    quadratic = toy.random_model(2, 3, 0, seed=1).field_parameters()
+    x, v = rng.normal(size=(2, 5)), rng.normal(size=(2, 5))
+    np.testing.assert_allclose(np.array(energy_curvature(ca.DM(x), ca.DM(v), quadratic.p0, [], [])).ravel(),
+                               2 * np.einsum("in,ij,jn->n", v, np.array(quadratic.p0), v), rtol=1e-13)
+
+
+def test_the_control_step_makes_euler_go_down_a_circling_field():
+    """Known answer: the GMR a pure rotation v = w J x, V = |x|^2, gain rho0 (internal = physical
+    units). Sontag gives f = (w J - 2 rho0 I) x, whose Euler step at h multiplies |x|^2 by
+    (1 - 2 h rho0)^2 + h^2 w^2 > 1 when h w^2 > 4 rho0 (it spirals outward although dV/dt < 0).
+    The step's term: e = g (h/2) 2 w^2 |x|^2, q = |b| |x| / h = 2 |x|^2 / h, e_h = e q / (e + q),
+    adds e_h / (|b| |x|) = g h w^2 / (g h^2 w^2 + 2) to the contraction: |x| falls every step."""
+    from clfgmr import ControlStep
+
+    w, rho0, h, g = 2.0, 0.1, 0.2, 4.0
+    plain = toy.linear_spiral_model(np.array([[0.0, -w], [w, 0.0]]), rho0=rho0)
+    guarded = dataclasses.replace(plain, control_step=ControlStep(h, g))
+    x = np.array([[0.6, -0.8], [3.0, 1.0], [-0.02, 0.05], [1e-7, 3e-8]])
+    rot = x @ np.array([[0.0, -w], [w, 0.0]]).T
+    extra = g * h * w**2 / (g * h**2 * w**2 + 2)
+    np.testing.assert_allclose(plain.velocity(x), rot - 2 * rho0 * x, rtol=1e-12)
+    np.testing.assert_allclose(guarded.velocity(x), rot - (2 * rho0 + extra) * x, rtol=1e-12)
+    np.testing.assert_array_equal(guarded.velocity(np.zeros(2)), np.zeros(2))
+
+    def euler(model, n=100):
+        s = np.array([[1.0, 0.0]])
+        radii = [1.0]
+        for _ in range(n):
+            s = s + h * model.velocity(s)
+            radii.append(float(np.linalg.norm(s)))
+        return np.array(radii)
+
+    assert np.all(np.diff(euler(plain)) > 0)  # the plain law spirals outward at this step
+    radii = euler(guarded)
+    ratio = np.sqrt((1 - h * (2 * rho0 + extra)) ** 2 + (h * w) ** 2)
+    np.testing.assert_allclose(radii[1:] / radii[:-1], ratio, rtol=1e-9)
+    assert ratio < 0.85 and radii[-1] < 1e-7
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_control_step_only_adds_decrease_and_keeps_the_rest(seed):
+    """dV/dt <= -e_h(x) - lambda V on random models, e_h from finite differences of V (its
+    second derivative along v_gmr, which the term's bound is at least, and its gradient):
+    independent of the term's formulas; f(0) untouched; and not vacuous: the plain law
+    decreases V more slowly than e_h somewhere."""
+    from clfgmr import ControlStep
+
+    h, g, rate = 0.5, 4.0, 0.1
+    base = dataclasses.replace(toy.random_model(2, 5, 1, seed=seed, rho0=0.2), decay_rate=rate)
+    model = dataclasses.replace(base, control_step=ControlStep(h, g))
+    x = _states(model, n=3000, seed=seed)
+    vdot, v = _vdot(model, x)
+    ps, ts = model.scaling.position_scale, model.scaling.time_scale
+    xi = x / ps
+    vi = model.gmr_velocity(x) / model.scaling.velocity_scale
+
+    def energy(internal):
+        return model.energy(internal * ps)
+
+    eps = 1e-4
+    curv = (energy(xi + eps * vi) - 2 * energy(xi) + energy(xi - eps * vi)) / eps**2
+    grad = np.stack([(energy(xi + eps * np.eye(2)[i]) - energy(xi - eps * np.eye(2)[i])) / (2 * eps) for i in range(2)], 1)
+    e = g * (h * ts) / 2 * curv
+    q = np.linalg.norm(grad, axis=1) * np.linalg.norm(xi, axis=1) / (h * ts)
+    e_h = e * q / (e + q)
+    vdot_internal = vdot / ts  # dV/dtau, tau = time_scale * t
+    slack = 1e-5 * np.abs(vdot_internal) + 1e-9
+    assert np.all(vdot_internal <= -e_h - rate / ts * v + slack)
+    np.testing.assert_array_equal(model.velocity(np.zeros(2)), model.gmr_velocity(np.zeros(2)))
+    plain, _ = _vdot(base, x)
+    assert np.any(plain / ts > -e_h - rate / ts * v + slack)
+
+
+def test_the_control_step_travels_in_the_model_file_and_the_fit(tmp_path):
+    import json
+
+    from clfgmr import ControlStep
+    from clfgmr.errors import ModelFileError
+
+    model = dataclasses.replace(toy.random_model(2, 4, 1, seed=3, rho0=0.3), pull=None,
+                                control_step=ControlStep(0.05, 3.0))
+    save_model(model, tmp_path / "m.json")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["schema_version"] == 4 and doc["model"]["control_step"] == {"period": 0.05, "gain": 3.0}
+    back = load_model(tmp_path / "m.json")
+    assert back.control_step == model.control_step and "control step 0.05 s" in repr(back)
+    x = _states(model, n=200)
+    np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
+    assert not np.array_equal(back.velocity(x), dataclasses.replace(model, control_step=None).velocity(x))
+    doc["schema_version"] = 3  # a version 3 reader would not know the term: such a file is refused
+    (tmp_path / "v3.json").write_text(json.dumps(rehash(doc)))
+    with pytest.raises(ModelFileError, match="version 3 file cannot hold .*control_step"):
+        load_model(tmp_path / "v3.json")
+    doc["schema_version"] = 4
+    doc["model"]["control_step"]["period"] = -1.0
+    (tmp_path / "neg.json").write_text(json.dumps(rehash(doc)))
+    with pytest.raises(ModelFileError, match="control period"):
+        load_model(tmp_path / "neg.json")
+    with pytest.raises(ValueError, match="control_period"):
+        FitOptions(control_period="sometimes")
+    demos = toy.planted_demos()
+    fitted = fit(demos, quick_options(n_gaussians=3, control_period="auto"))
+    assert fitted.control_step is not None and fitted.control_step.gain == 4.0
+    assert fitted.control_step.period == pytest.approx(2 * 0.04, rel=1e-9)  # twice the demos' period
+    assert fitted.metadata["fit_options"]["control_period"] == "auto"
+    vdot, _ = _vdot(fitted, _states(fitted, n=2000))
+    assert np.all(vdot < 0)
+
+
+def test_the_fitted_field_is_the_models_with_the_step_and_the_gain_on_the_data():
+    """The J the fit reports is the model's own velocity error on the samples, recomputed from
+    model.velocity: the fit's objective was built with the same terms (the control step, the
+    descent rule of the gain on the data) as the model it returns."""
+    from clfgmr import ControlStep
+
+    demos = toy.planted_demos()
+    model = fit(demos, quick_options(n_gaussians=3, rho0=0.3, rho0_data=0.03, control_period=0.5, max_iter=30))
+    assert model.control_step == ControlStep(0.5) and model.rho0_data_rule == "descent"
+    x, v = demos.stacked()
+    vs = model.scaling.velocity_scale
+    j_model = 0.5 * float(np.mean(np.sum(((v - model.velocity(x)) / vs) ** 2, axis=1)))
+    assert model.fit_result.objective == pytest.approx(j_model, rel=1e-9)
+    without = dataclasses.replace(model, control_step=None)  # not vacuous: the term changes that J
+    j_without = 0.5 * float(np.mean(np.sum(((v - without.velocity(x)) / vs) ** 2, axis=1)))
+    assert abs(j_without - j_model) > 1e-6 * j_model

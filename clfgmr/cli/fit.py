@@ -73,11 +73,17 @@ def add_common_arguments(p: Any) -> None:
                         f"(default: {g['speed_envelope']:g})")
     p.add_argument("--decay", default=None, metavar="auto|RATE|off",
                    help=f"require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: {g['decay_rate']})")
+    p.add_argument("--control-period", default=None, metavar="auto|SECONDS|off",
+                   help="the fixed step the boat's computer will run the law at (explicit Euler): the decrease then "
+                        "also beats what such a step adds to V, so the discrete iteration does not cycle where the "
+                        "continuous law barely descends; auto: twice the log's sample period (default: "
+                        f"{g.get('control_period') or 'off'})")
     p.add_argument("--margin", default=None, metavar="M_S|off",
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
     p.add_argument("--rho0-data", default=None, metavar="RHO|off",
                    help="Sontag's gain on the data, at most rho0: the correction bends the learned field less near "
-                        "the demos and keeps rho0 away from them (default: off, rho0 everywhere)")
+                        "the demos where it goes down V, and keeps rho0 away from them and where it climbs V "
+                        "(default: off, rho0 everywhere)")
     p.add_argument("--corridor", default=None, metavar="METRES|off",
                    help="corrective samples this far beside the demos, returning within --corridor-time "
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")
@@ -165,6 +171,8 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            core_spacing=_number_or_off(args.core, "--core", "a block length"),
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
+                           control_period=_number_or_off(args.control_period, "--control-period", "a period in s",
+                                                         ("auto",)),
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
                            corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),
@@ -225,6 +233,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "rest_at_target": options.rest_at_target,
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,
+        "control_period_s": model.control_step.period if model.control_step is not None else None,
         "disturbance_margin_m_s": model.margin.speed if model.margin is not None else None,
         "corridor_offset_m": options.corridor_offset,
         "corridor_time_s": options.corridor_time if options.corridor_offset is not None else None,
@@ -273,6 +282,7 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
               f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",
+              f"decrease against an Euler step of {s['control_period_s']:.3g} s" if s.get("control_period_s") else "",
               f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else "",
               f"corrective samples {s['corridor_offset_m']:g} m beside the demos, back within {s['corridor_time_s']:g} s"
               + (f" and turned {s['corridor_heading_deg']:g} deg off their heading" if s.get("corridor_heading_deg") else "")

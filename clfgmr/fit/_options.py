@@ -49,6 +49,8 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "rest_at_target": (bool,),
     "random_state": (Interval(int, None, None), None),
     "decay_rate": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
+    "control_period": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
+    "control_gain": (Interval(float, 0, None, closed="neither"),),
     "speed_envelope": (Interval(float, 1, None), None),
     "disturbance_margin": (Interval(float, 0, None, closed="neither"), None),
     "margin_radius": (Interval(float, 0, None, closed="neither"),),
@@ -79,10 +81,13 @@ class FitOptions:
         Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
     rho0_data : float or None
         Sontag's gain on the data, in ``(0, rho0]``: the gain becomes ``rho0 - (rho0 -
-        rho0_data) psi(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
+        rho0_data) psi(x) w(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
         (:func:`clfgmr.gmr.coverage`; 1 at a centre, 0.01 at three standard deviations from
-        all), so the correction bends the GMR less where it is the demonstrations' field and
-        keeps ``rho0`` away from the data, where the GMR extrapolates. Any positive gain keeps
+        all) and ``w`` in [0, 1] the :func:`clfgmr.field.descent_weight` of the GMR (1 where it
+        goes down V, towards 0 where it climbs V), so the correction bends the GMR less where it
+        is the demonstrations' field and descends, and keeps ``rho0`` away from the data, where
+        the GMR extrapolates, and where it climbs V, where Sontag's term decides the motion (with
+        the weak gain there the closed loop crept: LASA's Leaf_1). Any positive gain keeps
         ``dV/dt < 0``. None (default): ``rho0`` everywhere, the paper's. On LASA (docs/benchmarks.md,
         "Sontag's gain on the data") ``rho0=0.3, rho0_data=0.03`` halved the mean SEA.
     max_iter : int
@@ -151,6 +156,15 @@ class FitOptions:
         takes ``lambda = 1 / T`` with ``T`` the longest demonstration's duration (a decrease the
         demonstrations themselves exceed: they bring V to 0 within ``T``). None (default): the
         sign only, ``dV/dt < 0``.
+    control_period, control_gain : None, "auto" or float; float
+        The fixed step (seconds) the law will be run at, explicit Euler (a controller's sample
+        period): Sontag's switch then also asks for ``control_gain`` times the second-order growth
+        of V over one such step along the nominal field (:class:`clfgmr.ControlStep`), so that
+        the discrete iteration goes down V where the continuous one barely does (a field that
+        circles the target cycled there at a fixed step although ``dV/dt < 0``; docs/benchmarks.md,
+        "A fit that knows its step"). ``"auto"``: twice the demonstrations' shortest sample period
+        (the step of :func:`clfgmr.metrics.convergence_from_random_starts`). None (default): no such
+        term. ``dV/dt`` only gets more negative with it.
     speed_envelope : float or None
         Bound the guidance's speed by ``speed_envelope`` times the demonstrations' largest
         speed, per group of components (``speed_groups``), with a smooth positive factor that
@@ -257,6 +271,8 @@ class FitOptions:
     subsample_size: int = 300
     core_spacing: float | None = None
     decay_rate: float | str | None = None
+    control_period: float | str | None = None
+    control_gain: float = 4.0
     speed_envelope: float | None = None
     speed_groups: tuple[tuple[int, ...], ...] | None = None
     disturbance_margin: float | None = None
@@ -332,6 +348,8 @@ class FitOptions:
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,
             "decay_rate": self.decay_rate,
+            "control_period": self.control_period,
+            "control_gain": self.control_gain,
             "speed_envelope": self.speed_envelope,
             "speed_groups": self.speed_groups,
             "disturbance_margin": self.disturbance_margin,

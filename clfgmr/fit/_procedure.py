@@ -17,7 +17,7 @@ from .._typing import FloatArray
 from ..demos import Demonstrations
 from ..errors import FitError, FitWarning, UsageError
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm
-from ..model import CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
+from ..model import ControlStep, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
 from . import _ipopt, _lm, _nlp
 from ._core import block_means
 from ._corridor import corridor_samples, heading_samples, pull_pieces
@@ -120,7 +120,9 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
             raise ValueError(f"margin_components {comps!r} name components beyond the {demos.n_dims} dimensions")
         margin = DisturbanceMargin(comps, options.disturbance_margin, options.margin_radius)
     pull = _pull(demos, options)
-    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data, pull)
+    control = _control_step(demos, options)
+    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data, pull,
+                             step=control)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     datasets: list[tuple[FloatArray, FloatArray, FloatArray | None]] = [(xs, vs, None)]
     if options.core_spacing is not None:  # the full-data stage on block means (._core), J reported on all samples
@@ -185,7 +187,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
                                           for seed in _seeds(options.random_state, options.warm_starts - 1)]
         for c in candidates:
             c.score = _reproduction_error(_model(layout, c.theta, warm, c.warm_reg, options, None, decay_rate,
-                                                 envelope, margin, pull), demos)
+                                                 envelope, margin, pull, control), demos)
         kept = int(np.argmin([c.score for c in candidates]))  # the first of equal ones
         best = candidates[kept]
         logger.info("warm starts: reproduction errors %s, kept %d", [c.score for c in candidates], kept)
@@ -226,7 +228,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
             raise FitError(f"{'the Levenberg-Marquardt loop' if status.startswith('LM_') else 'Ipopt'} failed: {status} "
                            f"({_ipopt.MESSAGES.get(status, 'see Ipopt documentation')})",
                            status, result)
-    model = _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin, pull)
+    model = _model(layout, theta, warm, warm_reg, options, result, decay_rate, envelope, margin, pull, control)
     x_all, _ = demos.stacked()
     box = {"lo": [float(v) for v in x_all.min(axis=0)], "hi": [float(v) for v in x_all.max(axis=0)]}
     return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
@@ -298,6 +300,18 @@ def _rate_and_envelope(demos: Demonstrations, options: FitOptions) -> tuple[floa
     return decay, envelope
 
 
+def _control_step(demos: Demonstrations, options: FitOptions) -> ControlStep | None:
+    """The :class:`ControlStep` of ``control_period`` (``"auto"``: twice the shortest sample
+    period of the demonstrations, the random-start check's step)."""
+    if options.control_period is None:
+        return None
+    if options.control_period == "auto":
+        period = 2.0 * min(float(np.min(np.diff(t))) for t in demos.times if len(t) > 1)
+    else:
+        period = float(options.control_period)
+    return ControlStep(period, options.control_gain)
+
+
 #: The most pieces a corridor pull may have (the bundled log has 100; each costs an exponential
 #: and a tanh at every evaluation of the field, ~50 ns in the generated C).
 MAX_PULL_PIECES = 1000
@@ -330,7 +344,8 @@ def _pull(demos: Demonstrations, options: FitOptions) -> CorridorPull | None:
 
 def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
            result: FitResult | None, decay_rate: float | None, envelope: SpeedEnvelope | None,
-           margin: DisturbanceMargin | None, pull: CorridorPull | None = None) -> GuidanceModel:
+           margin: DisturbanceMargin | None, pull: CorridorPull | None = None,
+           step: ControlStep | None = None) -> GuidanceModel:
     """The model of the decision vector ``theta`` (internal units); the conditional covariances,
     which the field does not depend on, are the warm start's."""
     p = layout.unpack(theta)
@@ -347,4 +362,4 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     return GuidanceModel(reg.to_joint(), layout.p0(r0), p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
                          margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.rho0_data,
-                         pull=pull)
+                         pull=pull, control_step=step)
