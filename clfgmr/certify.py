@@ -209,6 +209,7 @@ def _facts(model: GuidanceModel) -> dict[str, Any]:
         "speed_envelope": model.envelope.to_dict() if model.envelope is not None else None,
         "disturbance_margin": model.margin.to_dict() if model.margin is not None else None,
         "corridor_pull": model.pull.summary() if model.pull is not None else None,
+        "control_step": model.control_step.to_dict() if model.control_step is not None else None,
         "rest_at_target": bool(model.metadata.get("fit_options", {}).get("rest_at_target", False)),
     }
 

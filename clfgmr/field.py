@@ -13,7 +13,7 @@ The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF
   :class:`StepGuard`), so ``b . (v_n + u_s) = min(a, -e - rho)`` whatever the pull; Sontag's gain is
   ``rho_0``, or with ``rho0_data`` the smooth ``rho_0(x) = rho_0 - (rho_0 - rho0_data) psi(x) w(x)`` in
   ``[rho0_data, rho_0]``, ``psi`` the coverage of the GMR's Gaussians (:meth:`FieldParameters.coverage`)
-  and ``w`` the :func:`descent_weight` of ``v_n`` (rule ``"descent"``; ``w = 1`` for the rule
+  and ``w`` the :func:`descent_weight` of ``v_n`` (rule ``"climb"``; ``w = 1`` for the rule
   ``"coverage"`` of model files written before it): weaker on the data where the nominal field
   goes down V, full strength away from the data and where it climbs V (there Sontag's term
   decides the motion: with the weak gain the closed loop crept at ``rho0_data`` times the
@@ -40,10 +40,12 @@ from .gmr import EXP_FLOOR, coverage, gmr_field
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
            "envelope_for", "Pull", "descent_weight", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard"]
 
-#: Where the gain on the data applies: ``"descent"`` (weak on the data where the nominal field goes
+#: Where the gain on the data applies: ``"climb"`` (weak on the data where the nominal field goes
 #: down V, see :func:`descent_weight`), ``"coverage"`` (weak on the data wherever; the rule of
-#: model files written before ``"descent"``, which load with it).
-RHO0_DATA_RULES = ("descent", "coverage")
+#: model files written before ``"climb"``, which load with it). (A clfgmr of one day, a557941,
+#: wrote ``"descent"`` for another weight, ``|b|^4 / (max(a, 0)^2 + |b|^4)``: such files are
+#: refused as of an unknown rule rather than evaluated with this one.)
+RHO0_DATA_RULES = ("climb", "coverage")
 
 
 @dataclass(frozen=True)
@@ -184,7 +186,7 @@ class LoopSettings:
     margin: Margin | None = None
     rho0_data: float | None = None
     pull: Pull | None = None
-    rho0_data_rule: str = "descent"
+    rho0_data_rule: str = "climb"
     step: StepGuard | None = None
 
 
@@ -263,7 +265,7 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     rho0: float | Sym = settings.rho0
     if settings.rho0_data is not None:
         weak = params.coverage(x)
-        if settings.rho0_data_rule == "descent":
+        if settings.rho0_data_rule == "climb":
             weak = weak * descent_weight(nominal, grad)
         rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * weak
     extra = decay

@@ -130,9 +130,9 @@ class GuidanceModel:
         and ``w`` the :func:`clfgmr.field.descent_weight` of the nominal field, so the
         correction is weaker where the GMR is the demonstrations' field and goes down V (None:
         ``rho0`` everywhere, the paper's).
-    rho0_data_rule : {"descent", "coverage"}
-        ``"descent"`` (default): as above; ``"coverage"``: ``w = 1``, the rule of model files
-        written before ``"descent"`` (they load with it and evaluate as they were fitted).
+    rho0_data_rule : {"climb", "coverage"}
+        ``"climb"`` (default): as above; ``"coverage"``: ``w = 1``, the rule of model files
+        written before ``"climb"`` (they load with it and evaluate as they were fitted).
     control_step : ControlStep or None
         The fixed step the law will be run at: the decrease also beats that step's second-order
         growth of V along the nominal field (:class:`clfgmr.field.StepGuard`; None: no such term).
@@ -154,7 +154,7 @@ class GuidanceModel:
     rest_at_target: bool = field(default=False, kw_only=True)
     #: Sontag's gain on the data (rho0 away from it; None: rho0 everywhere), see clfgmr.field
     rho0_data: float | None = field(default=None, kw_only=True)
-    rho0_data_rule: str = field(default="descent", kw_only=True)
+    rho0_data_rule: str = field(default="climb", kw_only=True)
     #: the pull back to the demonstrated corridor (None: none), see clfgmr.terms.CorridorPull
     pull: CorridorPull | None = field(default=None, kw_only=True)
     #: the step the law will be run at (None: none), see clfgmr.terms.ControlStep

@@ -5,7 +5,7 @@ Layout (``schema_version`` 1; version 2 adds the optional ``"decay_rate"`` (1/s)
 "speed", "radius"}``), physical units, ``"rest_at_target": true`` and ``"rho0_data"`` (Sontag's
 gain on the data), beside ``"rho0"``; version 3 adds ``"corridor_pull"`` (``{"components",
 "points", "normals", "caps", "length", "time", "radius"}``, physical units); version 4 adds
-``"rho0_data_rule": "descent"`` (where the gain on the data applies, :data:`clfgmr.field.RHO0_DATA_RULES`;
+``"rho0_data_rule": "climb"`` (where the gain on the data applies, :data:`clfgmr.field.RHO0_DATA_RULES`;
 a file with ``"rho0_data"`` and without it is of the earlier rule, ``"coverage"``, and loads with
 it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); a key this reader
 does not know is refused)::
@@ -77,7 +77,7 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
            "sign_model_file", "SIGNATURE_ALGORITHM",
            "SCHEMA_VERSION", "READABLE_VERSIONS", "FORMAT", "STATE_KEYS"]
 
-#: Written for models with the gain on the data under the descent rule (``"rho0_data_rule"``: a
+#: Written for models with the gain on the data under the climb rule (``"rho0_data_rule"``: a
 #: reader of versions 1-3 would evaluate the coverage rule, another field, so it must refuse the
 #: file) or with a control step (``"control_step"``: a term versions 1-3 do not know); models with
 #: a corridor pull (``"corridor_pull"`` under ``"model"``: a reader of versions 1-2 would not know
@@ -443,5 +443,5 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
                          rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data),
-                         rho0_data_rule=rule if rho0_data is not None else "descent", pull=pull,
+                         rho0_data_rule=rule if rho0_data is not None else "climb", pull=pull,
                          control_step=step)

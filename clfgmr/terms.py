@@ -197,7 +197,7 @@ def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
                   scaling: Scaling, margin: DisturbanceMargin | None = None,
                   rho0_data: float | None = None, pull: CorridorPull | None = None,
-                  rho0_data_rule: str = "descent", step: ControlStep | None = None) -> LoopSettings:
+                  rho0_data_rule: str = "climb", step: ControlStep | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
     share this, so the fitted field is the model's)."""
     decay = None if decay_rate is None else decay_rate / scaling.time_scale

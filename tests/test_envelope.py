@@ -233,7 +233,7 @@ def test_the_gain_on_the_data_is_sontag_with_the_gain_of_each_state(seed):
     rho0 (w -> 0)."""
     base = toy.random_model(2, 5, 1, seed=seed, rho0=0.4)
     model = dataclasses.replace(base, rho0_data=0.04)
-    assert model.rho0_data_rule == "descent"
+    assert model.rho0_data_rule == "climb"
     rng = np.random.default_rng(seed)
     reg = model.gmm.to_regression()
     centres = np.array([np.ravel(m) for m in reg.mu_x]) * model.scaling.position_scale
@@ -242,7 +242,7 @@ def test_the_gain_on_the_data_is_sontag_with_the_gain_of_each_state(seed):
                    rng.uniform(-0.1, 0.1, (60, 2)) * model.scaling.position_scale])  # near the target v_gmr climbs V
     psi, w = _coverage_numpy(model, x), _descent_weight_numpy(model, x)
     assert w.min() < 0.2 and np.sum(w > 0.999) > 5  # climbing and descending states are sampled
-    for rule, gain in (("descent", 0.4 - (0.4 - 0.04) * psi * w), ("coverage", 0.4 - (0.4 - 0.04) * psi)):
+    for rule, gain in (("climb", 0.4 - (0.4 - 0.04) * psi * w), ("coverage", 0.4 - (0.4 - 0.04) * psi)):
         assert gain.min() < 0.2 and gain.max() > 0.39  # both regimes are sampled
         f = dataclasses.replace(model, rho0_data_rule=rule).velocity(x)
         for xi, fi, g in zip(x, f, gain):
@@ -283,10 +283,10 @@ def test_the_gain_on_the_data_travels_in_the_model_file_and_is_refused_above_rho
     save_model(model, tmp_path / "m.json")
     doc = json.loads((tmp_path / "m.json").read_text())
     assert doc["schema_version"] == 4 and doc["model"]["rho0_data"] == 0.03
-    assert doc["model"]["rho0_data_rule"] == "descent"
+    assert doc["model"]["rho0_data_rule"] == "climb"
     back = load_model(tmp_path / "m.json")
     x = _states(model, n=200)
-    assert back.rho0_data == 0.03 and back.rho0_data_rule == "descent"
+    assert back.rho0_data == 0.03 and back.rho0_data_rule == "climb"
     np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
     assert "0.03 on the data" in repr(back)
     # a file of the earlier rule (version 2, no rule key) loads with it and evaluates as it was fitted
@@ -298,8 +298,8 @@ def test_the_gain_on_the_data_travels_in_the_model_file_and_is_refused_above_rho
     assert old_back.rho0_data_rule == "coverage" and "coverage rule" in repr(old_back)
     np.testing.assert_array_equal(old_back.velocity(x), old.velocity(x))
     assert not np.allclose(old_back.velocity(x), model.velocity(x))  # the two rules are two fields
-    for version, rule, message in ((3, "descent", "a version 3 file cannot hold"),
-                                   (4, "sideways", "'rho0_data_rule' must be one of descent, coverage")):
+    for version, rule, message in ((3, "climb", "a version 3 file cannot hold"),
+                                   (4, "sideways", "'rho0_data_rule' must be one of climb, coverage")):
         bad_doc = json.loads(json.dumps(doc))
         bad_doc["schema_version"], bad_doc["model"]["rho0_data_rule"] = version, rule
         (tmp_path / "bad_rule.json").write_text(json.dumps(rehash(bad_doc)))
@@ -471,12 +471,12 @@ def test_the_control_step_travels_in_the_model_file_and_the_fit(tmp_path):
 def test_the_fitted_field_is_the_models_with_the_step_and_the_gain_on_the_data():
     """The J the fit reports is the model's own velocity error on the samples, recomputed from
     model.velocity: the fit's objective was built with the same terms (the control step, the
-    descent rule of the gain on the data) as the model it returns."""
+    climb rule of the gain on the data) as the model it returns."""
     from clfgmr import ControlStep
 
     demos = toy.planted_demos()
     model = fit(demos, quick_options(n_gaussians=3, rho0=0.3, rho0_data=0.03, control_period=0.5, max_iter=30))
-    assert model.control_step == ControlStep(0.5) and model.rho0_data_rule == "descent"
+    assert model.control_step == ControlStep(0.5) and model.rho0_data_rule == "climb"
     x, v = demos.stacked()
     vs = model.scaling.velocity_scale
     j_model = 0.5 * float(np.mean(np.sum(((v - model.velocity(x)) / vs) ** 2, axis=1)))
