@@ -322,3 +322,18 @@ def test_an_xy_log_round_trips_through_simulate(small_log, tmp_path):
     code, out, err = run_cli("evaluate", tmp_path / "m.json", traj, "--starts", "0", "--json")
     assert code == 0, err
     assert len(strict_json(out)["demos"]) == 3
+
+
+def test_fit_knows_its_control_period(small_log, tmp_path):
+    """--control-period auto stores twice the log's sample period in the model (and says so);
+    a word that is not a period is a usage error naming the flag."""
+    code, out, err = run_cli("fit", small_log, "-o", tmp_path / "m.json", "--max-iter", "10", "--control-period", "auto",
+                             "--json")
+    assert code == 0, err
+    summary = strict_json(out)
+    model = load_model(tmp_path / "m.json")
+    assert model.control_step is not None and model.control_step.gain == 4.0
+    assert model.control_step.period == pytest.approx(2 * summary["dt_s"], rel=1e-9)
+    assert summary["control_period_s"] == pytest.approx(model.control_step.period, rel=1e-9)
+    code, out, err = run_cli("fit", small_log, "-o", tmp_path / "n.json", "--control-period", "often")
+    assert code == 2 and "--control-period: 'often' is not a period in s, 'auto' or 'off'" in err
