@@ -233,6 +233,10 @@ class Demonstrations:
             tuple(self.labels[i] for i in idx),
         )
 
+    def shortest_period(self) -> float:
+        """The shortest sample period over all demonstrations, seconds."""
+        return min(float(np.min(np.diff(t))) for t in self.times)
+
     def extent(self) -> float:
         """Workspace size: the diagonal of the bounding box of all positions."""
         x, _ = self.stacked()

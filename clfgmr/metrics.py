@@ -323,7 +323,7 @@ def convergence_from_random_starts(
     duration = max(float(t[-1] - t[0]) for t in demos.times)
     horizon = horizon_factor * duration
     if n_steps is None:
-        period = min(float(np.min(np.diff(t))) for t in demos.times)
+        period = demos.shortest_period()
         n_steps = int(min(20000, max(100, math.ceil(horizon / (2 * period)))))
     tol = tolerance_fraction * workspace_size(model.state, demos)
     level = settled_level(model, tol) if stop_when_settled and field == "closed-loop" else 0.0

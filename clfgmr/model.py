@@ -254,7 +254,7 @@ class GuidanceModel:
     def loop_settings(self) -> LoopSettings:
         """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin, pull, step)."""
         return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin, self.rho0_data,
-                             self.pull, self.rho0_data_rule, self.control_step)
+                             self.pull, rho0_data_rule=self.rho0_data_rule, step=self.control_step)
 
     def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).

@@ -196,10 +196,12 @@ def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
 
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
                   scaling: Scaling, margin: DisturbanceMargin | None = None,
-                  rho0_data: float | None = None, pull: CorridorPull | None = None,
+                  rho0_data: float | None = None, pull: CorridorPull | None = None, *,
                   rho0_data_rule: str = "climb", step: ControlStep | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
-    share this, so the fitted field is the model's)."""
+    share this, so the fitted field is the model's). ``rho0_data_rule`` and ``step`` are
+    keyword-only: given by position they were once mistaken for each other, and the fit's field
+    silently lost the step while the model kept it."""
     decay = None if decay_rate is None else decay_rate / scaling.time_scale
     internal = None
     if envelope is not None:

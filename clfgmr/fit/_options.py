@@ -310,6 +310,9 @@ class FitOptions:
         if self.rho0_data is not None and self.rho0_data > self.rho0:
             raise ValueError(f"rho0_data must be at most rho0 = {self.rho0:g} (the gain on the data is the weaker one), "
                              f"got {self.rho0_data!r}")
+        if self.control_period is None and self.control_gain != 4.0:
+            raise ValueError(f"control_gain={self.control_gain!r} applies to the control step: give control_period "
+                             "('auto' or seconds) with it")
         if self.corridor_heading is not None and (self.corridor_offset is None or self.heading_component is None):
             raise ValueError("corridor_heading needs corridor_offset (its taper and anchors) and heading_component")
         if self.gmm_init > 1 and self.gmm_seeding != "kmeans":

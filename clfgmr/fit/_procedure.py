@@ -306,7 +306,7 @@ def _control_step(demos: Demonstrations, options: FitOptions) -> ControlStep | N
     if options.control_period is None:
         return None
     if options.control_period == "auto":
-        period = 2.0 * min(float(np.min(np.diff(t))) for t in demos.times if len(t) > 1)
+        period = 2.0 * demos.shortest_period()
     else:
         period = float(options.control_period)
     return ControlStep(period, options.control_gain)
