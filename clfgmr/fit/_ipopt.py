@@ -216,7 +216,7 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
         "ipopt.tol": options.tol,
     }
     hessian = None  # the Callback must stay referenced until the solve returns
-    if options.hessian == "gauss-newton":
+    if options.hessian in ("gauss-newton", "secant"):  # "secant" is the LM loop's; its CLF pre-fit is Ipopt's, Gauss-Newton
         hessian = _GaussNewtonHessian(problem.jacobian(), theta.shape[0], n_g, problem.n_samples, options.gn_damping,
                                       problem.trace_rows, problem.trace_index)
         opts["hess_lag"] = hessian

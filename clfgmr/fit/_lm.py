@@ -11,6 +11,15 @@ doubles its growth on each rejected one); ``mu > 1e12`` (no step lowers J) ends 
 converged. The stall rule is the Ipopt driver's:
 stop when the lowest J improved by less than ``stall_tol`` (relative) over the last
 ``stall_iter`` iterations, after a burn-in of ``3 * stall_iter``.
+
+``hessian="secant"`` adds to ``H`` the structured secant ``S`` of the part Gauss-Newton leaves
+out, ``sum_i r_i grad^2 r_i / N`` (Dennis, Gay & Welsch 1981, the update of NL2SOL; see
+:func:`secant_update`): J is not a small-residual problem (LASA DoubleBendedLine, K = 8, at the
+start of the joint stage: that term is 1-5 times the Gauss-Newton matrix block by block and the
+exact Hessian has negative eigenvalues), so along the steps the true curvature was ~30 times
+``s^T H s``, ``mu`` settled where its damping stood in for the missing curvature (gain ratio
+~0.5 at every step) and the loop crept. ``H + S`` may be indefinite: a trial whose damped
+matrix has no Cholesky factor counts as a rejected step (``mu`` grows).
 """
 
 from __future__ import annotations
@@ -27,7 +36,28 @@ from ..model import StageResult
 from ._nlp import NormalEquations, StageProblem
 from ._options import FitOptions, FitProgress
 
-__all__ = ["solve"]
+__all__ = ["solve", "secant_update"]
+
+
+def secant_update(s_mat: FloatArray, step: FloatArray, y: FloatArray, y_sharp: FloatArray) -> FloatArray:
+    """The Dennis-Gay-Welsch update of ``S ~ sum_i r_i grad^2 r_i / N`` after an accepted step.
+
+    ``step = x+ - x``, ``y = g+ - g`` (the change of the gradient of J) and ``y_sharp = g+ -
+    J_k^T r+ / N`` (the change of the Jacobian times the new residual, what ``S`` should map
+    ``step`` to). ``S`` is first sized by ``tau = min(1, |step^T y_sharp| / |step^T S step|)``
+    (NL2SOL's rule: it shrinks an ``S`` grown larger than the secant says), then gets the
+    symmetric rank-two correction with ``S+ step = y_sharp`` that is nearest in the norm weighted
+    by ``y``. Returned unchanged when ``step^T y <= 0`` (no positive curvature along the step to
+    weight the norm by).
+    """
+    ys = float(y @ step)
+    if not ys > 1e-12 * float(np.linalg.norm(y) * np.linalg.norm(step)):
+        return s_mat
+    sss = float(step @ (s_mat @ step))
+    tau = min(1.0, abs(float(step @ y_sharp)) / abs(sss)) if sss != 0 else 1.0
+    scaled = tau * s_mat
+    w = y_sharp - scaled @ step
+    return np.asarray(scaled + (np.outer(w, y) + np.outer(y, w)) / ys - float(w @ step) * np.outer(y, y) / ys**2)
 
 
 def solve(problem: StageProblem, options: FitOptions, start: float,
@@ -55,6 +85,8 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
         return StageResult(stage=name, objective=f, status="LM_Invalid_Start", iterations=0,
                            time=time.perf_counter() - t0, history=(f,)), x
     history = [f]
+    secant = options.hessian == "secant"
+    s_mat = np.zeros((x.size, x.size))
     mu, nu = 1e-3, 2.0
     status = "LM_Maximum_Iterations"
     it = 0
@@ -67,8 +99,11 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
         at_bound = ((x <= lbx + 1e-12) & (g > 0)) | ((x >= ubx - 1e-12) & (g < 0))
         free = ~at_bound
         step = np.zeros_like(x)
+        model = h + s_mat if secant else h
         try:
-            hf = h[np.ix_(free, free)] + mu * np.diag(damp[free])
+            hf = model[np.ix_(free, free)] + mu * np.diag(damp[free])
+            if secant:
+                np.linalg.cholesky(hf)  # H + S may be indefinite: no descent model at this mu
             step[free] = np.linalg.solve(hf, -g[free])
         except np.linalg.LinAlgError:
             mu *= nu
@@ -80,13 +115,17 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
             step -= axis * float(axis @ step) / float(axis @ axis)
         trial = feasible(x + step)
         r_trial, f_trial = residual(trial)
-        predicted = -float(g @ step) - 0.5 * float(step @ (h @ step))
+        predicted = -float(g @ step) - 0.5 * float(step @ (model @ step))
         if math.isfinite(f_trial) and f_trial < f:
             gain = (f - f_trial) / predicted if predicted > 0 else 1.0
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3)
             nu = 2.0
+            old_jacobian_times_new = normal.gradient_at_last(r_trial) if secant else None
+            moved, g_old = trial - x, g
             x, r, f = trial, r_trial, f_trial
             h, g = normal.with_gradient(x, r)
+            if old_jacobian_times_new is not None:
+                s_mat = secant_update(s_mat, moved, g - g_old, g - old_jacobian_times_new)
         else:
             mu *= nu
             nu *= 2.0

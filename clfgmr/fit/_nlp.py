@@ -189,6 +189,16 @@ class NormalEquations:
         """``J_r^T J_r / N`` at ``x``."""
         return self.with_gradient(x, None)[0]
 
+    def gradient_at_last(self, r: FloatArray) -> FloatArray:
+        """``J_r^T r / N`` with the Jacobian of the point last given to :meth:`with_gradient` and
+        another residual ``r`` (the structured secant's ``J_k^T r_{k+1}``; no new evaluation)."""
+        g = np.tensordot(self._jac, r.reshape(-1, self.d), axes=([0, 2], [0, 1])) * self.scale
+        if self._chain is not None:
+            gm = np.eye(self.n_x)
+            gm[self._chain_rows] = np.asarray(self._chain(self._x))
+            g = gm.T @ g
+        return np.asarray(g)
+
     def with_gradient(self, x: FloatArray, r: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """The matrix at ``x`` and the gradient ``J_r^T r / N`` for the residual ``r`` there
         (``vec`` of the (d, n) residuals, samples' then windows'; None: an empty gradient)."""

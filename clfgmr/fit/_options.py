@@ -14,8 +14,8 @@ from .._checks import Interval, Options, index_groups, indices, validate, valida
 
 __all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS"]
 
-HessianMode = Literal["gauss-newton", "exact", "limited-memory"]
-HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory")
+HessianMode = Literal["gauss-newton", "exact", "limited-memory", "secant"]
+HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory", "secant")
 #: Named loss weightings (a sequence of positive numbers is accepted too).
 AXIS_WEIGHTS: tuple[str, ...] = ("uniform", "balanced")
 #: Where EM starts: k-means (the paper), or pieces of equal path length / duration of the demos.
@@ -101,16 +101,21 @@ class FitOptions:
         ``stall_iter`` in the full-data stage made the 3-D benchmark stop at J 0.059 instead of
         0.027). J is measured at the iterate projected onto the equality constraints.
         ``stall_tol=0`` disables the rule.
-    hessian : {"gauss-newton", "exact", "limited-memory"}
-        Ipopt's Hessian: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt damping
-        (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or L-BFGS.
+    hessian : {"gauss-newton", "exact", "limited-memory", "secant"}
+        The curvature model. Ipopt: Gauss-Newton ``J_r^T J_r / N`` with Levenberg-Marquardt
+        damping (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or
+        L-BFGS. The Levenberg-Marquardt loop (``solver="lm"``): Gauss-Newton (default) or
+        ``"secant"``, Gauss-Newton plus a structured secant of the residuals' curvature
+        (NL2SOL's; :mod:`clfgmr.fit._lm`), for fits the Gauss-Newton model leaves crawling
+        (docs/benchmarks.md, "A secant for the Levenberg-Marquardt loop").
     gn_damping : float
         Relative Levenberg-Marquardt damping of the Gauss-Newton Hessian (> 0).
     solver : {"ipopt", "lm"}
         Who solves the joint stages: Ipopt (default) or a projected Levenberg-Marquardt loop on
         the same Gauss-Newton matrix (:mod:`clfgmr.fit._lm`: steps in the tangent space of the
         scale constraint, projected onto the equalities and clipped to the bounds; same stall
-        rule; ``hessian`` and ``gn_damping`` do not apply there). The CLF pre-fit stays with
+        rule; ``gn_damping`` does not apply there, ``hessian`` is ``"gauss-newton"`` or
+        ``"secant"``). The CLF pre-fit stays with
         Ipopt (the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
         Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
         one port model, slower and worse on another, so not the default of ``fit()``; with
@@ -310,6 +315,12 @@ class FitOptions:
         if self.rho0_data is not None and self.rho0_data > self.rho0:
             raise ValueError(f"rho0_data must be at most rho0 = {self.rho0:g} (the gain on the data is the weaker one), "
                              f"got {self.rho0_data!r}")
+        if self.solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
+            raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's; the Levenberg-Marquardt loop (solver='lm') "
+                             "takes 'gauss-newton' or 'secant'")
+        if self.solver != "lm" and self.hessian == "secant":
+            raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
+                             "'gauss-newton', 'exact' or 'limited-memory'")
         if self.control_period is None and self.control_gain != 4.0:
             raise ValueError(f"control_gain={self.control_gain!r} applies to the control step: give control_period "
                              "('auto' or seconds) with it")
