@@ -489,3 +489,60 @@ def test_the_levenberg_marquardt_statuses_name_their_solver():
     assert result("LM_Converged").stopped_by == "Levenberg-Marquardt" and "LM_Converged" in SUCCESS
     assert result("LM_Maximum_Iterations").stopped_by == "Levenberg-Marquardt" and "LM_Maximum_Iterations" in LIMIT
     assert result("Stalled").stopped_by == "stall rule" and result("Solve_Succeeded").stopped_by == "Ipopt"
+
+
+def test_the_structured_secant_update_meets_the_secant_equation_on_quadratic_residuals():
+    """Dennis-Gay-Welsch: for residuals quadratic in the parameters, ``r_i = a_i + B_i t + t^T C_i t / 2``,
+    the change of the Jacobian times the new residual is exactly ``y# = sum_i r_i(t+) C_i s``; the
+    update maps the step onto it (``S+ s = y#``), stays symmetric, shrinks an oversized ``S`` by
+    NL2SOL's ``tau`` before correcting it, and skips a step with ``s^T y <= 0``."""
+    from clfgmr.fit._lm import secant_update
+
+    rng = np.random.default_rng(3)
+    n, m = 6, 9
+    a, b = rng.normal(size=m), rng.normal(size=(m, n))
+    c = rng.normal(size=(m, n, n))
+    c = (c + c.transpose(0, 2, 1)) / 2
+
+    def r(t):
+        return a + b @ t + 0.5 * np.einsum("i,kij,j->k", t, c, t)
+
+    def jac(t):
+        return b + np.einsum("kij,j->ki", c, t)
+
+    t0 = rng.normal(size=n)
+    s = 0.3 * rng.normal(size=n)
+    t1 = t0 + s
+    g0, g1 = jac(t0).T @ r(t0), jac(t1).T @ r(t1)
+    y, y_sharp = g1 - g0, g1 - jac(t0).T @ r(t1)
+    np.testing.assert_allclose(y_sharp, np.einsum("k,kij,j->i", r(t1), c, s), rtol=1e-12, atol=1e-12)
+    assert y @ s > 0  # this draw has positive curvature along the step (else the update skips)
+    for start in (np.zeros((n, n)), np.diag(rng.uniform(1, 2, n)), 1e6 * np.eye(n)):
+        new = secant_update(start, s, y, y_sharp)
+        np.testing.assert_allclose(new @ s, y_sharp, rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(new, new.T)
+        assert not np.allclose(new, start)
+    big = secant_update(1e6 * np.eye(n), s, y, y_sharp)
+    assert np.abs(big).max() < 1e3  # sized down first: not 1e6 I plus a rank-two correction
+    np.testing.assert_array_equal(secant_update(np.eye(n), s, -s, y_sharp), np.eye(n))  # s^T y < 0: unchanged
+
+
+def test_the_secant_option_is_used_by_the_loop_and_checked_against_the_solver():
+    """hessian="secant" changes the LM loop's iterates (it is not ignored), the model it returns keeps the
+    equalities and reports its own J, and a curvature model of the other solver is an error (it was
+    silently ignored before)."""
+    demos = toy.planted_demos()
+    gn = fit(demos, quick_options(solver="lm", max_iter=40))
+    sec = fit(demos, quick_options(solver="lm", hessian="secant", max_iter=40))
+    assert sec.fit_result.objective != gn.fit_result.objective
+    assert sec.fit_result.objective < 1e-2 * sec.fit_result.objective_warm_start
+    assert np.trace(sec.p0) == pytest.approx(sec.n_dims, rel=1e-12)
+    assert sec.gmm.priors.sum() == pytest.approx(1.0, rel=1e-12)
+    assert sec.metadata["fit_options"]["hessian"] == "secant"
+    x, v = demos.stacked()
+    j_model = 0.5 * float(np.mean(np.sum(((v - sec.velocity(x)) / sec.scaling.velocity_scale) ** 2, axis=1)))
+    assert sec.fit_result.objective == pytest.approx(j_model, rel=1e-9)  # the J of the parameters it returns
+    with pytest.raises(ValueError, match="Levenberg-Marquardt loop's"):
+        quick_options(hessian="secant")
+    with pytest.raises(ValueError, match="one of Ipopt's"):
+        quick_options(solver="lm", hessian="exact")
