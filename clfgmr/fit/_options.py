@@ -106,8 +106,10 @@ class FitOptions:
         damping (default; see docs/benchmarks.md for why), CasADi's exact Hessian of J, or
         L-BFGS. The Levenberg-Marquardt loop (``solver="lm"``): Gauss-Newton (default) or
         ``"secant"``, Gauss-Newton plus a structured secant of the residuals' curvature
-        (NL2SOL's; :mod:`clfgmr.fit._lm`), for fits the Gauss-Newton model leaves crawling
-        (docs/benchmarks.md, "A secant for the Levenberg-Marquardt loop").
+        (NL2SOL's; :mod:`clfgmr.fit._lm`), for fits the Gauss-Newton model leaves crawling:
+        on LASA 2.4x faster for 5 % more SEA; on the port logs refits of slightly perturbed data
+        ended further apart than with Gauss-Newton, so it is no default (docs/benchmarks.md, "A
+        secant for the Levenberg-Marquardt loop").
     gn_damping : float
         Relative Levenberg-Marquardt damping of the Gauss-Newton Hessian (> 0).
     solver : {"ipopt", "lm"}
