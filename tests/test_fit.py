@@ -240,6 +240,35 @@ def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
     np.testing.assert_allclose((per_sample @ g).reshape(2 * n, p), np.asarray(reference(theta)), atol=1e-12, rtol=1e-10)
 
 
+@pytest.mark.parametrize("rest", [False, True])
+def test_the_old_jacobian_times_a_new_residual_is_the_secants_product(rest):
+    """NormalEquations.gradient_at_last(r) is J_r(theta_k)^T r / N for the point last evaluated and
+    any other residual (the structured secant's J_k^T r_{k+1}), with the rest parametrisation's
+    chain: against CasADi's MX Jacobian of the whole residual at theta_k, after a move to theta_{k+1}
+    was only proposed (its residual computed, its Jacobian not)."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+
+    rng = np.random.default_rng(1)
+    lay = Layout(2, 4, 1, rest)
+    n = 30
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)
+    theta = random_theta(lay, rng)
+    t = ca.MX.sym("t", lay.size)
+    resid = _nlp.residual(lay, t, x, v, settings, None)
+    r_fn, j_fn = ca.Function("r", [t], [resid]), ca.Function("J", [t], [ca.jacobian(resid, t)])
+    normal = _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
+    r_k = np.asarray(r_fn(theta)).reshape(-1)
+    _, g_k = normal.with_gradient(theta, r_k)
+    r_next = np.asarray(r_fn(theta + 0.05 * rng.normal(size=lay.size))).reshape(-1)
+    j_k = np.asarray(j_fn(theta))
+    np.testing.assert_allclose(normal.gradient_at_last(r_k), g_k, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(normal.gradient_at_last(r_next), j_k.T @ r_next / n, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(j_k.T @ r_next, j_k.T @ r_k)  # the two residuals differ: not vacuous
+
+
 def test_corridor_samples_sit_beside_the_path_and_point_back_to_it():
     """A straight demonstration along -x toward the target: the corrective samples sit at
     y = +-delta (tapered within 3 delta of the target) and their y-velocity returns at 1/time."""

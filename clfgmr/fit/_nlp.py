@@ -193,11 +193,16 @@ class NormalEquations:
         """``J_r^T r / N`` with the Jacobian of the point last given to :meth:`with_gradient` and
         another residual ``r`` (the structured secant's ``J_k^T r_{k+1}``; no new evaluation)."""
         g = np.tensordot(self._jac, r.reshape(-1, self.d), axes=([0, 2], [0, 1])) * self.scale
-        if self._chain is not None:
-            gm = np.eye(self.n_x)
-            gm[self._chain_rows] = np.asarray(self._chain(self._x))
-            g = gm.T @ g
-        return np.asarray(g)
+        gm = self._chain_matrix()
+        return np.asarray(g if gm is None else gm.T @ g)
+
+    def _chain_matrix(self) -> FloatArray | None:
+        """``G = d phi / d theta`` at the last point (None without the rest parametrisation)."""
+        if self._chain is None:
+            return None
+        gm = np.eye(self.n_x)
+        gm[self._chain_rows] = np.asarray(self._chain(self._x))
+        return gm
 
     def with_gradient(self, x: FloatArray, r: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """The matrix at ``x`` and the gradient ``J_r^T r / N`` for the residual ``r`` there
@@ -206,9 +211,8 @@ class NormalEquations:
         self._trigger()
         h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
         g = np.zeros(0) if r is None else np.tensordot(self._jac, r.reshape(-1, self.d), axes=([0, 2], [0, 1])) * self.scale
-        if self._chain is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
-            gm = np.eye(self.n_x)
-            gm[self._chain_rows] = np.asarray(self._chain(self._x))
+        gm = self._chain_matrix()
+        if gm is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
             h = gm.T @ h @ gm
             g = g if r is None else gm.T @ g
         return h, g
