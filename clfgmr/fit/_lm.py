@@ -15,9 +15,9 @@ stop when the lowest J improved by less than ``stall_tol`` (relative) over the l
 ``hessian="secant"`` adds to ``H`` the structured secant ``S`` of the part Gauss-Newton leaves
 out, ``sum_i r_i grad^2 r_i / N`` (Dennis, Gay & Welsch 1981, the update of NL2SOL; see
 :func:`secant_update`): J is not a small-residual problem (LASA DoubleBendedLine, K = 8, at the
-start of the joint stage: that term is 1-5 times the Gauss-Newton matrix block by block and the
-exact Hessian has negative eigenvalues), so along the steps the true curvature was ~30 times
-``s^T H s``, ``mu`` settled where its damping stood in for the missing curvature (gain ratio
+start of the joint stages: that term is 1-5 times the Gauss-Newton matrix block by block and the
+exact Hessian has negative eigenvalues), so along the steps the true curvature was up to 450
+times ``s^T H s`` (27 at the start of the full-data stage), ``mu`` settled where its damping stood in for the missing curvature (gain ratio
 ~0.5 at every step) and the loop crept. ``H + S`` may be indefinite: a trial whose damped
 matrix has no Cholesky factor counts as a rejected step (``mu`` grows).
 """
