@@ -5,7 +5,9 @@ a window, whatever the backend) and returns it; :func:`save_figure` writes PNG/S
 file extension. matplotlib is imported only when a figure is made.
 
 For ``xyh`` models the plane pictures are the (east, north) slice at heading = target heading
-(relative heading 0); for ``polar`` models the plane is (distance, heading).
+(relative heading 0); for ``polar`` models the plane is (distance, heading). Given no-go zones
+(``zones=``, :class:`clfgmr.zones.NoGoZones`), every plane picture of a model with an east/north
+plane draws them filled, with the outline of their clearance.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from ._typing import FloatArray
 from .demos import Demonstrations
 from .metrics import reproduce, swept_error_area
 from .model import GuidanceModel
+from .zones import NoGoZones, polygon_arrays
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -91,6 +94,38 @@ def _finish_plane(ax: Axes, model: GuidanceModel, title: str | None = None, *,
     _legend(ax)
 
 
+_LAND_COLOUR = "#d9c8a0"
+
+
+def _draw_zones(ax: Axes, model: GuidanceModel, zones: NoGoZones | None) -> None:
+    """The zones filled (holes left open) and the keep-out region's outline (the clearance),
+    without changing the axes' limits."""
+    if zones is None:
+        return
+    if model.state.plane != (0, 1):
+        raise ValueError(f"no-go zones are drawn on an east/north plane; a {model.state.kind!r} state has none")
+    from matplotlib.patches import PathPatch  # deferred with the rest of matplotlib
+    from matplotlib.path import Path as MplPath
+    from shapely.geometry.polygon import orient  # deferred: ~0.1 s
+
+    xlim, ylim = ax.get_xlim(), ax.get_ylim()
+    for geometry, face in ((zones.zones, True), (zones.keep_out, False)):
+        polys: list[Any] = list(geometry.geoms) if hasattr(geometry, "geoms") else [geometry]
+        for i, poly in enumerate(p for p in polys if p.geom_type == "Polygon" and not p.is_empty):
+            poly = orient(poly, 1.0)  # outline counter-clockwise, holes clockwise: the nonzero rule leaves holes open
+            for j, (ext, holes) in enumerate(polygon_arrays(poly)):
+                path = MplPath.make_compound_path(*(MplPath(r, closed=True) for r in (ext, *holes)))
+                first = i == 0 and j == 0
+                if face:
+                    ax.add_patch(PathPatch(path, facecolor=_LAND_COLOUR, edgecolor="#7a6a48", lw=0.8, zorder=3,
+                                           label="no-go zones" if first else None))
+                elif zones.clearance > 0:
+                    ax.add_patch(PathPatch(path, facecolor="none", edgecolor="#7a6a48", lw=0.8, ls="--", zorder=3,
+                                           label=f"clearance {zones.clearance:g} m" if first else None))
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+
+
 def _legend(ax: Axes) -> None:
     """Every figure's legend: below its axes, in one row or two (never over the data; and
     matplotlib's ``loc="best"`` search cost seconds per figure)."""
@@ -137,7 +172,7 @@ def _grid_states(model: GuidanceModel, lo: FloatArray, hi: FloatArray, n: int) -
 
 
 def _draw_field(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, *, field: str, n_grid: int,
-                reproductions: bool, energy: bool = True) -> None:
+                reproductions: bool, energy: bool = True, zones: NoGoZones | None = None) -> None:
     lo, hi = _plane_box(model, demos)
     a, b, states = _grid_states(model, lo, hi, n_grid)
     scale = _plane_scale(model)
@@ -168,6 +203,7 @@ def _draw_field(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, *,
                         label=("reproductions (2x demo duration)" if i == 0 else None))
     ax.set_xlim(lo[0] * scale[0], hi[0] * scale[0])
     ax.set_ylim(lo[1] * scale[1], hi[1] * scale[1])
+    _draw_zones(ax, model, zones)
     name = "GMR + control" if field == "closed-loop" else "GMR alone"
     _finish_plane(ax, model, f"Guidance field ({name}){_slice_note(model)}")
 
@@ -195,23 +231,25 @@ def _axes(ax: Axes | None) -> tuple[Figure, Axes]:
 
 
 def field_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, field: str = "closed-loop",
-                 n_grid: int = 70, reproductions: bool = True, ax: Axes | None = None) -> Figure:
-    """Streamlines of the field over energy levels, demos, reproductions and the target (drawn
-    into ``ax`` if given; returns its figure)."""
+                 n_grid: int = 70, reproductions: bool = True, ax: Axes | None = None,
+                 zones: NoGoZones | None = None) -> Figure:
+    """Streamlines of the field over energy levels, demos, reproductions, the target and the
+    no-go ``zones`` if given (drawn into ``ax`` if given; returns its figure)."""
     fig, ax = _axes(ax)
-    _draw_field(ax, model, demos, field=field, n_grid=n_grid, reproductions=reproductions)
+    _draw_field(ax, model, demos, field=field, n_grid=n_grid, reproductions=reproductions, zones=zones)
     return fig
 
 
 def control_effort_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, n_grid: int = 120,
-                          ax: Axes | None = None) -> Figure:
+                          ax: Axes | None = None, zones: NoGoZones | None = None) -> Figure:
     """|u| over the plane: where Sontag's correction works hard (paper Fig. 9; into ``ax`` if given)."""
     fig, ax = _axes(ax)
-    _draw_effort(ax, model, demos, n_grid)
+    _draw_effort(ax, model, demos, n_grid, zones)
     return fig
 
 
-def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n_grid: int) -> None:
+def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n_grid: int,
+                 zones: NoGoZones | None = None) -> None:
     lo, hi = _plane_box(model, demos)
     a, b, states = _grid_states(model, lo, hi, n_grid)
     scale = _plane_scale(model)
@@ -232,17 +270,19 @@ def _draw_effort(ax: Axes, model: GuidanceModel, demos: Demonstrations | None, n
     if demos is not None:
         for i, p in enumerate(demos.positions):
             ax.plot(p[:, 0] * scale[0], p[:, 1] * scale[1], color="w", lw=1.5, label="demonstrations" if i == 0 else None)
+    _draw_zones(ax, model, zones)
     _finish_plane(ax, model, f"Control effort |u|{_slice_note(model)}")
 
 
-def sea_figure(model: GuidanceModel, demos: Demonstrations, *, ax: Axes | None = None) -> Figure:
+def sea_figure(model: GuidanceModel, demos: Demonstrations, *, ax: Axes | None = None,
+               zones: NoGoZones | None = None) -> Figure:
     """The swept error areas between each demo and its reproduction (paper Fig. 12; into ``ax`` if given)."""
     fig, ax = _axes(ax)
-    _draw_sea(ax, model, demos)
+    _draw_sea(ax, model, demos, zones)
     return fig
 
 
-def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
+def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations, zones: NoGoZones | None = None) -> None:
     from matplotlib.collections import PolyCollection  # deferred with the rest of matplotlib
 
     scale = _plane_scale(model)
@@ -257,6 +297,7 @@ def _draw_sea(ax: Axes, model: GuidanceModel, demos: Demonstrations) -> None:
         ax.plot(xh[:, 0], xh[:, 1], "--", color=_REPRO_COLOUR, lw=1.3, label="reproductions" if i == 0 else None)
         ax.annotate(f"{demos.labels[i]}: SEA {_area_text(model, sea)}", x[0], fontsize=8, xytext=(4, 4), textcoords="offset points")
     ax.autoscale()
+    _draw_zones(ax, model, zones)
     _finish_plane(ax, model, "Swept error area (demo vs reproduction over the demo's duration)", adjustable="datalim")
 
 
@@ -324,54 +365,58 @@ def heading_figure(model: GuidanceModel, demos: Demonstrations) -> Figure:
     return fig
 
 
-def comparison_figure(model: GuidanceModel, demos: Demonstrations, *, n_grid: int = 60) -> Figure:
+def comparison_figure(model: GuidanceModel, demos: Demonstrations, *, n_grid: int = 60,
+                      zones: NoGoZones | None = None) -> Figure:
     """GMR alone versus GMR + control, side by side (paper Fig. 11 I/II)."""
     fig = _figure(14, 6)
     ax_gmr, ax_cl = fig.subplots(1, 2)
-    _draw_field(ax_gmr, model, demos, field="gmr", n_grid=n_grid, reproductions=True, energy=False)
+    _draw_field(ax_gmr, model, demos, field="gmr", n_grid=n_grid, reproductions=True, energy=False, zones=zones)
     ax_gmr.set_title(f"GMR alone{_slice_note(model)}")
-    _draw_field(ax_cl, model, demos, field="closed-loop", n_grid=n_grid, reproductions=True, energy=False)
+    _draw_field(ax_cl, model, demos, field="closed-loop", n_grid=n_grid, reproductions=True, energy=False, zones=zones)
     ax_cl.set_title(f"GMR + control (provably convergent){_slice_note(model)}")
     return fig
 
 
-def overview_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, title: str | None = None) -> Figure:
+def overview_figure(model: GuidanceModel, demos: Demonstrations | None = None, *, title: str | None = None,
+                    zones: NoGoZones | None = None) -> Figure:
     """One page: field over energy levels, control effort, SEA areas and GMR alone (2 x 2)."""
     fig = _figure(15, 12.5)
     axes = fig.subplots(2, 2)
-    _draw_field(axes[0, 0], model, demos, field="closed-loop", n_grid=60, reproductions=demos is not None)
+    _draw_field(axes[0, 0], model, demos, field="closed-loop", n_grid=60, reproductions=demos is not None, zones=zones)
     axes[0, 0].set_title(f"Guidance field GMR + control{_slice_note(model)}")
-    _draw_effort(axes[0, 1], model, demos, 100)
+    _draw_effort(axes[0, 1], model, demos, 100, zones)
     if demos is not None:
-        _draw_sea(axes[1, 0], model, demos)
+        _draw_sea(axes[1, 0], model, demos, zones)
     else:
         axes[1, 0].set_axis_off()
-    _draw_field(axes[1, 1], model, demos, field="gmr", n_grid=60, reproductions=demos is not None, energy=False)
+    _draw_field(axes[1, 1], model, demos, field="gmr", n_grid=60, reproductions=demos is not None, energy=False,
+                zones=zones)
     axes[1, 1].set_title(f"GMR alone (no convergence guarantee){_slice_note(model)}")
     if title:
         fig.suptitle(title)
     return fig
 
 
-def figure(kind: str, model: GuidanceModel, demos: Demonstrations | None = None) -> Figure:
-    """The figure of one of :data:`FIGURE_KINDS`."""
+def figure(kind: str, model: GuidanceModel, demos: Demonstrations | None = None, *,
+           zones: NoGoZones | None = None) -> Figure:
+    """The figure of one of :data:`FIGURE_KINDS` (with the no-go ``zones`` on its plane pictures)."""
     if kind not in FIGURE_KINDS:
         raise ValueError(f"unknown figure {kind!r}; choose from {', '.join(FIGURE_KINDS)}")
     if kind in NEEDS_DEMOS and demos is None:
         raise ValueError(f"the {kind!r} figure needs demonstrations")
     if kind == "overview":
-        return overview_figure(model, demos)
+        return overview_figure(model, demos, zones=zones)
     if kind == "field":
-        return field_figure(model, demos)
+        return field_figure(model, demos, zones=zones)
     if kind == "effort":
-        return control_effort_figure(model, demos)
+        return control_effort_figure(model, demos, zones=zones)
     if demos is None:  # unreachable: checked above (keeps the type checker informed)
         raise ValueError(f"the {kind!r} figure needs demonstrations")
     if kind == "sea":
-        return sea_figure(model, demos)
+        return sea_figure(model, demos, zones=zones)
     if kind == "heading":
         return heading_figure(model, demos)
-    return comparison_figure(model, demos)
+    return comparison_figure(model, demos, zones=zones)
 
 
 def save_figure(fig: Figure, path: str | os.PathLike[str], *, dpi: int = 120, force: bool = False) -> Path:

@@ -337,3 +337,58 @@ def test_fit_knows_its_control_period(small_log, tmp_path):
     assert summary["control_period_s"] == pytest.approx(model.control_step.period, rel=1e-9)
     code, out, err = run_cli("fit", small_log, "-o", tmp_path / "n.json", "--control-period", "often")
     assert code == 2 and "--control-period: 'often' is not a period in s, 'auto' or 'off'" in err
+
+
+def test_no_go_zones_in_evaluate_simulate_and_plot(small_model, small_log, tmp_path):
+    """The bundled harbour's land: evaluate counts the random starts that run into it, simulate
+    reports where a run enters it, plot draws it; bad flags and bad files are clear errors."""
+    path, _ = small_model
+    harbour = example_path("harbour")
+    code, out, err = run_cli("evaluate", path, small_log, "--json", "--starts", "60", "--no-go", harbour)
+    assert code == 0, err
+    z = strict_json(out)["no_go"]
+    assert z["clearance_m"] == 6.75 and z["sha256"] and [d["enters"] for d in z["demo_starts"]] == [False] * 3
+    rs = z["random_starts"]
+    assert rs["n_starts"] == 60 and 0 < rs["fraction_entering"] < 1
+    assert rs["fraction_entering"] + rs["fraction_arriving"] <= 1
+    assert all(abs(e["lat"] - 35.89) < 0.02 and abs(e["lon"] + 5.31) < 0.02 for e in rs["first_entries"])
+    code, out, err = run_cli("evaluate", path, small_log, "--starts", "20", "--no-go", harbour, "--beam", "5")
+    assert code == 0, err
+    assert "no-go zones" in out and "clearance 7.5 m" in out and "% of 20 enter them" in out
+    # a run started on the water south-east of the entrance heads west into the land
+    code, out, err = run_cli("simulate", path, "--start-local", "900,-100", "--duration", "600", "--no-go", harbour,
+                             "-o", tmp_path / "t.csv", "--json")
+    assert code == 0, err
+    (run,) = strict_json(out)["runs"]
+    entry = run["enters_no_go"]
+    assert entry is not None and 370 < entry["east_m"] < 400 and entry["t_s"] > 0
+    code, out, err = run_cli("simulate", path, "--from-demos", small_log, "--no-go", harbour, "-o", tmp_path / "d.csv")
+    assert code == 0, err
+    assert out.count("keeps out of the no-go zones") == 3
+    fig = tmp_path / "zones.png"
+    code, out, err = run_cli("plot", path, "--demos", small_log, "--kind", "field", "--no-go", harbour, "-o", fig)
+    assert code == 0, err
+    assert fig.stat().st_size > 20_000
+    code, out, err = run_cli("plot", path, "--clearance", "3", "-o", tmp_path / "x.png")
+    assert code == 2 and "--no-go" in err
+    bad = tmp_path / "bad.geojson"
+    bad.write_text('{"type": "Point", "coordinates": [-5.3, 35.9]}')
+    code, out, err = run_cli("evaluate", path, small_log, "--no-go", bad)
+    assert code == 2 and "bad.geojson" in err and "not an area" in err
+
+
+def test_plot_draws_the_zones(small_model):
+    from matplotlib.patches import PathPatch
+
+    from clfgmr.plot import field_figure
+    from clfgmr.vessel import local_frame, read_no_go
+
+    model = load_model(small_model[0])
+    zones = read_no_go(example_path("harbour"), local_frame(model))
+    ax = field_figure(model, zones=zones, n_grid=20).axes[0]
+    patches = [p for p in ax.patches if isinstance(p, PathPatch)]
+    labels = {p.get_label() for p in patches}
+    assert {"no-go zones", "clearance 6.75 m"} <= labels
+    land = next(p for p in patches if p.get_label() == "no-go zones")
+    # the patch is the land: the berth's water is outside it, a point inland is inside
+    assert not land.get_path().contains_point((0.0, 0.0)) and land.get_path().contains_point((0.0, -200.0))

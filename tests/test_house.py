@@ -20,7 +20,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"model"}),
     frozenset({"fit"}),
     frozenset({"modelfile", "metrics", "simulate", "codegen", "_csource", "plot", "certify", "estimator",
-               "selection"}),
+               "selection", "zones"}),
     frozenset({"vessel"}),
     frozenset({"cli"}),
     frozenset({"__init__", "__main__"}),  # the package front and `python -m clfgmr`

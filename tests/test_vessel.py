@@ -97,7 +97,7 @@ def test_bundled_example_is_what_the_generator_writes(tmp_path):
     from problems.port.generator import generate
 
     files = generate(tmp_path)
-    for name in ("entry", "engine_off", "metadata"):
+    for name in ("entry", "engine_off", "harbour", "metadata"):
         assert files[name].read_bytes() == example_path(name).read_bytes(), name
     log = read_log([example_path("entry")])
     assert [t.label for t in log.tracks] == ["run1", "run2", "run3"]
@@ -110,7 +110,7 @@ def test_the_held_out_scene_is_deterministic_and_different(tmp_path):
 
     a = generate(tmp_path / "a", BASIN)
     b = generate(tmp_path / "b", BASIN)
-    for name in ("entry", "engine_off", "metadata"):
+    for name in ("entry", "engine_off", "harbour", "metadata"):
         assert a[name].read_bytes() == b[name].read_bytes(), name
     assert BASIN.current_speed >= 0.3 > ENTRY.current_speed and BASIN.heading_noise_deg > ENTRY.heading_noise_deg
     drift = read_log([a["engine_off"]])

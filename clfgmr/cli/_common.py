@@ -12,14 +12,16 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
+from ..demos import Demonstrations
 from ..errors import ClfgmrError, FitError, InputFileError, OutputExistsError, UsageError
 from ..model import GuidanceModel
 from ..modelfile import load_model, read_key
-from ..vessel import LogColumns, model_columns
+from ..vessel import DEFAULT_BEAM_M, DEFAULT_MARGIN_M, LogColumns, check_zones, default_clearance, local_frame, model_columns, read_no_go
+from ..zones import NoGoZones
 
 __all__ = ["EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER", "Parser", "parents", "numbers", "interval", "log_columns",
            "optional", "exit_code", "error_message", "load", "key_from", "KEY_ENV",
-           "unit_slug", "rounded", "dumps", "scheduler_of", "require_dask", "SCHEDULER_ENV"]
+           "unit_slug", "rounded", "dumps", "scheduler_of", "require_dask", "SCHEDULER_ENV", "zones_of"]
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
@@ -165,8 +167,49 @@ def require_dask(scheduler: str, what: str) -> None:
                          "(or --scheduler serial to run them one after the other in this process)")
 
 
+def _no_go_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("no-go zones (land, breakwaters: drawn, and rollouts that enter them reported)")
+    g.add_argument("--no-go", metavar="FILE", default=None,
+                   help="GeoJSON (lon/lat Polygons/MultiPolygons, holes allowed) or CSV (zone,lat,lon[,ring]) of areas "
+                        "the boat must keep out of")
+    g.add_argument("--beam", metavar="METRES", type=float, default=None,
+                   help=f"the boat's beam: the clearance is half of it plus {DEFAULT_MARGIN_M:g} m (default {DEFAULT_BEAM_M:g} m)")
+    g.add_argument("--clearance", metavar="METRES", type=float, default=None,
+                   help="how far to keep from the zones, instead of the one --beam gives "
+                        f"(default {default_clearance():g} m); near the berth only the zones themselves count")
+    return p
+
+
+def zones_of(args: argparse.Namespace, model: GuidanceModel, demos: Demonstrations | None = None) -> tuple[NoGoZones | None, list[str]]:
+    """The zones of ``--no-go`` in the model's frame (None without it) and the warnings of
+    checking them against ``demos`` (a zone containing the berth is an error; demonstrations
+    that enter a zone or its clearance are warnings: these may be rollouts)."""
+    path = getattr(args, "no_go", None)
+    if path is None:
+        if getattr(args, "clearance", None) is not None or getattr(args, "beam", None) is not None:
+            raise UsageError("--clearance and --beam need --no-go FILE")
+        return None, []
+    if args.clearance is not None and args.beam is not None:
+        raise UsageError("give --clearance or --beam, not both")
+    if model.state.plane is None:
+        raise UsageError(f"--no-go needs a model with an east/north plane; a {model.state.kind!r} state has none")
+    try:
+        clearance = args.clearance if args.clearance is not None else (
+            default_clearance(args.beam) if args.beam is not None else None)
+    except ValueError as e:
+        raise UsageError(f"--beam: {e}") from e
+    frame = local_frame(model)
+    zones = read_no_go(path, frame, clearance=clearance)
+    warnings: list[str] = []
+    if demos is not None and frame is not None:
+        warnings = check_zones(zones, demos, frame, model.state.plane, strict=False)
+    return zones, warnings
+
+
 #: Parent parsers of the shared flags (``argparse``'s ``parents=``).
 parents = {
+    "no_go": _no_go_parser(),
     "signature": _signature_parser(),
     "force": _flag_parser(("--force", "overwrite existing output files")),
     "quiet": _flag_parser(("--quiet", "print nothing but errors")),

@@ -11,7 +11,7 @@ from .._files import check_writable, write_json
 from ..data import example_path
 from ..errors import OutputExistsError, UsageError
 from ..plot import overview_figure, save_figure
-from ..vessel import PrepOptions, fit_options_for, read_log
+from ..vessel import PrepOptions, fit_options_for, read_log, read_no_go
 from ._common import EXIT_OK, parents, rounded
 from ._progress import Reporter
 from .evaluate import evaluation
@@ -50,11 +50,14 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     model, prep, summary = fit_and_save(read_log([source]), PrepOptions(state="xy"), fit_opts, files["model"], True,
                                         err, show_progress=not args.quiet, quiet=args.quiet)
     reporter = Reporter(err, not args.quiet)
-    summary["evaluation"] = evaluation(model, prep.demos, DEMO_STARTS, True, reporter)
+    # the simulated harbour's land, drawn and checked (the field does not avoid it yet)
+    zones = read_no_go(example_path("harbour"), prep.local_frame)
+    summary["evaluation"] = evaluation(model, prep.demos, DEMO_STARTS, True, reporter, zones, prep.local_frame)
     write_json(files["summary"], rounded(summary), force=True, strict=False)
     with reporter.stages("figure", ["drawing", "writing"]) as stage:
         stage("drawing")
-        fig = overview_figure(model, prep.demos, title="clfgmr demo: SIMULATED harbour entry (east/north metres from the berth)")
+        fig = overview_figure(model, prep.demos, title="clfgmr demo: SIMULATED harbour entry (east/north metres from the berth)",
+                              zones=zones)
         stage("writing")
         save_figure(fig, files["figure"], force=True)
     if not args.quiet:
@@ -62,5 +65,9 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         conv = summary["evaluation"]["convergence"]
         out.write(f"random starts: {100 * conv['fraction']:.0f} % of {conv['n_starts']} reach the target "
                   f"(within {conv['tolerance_m']:.1f} m; checked in {conv['wall_time_s']:.1f} s)\n")
+        rs = summary["evaluation"]["no_go"]["random_starts"]
+        out.write(f"harbour ({example_path('harbour').name}): {100 * rs['fraction_entering']:.0f} % of {rs['n_starts']} random "
+                  f"starts on the water enter the land or its {zones.clearance:g} m clearance (the field does not avoid "
+                  "no-go zones yet)\n")
         out.write(f"wrote {files['model']}, {files['summary']}, {files['figure']} in {time.perf_counter() - t0:.1f} s\n")
     return EXIT_OK

@@ -7,13 +7,16 @@ import math
 import time
 from typing import Any, TextIO
 
+import numpy as np
+
 from ..demos import Demonstrations
 from ..errors import UsageError
-from ..metrics import MAX_STARTS, convergence_from_random_starts, evaluate_demos, velocity_rms
+from ..metrics import MAX_STARTS, convergence_from_random_starts, evaluate_demos, reproduce, velocity_rms
 from ..model import GuidanceModel
 from ..modelfile import model_hash
-from ..vessel import options_for_model, prepare_log, read_log
-from ._common import EXIT_OK, dumps, load, log_columns, parents, unit_slug
+from ..vessel import LocalFrame, options_for_model, prepare_log, read_log
+from ..zones import NoGoZones, crossings_from_random_starts, first_crossing
+from ._common import EXIT_OK, dumps, load, log_columns, parents, unit_slug, zones_of
 from ._progress import Reporter
 
 __all__ = ["add", "run", "evaluation", "print_evaluation"]
@@ -21,7 +24,7 @@ __all__ = ["add", "run", "evaluation", "print_evaluation"]
 
 def add(sub: Any) -> None:
     p = sub.add_parser("evaluate", help="SEA, Vrms, DTW, final distances and random-start convergence",
-                       parents=[parents["quiet"], parents["json"], parents["columns"], parents["signature"]])
+                       parents=[parents["quiet"], parents["json"], parents["columns"], parents["signature"], parents["no_go"]])
     p.add_argument("model", help="model file (JSON) written by clfgmr fit")
     p.add_argument("demos", nargs="+", help="CSV log file(s) to evaluate on: the fit's log, a held-out log, or simulate's output")
     p.add_argument("--starts", type=int, default=1000, help="random starts for the convergence check (0: skip it)")
@@ -46,9 +49,36 @@ def _area_key(model: GuidanceModel) -> str:
     return f"sea_{u0}2" if u0 == u1 else f"sea_{u0}_{u1}"
 
 
+def _no_go_part(model: GuidanceModel, demos: Demonstrations, zones: NoGoZones, n_starts: int,
+                frame: LocalFrame | None, reporter: Reporter) -> dict[str, Any]:
+    """Which demo-start reproductions enter the keep-out region, and how many random starts do."""
+    plane = list(model.state.plane or (0, 1))
+    demo_rows = []
+    for label, rep in zip(demos.labels, reproduce(model, demos)):
+        hit = first_crossing(zones, rep[:, plane])
+        demo_rows.append({"label": label, "enters": hit is not None})
+    part: dict[str, Any] = {"file": zones.source, "sha256": zones.sha256, "clearance_m": zones.clearance,
+                            "berth_radius_m": zones.berth_radius, "demo_starts": demo_rows, "random_starts": None}
+    if n_starts:
+        period = demos.shortest_period()
+        with reporter.steps(f"no-go check ({n_starts} random starts)") as report:
+            c = crossings_from_random_starts(model, demos, zones, n_starts=n_starts, dt=2 * period, progress=report)
+        entries = [{"east_m": e, "north_m": n} for e, n in c.entries[:5]]
+        if frame is not None and entries:
+            lat, lon = frame.to_geodetic(np.array(c.entries[:5]))
+            for row, la, lo in zip(entries, lat, lon):
+                row.update(lat=float(la), lon=float(lo))
+        part["random_starts"] = {"n_starts": c.n_starts, "dt_s": c.dt, "method": c.method, "horizon_s": c.horizon,
+                                 "fraction_entering": c.fraction_entering, "fraction_arriving": c.fraction_arriving,
+                                 "arrival_tolerance_m": c.tolerance, "first_entries": entries, "wall_time_s": c.wall_time}
+    return part
+
+
 def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geodetic: bool,
-               progress: Reporter | None = None) -> dict[str, Any]:
-    """The evaluation report (JSON-able; every key says its unit)."""
+               progress: Reporter | None = None, zones: NoGoZones | None = None,
+               frame: LocalFrame | None = None) -> dict[str, Any]:
+    """The evaluation report (JSON-able; every key says its unit); with ``zones``, also which
+    reproductions and what share of ``n_starts`` random starts outside them enter them."""
     t0 = time.perf_counter()
     reporter = progress or Reporter(None)
     dist_unit = model.state.unit(model.state.radial if model.state.radial is not None else 0) or "units"
@@ -78,6 +108,7 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
         conv_part = {"n_starts": conv.n_starts, "fraction": conv.fraction, f"tolerance_{du}": conv.tolerance,
                      "horizon_s": conv.horizon, f"worst_final_distance_{du}": conv.worst_distance,
                      "settled_early": conv.settled_early, "wall_time_s": conv.wall_time}
+    no_go = _no_go_part(model, demos, zones, n_starts, frame, reporter) if zones is not None else None
     r = model.fit_result
     fit_part = None
     if r is not None:
@@ -89,6 +120,7 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
         "state": model.state.kind,
         "demos": rows,
         "convergence": conv_part,
+        "no_go": no_go,
         "fit": fit_part,
         "wall_time_s": time.perf_counter() - t0,
     }
@@ -119,6 +151,18 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
         out.write(f"random starts: {100 * c['fraction']:.1f} % of {c['n_starts']} starts (data box + 20 %) end within "
                   f"{tol:.2f} {unit} (1 % of the workspace) within {c['horizon_s']:.0f} s; worst {worst_text}; "
                   f"checked in {c['wall_time_s']:.1f} s\n")
+    z = report.get("no_go")
+    if z:
+        crossing = [d["label"] for d in z["demo_starts"] if d["enters"]]
+        out.write(f"no-go zones ({z['file']}, clearance {z['clearance_m']:g} m): "
+                  + (f"the reproductions of {', '.join(crossing)} enter them" if crossing else "no reproduction enters them")
+                  + "\n")
+        rs = z["random_starts"]
+        if rs:
+            out.write(f"  random starts outside them: {100 * rs['fraction_entering']:.1f} % of {rs['n_starts']} enter them, "
+                      f"{100 * rs['fraction_arriving']:.1f} % end within {rs['arrival_tolerance_m']:g} m of the berth "
+                      f"without entering (RK4 at {rs['dt_s']:g} s for {rs['horizon_s']:.0f} s; the field does not know the "
+                      "zones yet)\n")
     if report["fit"]:
         f = report["fit"]
         stop = "stopped by the stall rule" if f["stopped_by"] == "stall rule" else f"{f['stopped_by']}: {f['fit_status']}"
@@ -133,7 +177,10 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     reporter = Reporter(err, not (args.quiet or args.json))
     with reporter.task("reading the log"):
         prep = prepare_log(read_log(args.demos, log_columns(args, model)), options_for_model(model))
-    report = evaluation(model, prep.demos, args.starts, prep.local_frame is not None, reporter)
+    zones, warnings = zones_of(args, model, prep.demos)
+    for w in warnings:
+        err.write(f"clfgmr evaluate: warning: {w}\n")
+    report = evaluation(model, prep.demos, args.starts, prep.local_frame is not None, reporter, zones, prep.local_frame)
     if args.json:
         out.write(dumps(report) + "\n")
     elif not args.quiet:

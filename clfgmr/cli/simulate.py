@@ -12,8 +12,9 @@ import numpy as np
 from .._files import check_writable, write_csv
 from ..errors import InputFileError, SimulationError, UsageError
 from ..simulate import Disturbance, simulate
-from ..vessel import data_period, options_for_model, prepare_log, read_log, start_state, trajectory_table
-from ._common import EXIT_OK, dumps, interval, load, log_columns, numbers, parents
+from ..vessel import data_period, local_frame, options_for_model, prepare_log, read_log, start_state, trajectory_table
+from ..zones import first_crossing
+from ._common import EXIT_OK, dumps, interval, load, log_columns, numbers, parents, zones_of
 from ._progress import Reporter
 
 __all__ = ["add", "run"]
@@ -21,7 +22,8 @@ __all__ = ["add", "run"]
 
 def add(sub: Any) -> None:
     p = sub.add_parser("simulate", help="roll the closed loop out from starts, with currents and engine-off drift",
-                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"], parents["signature"]])
+                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"], parents["signature"],
+                                parents["no_go"]])
     p.add_argument("model", help="model file (JSON) written by clfgmr fit")
     g = p.add_argument_group("starts (at least one)")
     g.add_argument("--start", metavar="LAT,LON[,HDG]", help="a start in degrees (true heading in degrees), for a model "
@@ -47,11 +49,20 @@ def add(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
+def _no_go_line(entry: dict[str, Any] | None, clearance: float) -> str:
+    if entry is None:
+        return f"  keeps out of the no-go zones and their {clearance:g} m clearance\n"
+    where = (f"lat {entry['lat']:.7f}, lon {entry['lon']:.7f}" if "lat" in entry
+             else f"{entry['east_m']:.1f} m east, {entry['north_m']:.1f} m north")
+    return f"  ENTERS a no-go zone or its {clearance:g} m clearance at t = {entry['t_s']:.1f} s ({where})\n"
+
+
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if args.output is None:
         args.output = str(Path(args.model).with_suffix("")) + ".trajectories.csv"
     check_writable(args.output, args.force)
     model = load(args)
+    zones, _ = zones_of(args, model)
     starts: list[tuple[str, np.ndarray, float | None]] = []
     if args.start:
         starts.append(("start", start_state(model, numbers(args.start, 2, 3, "--start"), frame="geodetic"), None))
@@ -106,8 +117,19 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                                   f"take at dt = {dt:g} s); nothing was written")
     header, rows = trajectory_table(model, runs, log_columns(args, model))
     write_csv(args.output, header, rows, force=args.force)
-    report = [{"run": r.label, "duration_s": float(r.t[-1]), "final_distance_m": r.final_distance,
-               "tolerance_m": r.tolerance, "settled_at_s": r.settled_at} for r in runs]
+    report: list[dict[str, Any]] = [{"run": r.label, "duration_s": float(r.t[-1]), "final_distance_m": r.final_distance,
+                                     "tolerance_m": r.tolerance, "settled_at_s": r.settled_at} for r in runs]
+    if zones is not None and model.state.plane is not None:
+        frame = local_frame(model)
+        for run_, row in zip(runs, report):
+            hit = first_crossing(zones, run_.states[:, list(model.state.plane)])
+            entry: dict[str, Any] | None = None
+            if hit is not None:
+                entry = {"t_s": float(run_.t[hit.segment]), "east_m": hit.point[0], "north_m": hit.point[1]}
+                if frame is not None:
+                    lat, lon = frame.to_geodetic(np.array([hit.point]))
+                    entry.update(lat=float(lat[0]), lon=float(lon[0]))
+            row["enters_no_go"] = entry
     if args.json:
         out.write(dumps({"output": str(args.output), "runs": report}) + "\n")
     elif not args.quiet:
@@ -115,5 +137,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
             when = f"settles within {r['tolerance_m']:.2f} m at t = {r['settled_at_s']:.1f} s" if r["settled_at_s"] is not None \
                 else f"does not settle within {r['tolerance_m']:.2f} m"
             out.write(f"{r['run']}: {r['duration_s']:.0f} s, ends {r['final_distance_m']:.2f} m from the target, {when}\n")
+            if zones is not None:
+                out.write(_no_go_line(r["enters_no_go"], zones.clearance))
         out.write(f"trajectories written to {args.output}\n")
     return EXIT_OK

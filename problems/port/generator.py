@@ -45,6 +45,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -102,8 +103,17 @@ class Scene:
     gnss_bias_m: float
     gnss_bias_tau_s: float
     heading_noise_deg: float
+    #: the harbour (local metres): land as a half-plane ``n . x > offset`` (``coast``: n, offset)
+    #: clipped to a box ``land_box`` (min east, min north, max east, max north) around the scene,
+    #: with the basin carved out of it: channel pieces (polyline, half-width; flat ends), the last
+    #: polyline ending ``quay_m`` past the berth, where the quay face is
+    coast: tuple[tuple[float, float], float] = ((-1.0, 0.0), -350.0)
+    land_box: tuple[float, float, float, float] = (-400.0, -500.0, 1100.0, 1000.0)
+    basin: tuple[tuple[tuple[tuple[float, float], ...], float], ...] = ()
+    quay_m: float = 8.0
     entry_file: str = "port_entry.csv"
     engine_off_file: str = "port_engine_off.csv"
+    harbour_file: str = "port_harbour.geojson"
 
     @property
     def current_speed(self) -> float:
@@ -120,6 +130,10 @@ ENTRY = Scene(
     drifts=(((740.0, 620.0, 205.0), (120.0, 170.0)),),
     current_north_east=(-0.10, 0.23), current_fluctuation=0.2, current_periods_s=(240.0, 410.0),
     gnss_white_m=0.7, gnss_bias_m=0.3, gnss_bias_tau_s=60.0, heading_noise_deg=1.0,
+    coast=((-1.0, 0.0), -380.0), land_box=(-400.0, -500.0, 1100.0, 1000.0),
+    basin=((((480.0, 197.0), (350.0, 150.0), (300.0, 128.0)), 55.0),
+           (((300.0, 128.0), (120.0, 55.0)), 95.0),
+           (((120.0, 55.0), (0.0, 0.0)), 40.0)),
 )
 #: A second, held-out scene for benchmarks (not shipped: ``generate(BASIN, DIR)``): another
 #: harbour (Cartagena) whose entrance opens to the south-west and whose berth lies round a
@@ -132,6 +146,10 @@ BASIN = Scene(
     drifts=(((-980.0, -820.0, 40.0), (90.0, 130.0)), ((-1100.0, -600.0, 60.0), (150.0, 190.0))),
     current_north_east=(0.22, -0.26), current_fluctuation=0.25, current_periods_s=(300.0, 520.0),
     gnss_white_m=0.9, gnss_bias_m=0.4, gnss_bias_tau_s=90.0, heading_noise_deg=2.5,
+    coast=((0.7071067811865476, 0.7071067811865476), -417.2), land_box=(-1500.0, -1300.0, 500.0, 600.0),
+    basin=((((-420.0, -330.0), (-330.0, -260.0), (-250.0, -232.0)), 60.0),
+           (((-250.0, -232.0), (-60.0, -170.0)), 90.0),
+           (((-60.0, -170.0), (0.0, 0.0)), 45.0)),
 )
 SCENES = {scene.name: scene for scene in (ENTRY, BASIN)}
 #: Pilot's heading loop: yaw moment / max = clip(KP * heading error [rad] - KD * yaw rate [rad/s]).
@@ -247,6 +265,54 @@ def _to_rows(label: str, run: dict[str, FloatArray], scene: Scene) -> list[str]:
     return [f"{label},{t:.2f},{la:.8f},{lo:.8f},{hd:.2f}" for t, la, lo, hd in zip(run["t"], lat, lon, true_heading)]
 
 
+def harbour(scene: Scene) -> Any:
+    """The scene's land as a shapely Polygon in local east/north metres: the half-plane of
+    ``scene.coast`` within ``scene.land_box``, less the basin (each channel piece a polyline
+    buffered by its half-width with flat ends; the last one runs ``scene.quay_m`` past the berth,
+    so the quay face stands that far ahead of the berth; where two pieces meet, a disc of the
+    narrower half-width joins them)."""
+    from shapely.geometry import LineString, Point, Polygon, box
+    from shapely.ops import unary_union
+
+    (nx, ny), offset = scene.coast
+    x0, y0, x1, y1 = scene.land_box
+    big = 10.0 * max(x1 - x0, y1 - y0)
+    # the half-plane n . x > offset as a large polygon: a point on the line, along it, and inward
+    px, py = nx * offset, ny * offset
+    tx, ty = -ny, nx
+    half = Polygon([(px - big * tx, py - big * ty), (px + big * tx, py + big * ty),
+                    (px + big * tx + big * nx, py + big * ty + big * ny), (px - big * tx + big * nx, py - big * ty + big * ny)])
+    pieces = []
+    for k, (line, width) in enumerate(scene.basin):
+        pts = [tuple(q) for q in line]
+        if k == len(scene.basin) - 1:  # the last piece ends quay_m past the berth
+            (ax, ay), (bx, by) = pts[-2], pts[-1]
+            norm = math.hypot(bx - ax, by - ay)
+            pts[-1] = (bx + scene.quay_m * (bx - ax) / norm, by + scene.quay_m * (by - ay) / norm)
+        pieces.append(LineString(pts).buffer(width, cap_style="flat", join_style="mitre"))
+        if k > 0:  # where two pieces meet, a disc of the narrower width closes the wedge between their flat ends
+            pieces.append(Point(pts[0]).buffer(min(width, scene.basin[k - 1][1]), quad_segs=16))
+    land = half.intersection(box(x0, y0, x1, y1)).difference(unary_union(pieces))
+    return land.buffer(0)
+
+
+def harbour_geojson(scene: Scene) -> dict[str, Any]:
+    """The scene's land (:func:`harbour`) as an RFC 7946 FeatureCollection in lon/lat."""
+    frame = LocalFrame.at(scene.crs, scene.berth_lat, scene.berth_lon)
+    land = harbour(scene)
+    polys = list(land.geoms) if hasattr(land, "geoms") else [land]
+    features = []
+    for i, poly in enumerate(polys):
+        rings = []
+        for ring in [poly.exterior, *poly.interiors]:
+            lat, lon = frame.to_geodetic(np.asarray(ring.coords))
+            rings.append([[round(float(a), 8), round(float(b), 8)] for a, b in zip(lon, lat)])
+        features.append({"type": "Feature", "properties": {"name": f"land {i + 1}" if len(polys) > 1 else "land"},
+                         "geometry": {"type": "Polygon", "coordinates": rings}})
+    return {"type": "FeatureCollection",
+            "name": f"SIMULATED harbour outline of the {scene.name} scene (not real charts)", "features": features}
+
+
 def generate(directory: Path = DATA_DIR, scene: Scene = ENTRY) -> dict[str, Path]:
     """Write ``scene``'s log files (training runs; engine-off runs) and their metadata into
     ``directory`` and return their paths. Deterministic: the same bytes every time."""
@@ -259,6 +325,8 @@ def generate(directory: Path = DATA_DIR, scene: Scene = ENTRY) -> dict[str, Path
     files = {"entry": directory / scene.entry_file, "engine_off": directory / scene.engine_off_file}
     files["entry"].write_text("\n".join([header] + [r for k, v in runs.items() for r in _to_rows(k, v, scene)]) + "\n")
     files["engine_off"].write_text("\n".join([header] + [r for k, v in drifts.items() for r in _to_rows(k, v, scene)]) + "\n")
+    files["harbour"] = directory / scene.harbour_file
+    files["harbour"].write_text(json.dumps(harbour_geojson(scene), indent=1) + "\n")
     offs = {lab: [float(t0), float(t1)] for lab, (_, (t0, t1)) in zip(labels, scene.drifts)}
     north, east = scene.current_north_east
     pct = round(100 * scene.current_fluctuation)
@@ -284,6 +352,9 @@ def generate(directory: Path = DATA_DIR, scene: Scene = ENTRY) -> dict[str, Path
             scene.engine_off_file: {"demos": labels, "samples": {k: int(v["t"].size) for k, v in drifts.items()},
                                     # one drift: the plain list the bundled metadata.json has always had
                                     "engine_off_s": offs[labels[0]] if len(labels) == 1 else offs},
+            scene.harbour_file: {"what": "the land of the simulated harbour (GeoJSON, lon/lat): no-go zones for "
+                                         "--no-go; the berth lies at its quay",
+                                 "quay_m": scene.quay_m},
         },
         "columns": {"demo": "run label", "t": "seconds", "lat": "degrees (ETRS89)", "lon": "degrees (ETRS89)",
                     "heading_deg": "true heading, degrees clockwise from north"},
