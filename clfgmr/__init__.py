@@ -29,7 +29,7 @@ from .errors import (
     UsageError,
 )
 from .fit import FitOptions, FitProgress, fit
-from .model import ControlStep, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import ControlStep, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, NoGoModulation, SpeedEnvelope, StageResult
 from .modelfile import load_model, model_hash, save_model
 from .state import Frame, StateSpace, Target
 
@@ -46,6 +46,7 @@ __all__ = [
     "DisturbanceMargin",
     "CorridorPull",
     "ControlStep",
+    "NoGoModulation",
     "StateSpace",
     "Frame",
     "Target",

@@ -17,11 +17,18 @@ Checks (``x ≠ 0``; physical units, ``s(x) = |f| / |v_gmr + u|`` the envelope f
   bounds the spectral radius, so this is a sufficient condition for a stable step on the
   linearisation, reported with the largest stable steps of Euler (2/‖J‖) and RK4 (2.78/‖J‖);
 * ``c_export`` (with a C export folder): the compiled example program against the model,
-  ``max |f_C − f| ≤ 1e-12 (1 + |f|)``.
+  ``max |f_C − f| ≤ 1e-12 (1 + |f|)``;
+* with no-go zones (``model.no_go``), ``decrease`` and ``rate`` are checked on the guidance
+  before the modulation ``M`` (which keeps out of the zones and may climb V near them), and two
+  checks of ``M`` itself: ``no_go_speed``, ``|M f|_plane ≤ |f|_plane (1 + 1e-12)`` (never
+  faster), and ``no_go_barrier``, ``∇h·M f ≥ −(h / h_i) |f| |∇h|`` wherever ``0 ≤ h < h_i``
+  (the barrier ``h`` of :func:`clfgmr.field.barrier`, ``h_i`` the influence distance): the
+  normal speed towards the zones vanishes at ``h = 0``, so the flow cannot cross it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -38,6 +45,7 @@ from ._threads import threads
 from ._typing import FloatArray
 from .codegen import compile_c
 from .errors import InputFileError
+from .field import barrier
 from .model import GuidanceModel
 
 __all__ = ["Check", "Certificate", "certify", "data_box", "summary_lines", "stored_certificate", "MIN_POINTS",
@@ -142,9 +150,11 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
     if control_period is not None and not (math.isfinite(control_period) and control_period > 0):
         raise ValueError(f"control_period must be > 0, got {control_period!r}")
     states, lo, hi = _states(model, n_points, seed)
+    base = model if model.no_go is None else dataclasses.replace(model, no_go=None)  # V decreases along base's f
     with np.errstate(all="ignore"):
         ev = model.evaluate(states)
-        vdot_dm, jac_dm = _derivatives(model).map(states.shape[0], "thread", threads())(ca.DM(states.T))
+        vdot_dm, _ = _derivatives(base).map(states.shape[0], "thread", threads())(ca.DM(states.T))
+        _, jac_dm = _derivatives(model).map(states.shape[0], "thread", threads())(ca.DM(states.T))
     vdot = np.array(vdot_dm).reshape(-1)
     # the mapped Jacobian is (d, d n): block k is df/dx at state k
     jac = np.array(jac_dm).reshape(model.n_dims, states.shape[0], model.n_dims).transpose(1, 0, 2)
@@ -156,12 +166,14 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
     live = v > 1e-200
     masked = np.where(live, vdot, -np.inf)
     k = int(np.argmax(masked))
-    checks.append(Check("decrease", "dV/dt = grad V . f < 0", bool(masked[k] < 0), float(masked[k]), 0.0,
+    before = " (f before the no-go modulation)" if model.no_go is not None else ""
+    checks.append(Check("decrease", "dV/dt = grad V . f < 0" + before, bool(masked[k] < 0), float(masked[k]), 0.0,
                         _worst(states, k), f"{int(np.sum(~live))} states with V <= 1e-200 skipped"))
+    f_base = f if model.no_go is None else base.evaluate(states)["v"]
     if model.decay_rate is not None:
         loop = ev["v_gmr"] + ev["u"]
         with np.errstate(all="ignore"):
-            s = np.linalg.norm(f, axis=1) / np.linalg.norm(loop, axis=1)
+            s = np.linalg.norm(f_base, axis=1) / np.linalg.norm(loop, axis=1)
             ratio = np.where(live & np.isfinite(s) & (s > 0), -vdot / (s * model.decay_rate * v), np.inf)
         k = int(np.argmin(ratio))
         checks.append(Check("rate", "dV/dt <= -s(x) lambda V", bool(ratio[k] >= 1 - 1e-9), float(ratio[k]), 1.0,
@@ -176,6 +188,8 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
             k = int(np.argmax(speed))
             checks.append(Check(f"speed{list(g)}", f"|f_{list(g)}| <= c", bool(speed[k] <= c * (1 + 1e-12)),
                                 float(speed[k]), float(c), _worst(states, k)))
+    if model.no_go is not None:
+        checks += _no_go_checks(model, states, f, f_base)
     norms = np.linalg.norm(jac, ord=2, axis=(1, 2))
     norms = np.where(np.isfinite(norms), norms, np.inf)
     k = int(np.argmax(norms))
@@ -194,6 +208,32 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
                        (tuple(float(a) for a in lo), tuple(float(b) for b in hi)), extra)
 
 
+def _no_go_checks(model: GuidanceModel, states: FloatArray, f: FloatArray, f_base: FloatArray) -> list[Check]:
+    """``no_go_speed`` and ``no_go_barrier`` of the module docstring."""
+    term = model.no_go
+    assert term is not None
+    i, j = term.components
+    plane = [i, j]
+    speed, speed_base = np.linalg.norm(f[:, plane], axis=1), np.linalg.norm(f_base[:, plane], axis=1)
+    excess = np.where(np.isfinite(speed_base), speed - speed_base * (1 + 1e-12), -np.inf)
+    k = int(np.argmax(excess))
+    out = [Check("no_go_speed", "|M f|_plane <= |f|_plane", bool(excess[k] <= 0), float(speed[k]), float(speed_base[k]),
+                 _worst(states, k))]
+    pe, pn = ca.SX.sym("e", 1, states.shape[0]), ca.SX.sym("n", 1, states.shape[0])
+    h_fn = ca.Function("clfgmr_barrier", [pe, pn], list(barrier(pe, pn, term.segments, term.clearance, term.berth_radius,
+                                                                      term.ramp, term.sigma, term.margin)))
+    h, he, hn = (np.array(v).reshape(-1) for v in h_fn(states[:, i], states[:, j]))
+    band = (h >= 0) & (h < term.influence) & np.isfinite(speed_base)
+    slack = he * f[:, i] + hn * f[:, j] + (h / term.influence) * speed_base * np.hypot(he, hn)
+    slack = np.where(band, slack, np.inf)
+    k = int(np.argmin(slack))
+    tol = -1e-9 * (1.0 + float(np.nanmax(np.where(band, speed_base, 0.0)))) if band.any() else 0.0
+    out.append(Check("no_go_barrier", "grad h . M f >= -(h / h_i) |f| |grad h|  for 0 <= h < h_i",
+                     bool(slack[k] >= tol), float(slack[k]) if band.any() else 0.0, 0.0,
+                     _worst(states, k) if band.any() else None, f"{int(band.sum())} states within h_i of the barrier"))
+    return out
+
+
 def _facts(model: GuidanceModel) -> dict[str, Any]:
     """What holds by construction, with the numbers it rests on."""
     eig0 = np.linalg.eigvalsh(np.asarray(model.p0, dtype=float))
@@ -210,6 +250,7 @@ def _facts(model: GuidanceModel) -> dict[str, Any]:
         "disturbance_margin": model.margin.to_dict() if model.margin is not None else None,
         "corridor_pull": model.pull.summary() if model.pull is not None else None,
         "control_step": model.control_step.to_dict() if model.control_step is not None else None,
+        "no_go": model.no_go.summary() if model.no_go is not None else None,
         "rest_at_target": bool(model.metadata.get("fit_options", {}).get("rest_at_target", False)),
     }
 

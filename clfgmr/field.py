@@ -22,7 +22,10 @@ The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF
   least the margin's ``m(x)`` (:func:`_margin_correction`);
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
   where ``|W_g f_g|`` is the speed of component group ``g`` over its limit: ``s > 0`` keeps the
-  sign of ``dV/dt = s b . (v_gmr + u)`` and ``|f_g| < limit_g`` everywhere.
+  sign of ``dV/dt = s b . (v_gmr + u)`` and ``|f_g| < limit_g`` everywhere;
+* with no-go zones (:class:`Modulation`) the plane part of ``f`` is then turned away from them
+  near them (never faster: ``|M f| <= |f|``), so that trajectories cannot enter them; there, and
+  only there, ``dV/dt < 0`` is no longer guaranteed.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ from .clf import energy, energy_curvature, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field
 
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
-           "envelope_for", "Pull", "descent_weight", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard"]
+           "envelope_for", "Pull", "descent_weight", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard", "Modulation",
+           "barrier"]
 
 #: Where the gain on the data applies: ``"climb"`` (weak on the data where the nominal field goes
 #: down V, see :func:`descent_weight`), ``"coverage"`` (weak on the data wherever; the rule of
@@ -188,6 +192,145 @@ class LoopSettings:
     pull: Pull | None = None
     rho0_data_rule: str = "climb"
     step: StepGuard | None = None
+    modulation: Modulation | None = None
+
+
+def _sqrt0(a: Sym) -> Sym:
+    """``sqrt(a)`` for ``a >= 0`` with a finite derivative at 0 (``a / sqrt(a + [a = 0])``)."""
+    return a / ca.sqrt(a + (a == 0))
+
+
+def _smoothstep(t: Sym) -> tuple[Sym, Sym]:
+    """``S(t) = 3t^2 - 2t^3`` on ``t`` clipped to [0, 1] (C^1), and ``S'(t)``."""
+    c = ca.fmin(ca.fmax(t, 0), 1)
+    return c * c * (3 - 2 * c), 6 * c * (1 - c)
+
+
+def barrier(pe: Sym, pn: Sym, segments: Sequence[tuple[float, float, float, float]], clearance: float,
+            berth_radius: float, ramp: float, sigma: float, margin: float = 0.0) -> tuple[Sym, Sym, Sym]:
+    """The keep-out barrier ``h`` (metres) at plane points ``(pe, pn)`` (rows (1, n), metres from
+    the target) and its gradient ``(dh/de, dh/dn)``::
+
+        h(x) = softmin_sigma(d_1(x), ..., d_m(x)) - c_eff(x) - margin,
+        softmin_sigma(d) = -sigma log sum_i exp(-d_i / sigma)  (<= min_i d_i),
+
+    ``d_i`` the distance to segment ``i`` of the zones' boundaries, ``c_eff = clearance`` except
+    near a berth closer to the zones than the clearance (``berth_radius > 0``): there it falls
+    smoothly to 0 between ``berth_radius`` and ``berth_radius - ramp`` from the target. Since the
+    soft minimum is at most the distance to the zones' boundary, ``h < 0`` on every point within
+    ``c_eff`` of a zone (and on the boundary itself): ``{h >= 0}``'s water part is outside the
+    keep-out region, by at least ``margin`` (room for the chords of a fixed-step integration round
+    the region's rounded corners). ``h`` is smooth wherever every ``d_i > 0``, which holds on
+    ``h = 0``."""
+    dist, ge, gn = [], [], []
+    for ax, ay, bx, by in segments:
+        ex, ey = bx - ax, by - ay
+        length2 = ex * ex + ey * ey
+        t = ca.fmin(ca.fmax(((pe - ax) * ex + (pn - ay) * ey) / length2, 0), 1)
+        de, dn = pe - (ax + t * ex), pn - (ay + t * ey)
+        d = ca.sqrt(de * de + dn * dn + 1e-18)
+        dist.append(d)
+        ge.append(de / d)
+        gn.append(dn / d)
+    dmat = ca.vertcat(*dist)
+    low = dist[0]
+    for d in dist[1:]:
+        low = ca.fmin(low, d)
+    k = len(dist)
+    weights = ca.exp(-(dmat - ca.repmat(low, k, 1)) / sigma)  # the nearest segment's is 1
+    total = ca.sum1(weights)
+    soft = low - sigma * ca.log(total)
+    grad_e = ca.sum1(weights * ca.vertcat(*ge)) / total
+    grad_n = ca.sum1(weights * ca.vertcat(*gn)) / total
+    if berth_radius > 0:
+        r = ca.sqrt(pe * pe + pn * pn + 1e-18)
+        s, ds = _smoothstep((r - (berth_radius - ramp)) / ramp)
+        c_eff = clearance * s
+        grad_e = grad_e - clearance * ds / ramp * pe / r
+        grad_n = grad_n - clearance * ds / ramp * pn / r
+    else:
+        c_eff = clearance
+    return soft - c_eff - margin, grad_e, grad_n
+
+
+@dataclass(frozen=True)
+class Modulation:
+    """No-go zones in the closed loop, evaluated for internal states (see
+    :class:`clfgmr.terms.NoGoModulation` for the physical term and the formula).
+
+    ``components`` are the plane's two state components, ``position_scale`` and
+    ``velocity_scale`` their physical units per internal unit; the rest are the term's
+    (metres, seconds)."""
+
+    components: tuple[int, int]
+    segments: tuple[tuple[float, float, float, float], ...]
+    clearance: float
+    berth_radius: float
+    ramp: float
+    sigma: float
+    influence: float
+    boost_radius: float
+    position_scale: tuple[float, float]
+    velocity_scale: tuple[float, float]
+    reference_points: tuple[tuple[float, float], ...] = ()
+    reference_courses: tuple[tuple[float, float], ...] = ()
+    reference_length: float = 1.0
+    margin: float = 0.0
+
+    def reference(self, pe: Sym, pn: Sym) -> tuple[Sym, Sym]:
+        """``r(x) = sum_j w_j ((p_j - x) / length + c_j)``, ``w`` the softmax of ``-|x - p_j|^2 / (2
+        length^2)``: towards the demonstrated course and along it (rows (1, n))."""
+        k = len(self.reference_points)
+        q = ca.vertcat(*[-((pe - p[0]) ** 2 + (pn - p[1]) ** 2) / (2 * self.reference_length**2)
+                         for p in self.reference_points])
+        top = q[0, :]
+        for r in range(1, k):
+            top = maximum(top, q[r, :])
+        e = ca.exp(q - ca.repmat(top, k, 1))
+        re: Sym = 0
+        rn: Sym = 0
+        for r, (p, c) in enumerate(zip(self.reference_points, self.reference_courses)):
+            re = re + e[r, :] * ((p[0] - pe) / self.reference_length + c[0])
+            rn = rn + e[r, :] * ((p[1] - pn) / self.reference_length + c[1])
+        total = ca.sum1(e)
+        return re / total, rn / total
+
+    def apply(self, x: Sym, f: Sym) -> Sym:
+        """``M(x) f`` at internal states ``x`` for the internal guidance ``f`` (d, n): (d, n)."""
+        i, j = self.components
+        pe, pn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
+        fe, fn_ = f[i, :] * self.velocity_scale[0], f[j, :] * self.velocity_scale[1]
+        h, he, hn = barrier(pe, pn, self.segments, self.clearance, self.berth_radius, self.ramp, self.sigma, self.margin)
+        norm = ca.sqrt(he * he + hn * hn + 1e-24)
+        ne, nn = he / norm, hn / norm
+        normal = fe * ne + fn_ * nn  # f . n, < 0 towards the zones
+        te, tn = fe - normal * ne, fn_ - normal * nn
+        w = ca.fmin(ca.fmax(1 - h / self.influence, 0), 1)
+        inward = ca.fmin(normal, 0)
+        damped = normal - w * inward  # (1 - w) f.n towards the zones, f.n away from them
+        lost = normal * normal - damped * damped  # >= 0: the square of the normal speed taken away
+        r = ca.sqrt(pe * pe + pn * pn + 1e-18)
+        boost, _ = _smoothstep((r - self.boost_radius) / self.boost_radius)  # 0 near the berth, 1 beyond 2 radii
+        speed2 = fe * fe + fn_ * fn_
+        if self.reference_points:  # the lost normal speed goes along the wall, the way the reference points
+            re, rn = self.reference(pe, pn)
+            along = -nn * re + ne * rn  # r . t, t = n turned +90 degrees
+            sign = ca.tanh(along / (0.1 * ca.sqrt(re * re + rn * rn) + 1e-12))
+            extra = boost * _sqrt0(lost) * sign
+            me, mn = damped * ne + te - extra * nn, damped * nn + tn + extra * ne
+            m2 = me * me + mn * mn
+            cap = _sqrt0(speed2 / ca.fmax(m2, speed2 + (speed2 == 0)))  # <= 1: never faster than f
+            me, mn = cap * me, cap * mn
+        else:
+            t2 = te * te + tn * tn
+            eps2 = 1e-4 * speed2 + 1e-30
+            gain = _sqrt0((t2 + eps2 + boost * lost) / (t2 + eps2))  # |M f| <= |f|: see the term's docstring
+            me, mn = damped * ne + gain * te, damped * nn + gain * tn
+        acts = (w > 0) * (normal < 0)  # elsewhere f itself, exactly
+        rows = [f[r_, :] for r_ in range(f.shape[0])]
+        rows[i] = ca.if_else(acts, me / self.velocity_scale[0], f[i, :])
+        rows[j] = ca.if_else(acts, mn / self.velocity_scale[1], f[j, :])
+        return ca.vertcat(*rows)
 
 
 @dataclass(frozen=True)
@@ -280,6 +423,8 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     f = v_gmr + u
     if settings.envelope is not None:
         f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)
+    if settings.modulation is not None:
+        f = settings.modulation.apply(x, f)
     return ClosedLoop(v_gmr, u, f, grad, v)
 
 

@@ -26,10 +26,10 @@ from .field import RHO0_DATA_RULES, FieldParameters, LoopSettings, closed_loop
 from .gmr import GMMParameters, responsibilities
 from .integrate import METHODS, advance, compiled, rollout, step_function
 from .state import StateSpace
-from .terms import ControlStep, CorridorPull, DisturbanceMargin, SpeedEnvelope, loop_settings
+from .terms import ControlStep, CorridorPull, DisturbanceMargin, NoGoModulation, SpeedEnvelope, loop_settings
 
-__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "FitResult", "StageResult", "FIELDS",
-           "STATE_KEYS", "loop_settings"]
+__all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "NoGoModulation", "FitResult",
+           "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
 
 FUNCTION_NAME = "clfgmr_guidance"
 OUTPUT_NAMES = ("v", "v_gmr", "u", "V")
@@ -136,6 +136,9 @@ class GuidanceModel:
     control_step : ControlStep or None
         The fixed step the law will be run at: the decrease also beats that step's second-order
         growth of V along the nominal field (:class:`clfgmr.field.StepGuard`; None: no such term).
+    no_go : NoGoModulation or None
+        No-go zones the guidance keeps out of: near them the plane part of ``f`` is turned away
+        from them (:class:`clfgmr.terms.NoGoModulation`; there ``dV/dt < 0`` is not guaranteed).
     """
 
     gmm: GMMParameters
@@ -159,6 +162,8 @@ class GuidanceModel:
     pull: CorridorPull | None = field(default=None, kw_only=True)
     #: the step the law will be run at (None: none), see clfgmr.terms.ControlStep
     control_step: ControlStep | None = field(default=None, kw_only=True)
+    #: no-go zones the field keeps out of (None: none), see clfgmr.terms.NoGoModulation
+    no_go: NoGoModulation | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -183,6 +188,8 @@ class GuidanceModel:
             raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
         if self.pull is not None and max(self.pull.components) >= d:
             raise ValueError(f"pull components {self.pull.components!r} name components beyond the {d} dimensions")
+        if self.no_go is not None and max(self.no_go.components) >= d:
+            raise ValueError(f"no-go components {self.no_go.components!r} name components beyond the {d} dimensions")
         if self.margin is not None and max(self.margin.components) >= d:
             raise ValueError(f"margin components {self.margin.components!r} name components beyond the {d} dimensions")
         clash = [k for k in STATE_KEYS if k in self.metadata]
@@ -209,7 +216,8 @@ class GuidanceModel:
                  "speed envelope" if self.envelope is not None else "",
                  f"margin {self.margin.speed:g}" if self.margin is not None else "",
                  f"corridor pull {self.pull.time:g} s" if self.pull is not None else "",
-                 f"control step {self.control_step.period:g} s" if self.control_step is not None else ""]
+                 f"control step {self.control_step.period:g} s" if self.control_step is not None else "",
+                 f"no-go zones ({len(self.no_go.segments)} edges)" if self.no_go is not None else ""]
         fit = ""
         if self.fit_result is not None:
             fit = f", fit J={self.fit_result.objective:.4g} ({self.fit_result.status}, {self.fit_result.iterations} it)"
@@ -254,7 +262,7 @@ class GuidanceModel:
     def loop_settings(self) -> LoopSettings:
         """How the closed loop is formed, internal units (rho0, decay rate, envelope, margin, pull, step)."""
         return loop_settings(self.rho0, self.decay_rate, self.envelope, self.scaling, self.margin, self.rho0_data,
-                             self.pull, rho0_data_rule=self.rho0_data_rule, step=self.control_step)
+                             self.pull, rho0_data_rule=self.rho0_data_rule, step=self.control_step, no_go=self.no_go)
 
     def expressions(self, x: Sym) -> dict[str, Sym]:
         """Symbolic (v, v_gmr, u, V) for physical states ``x`` of shape (d, n_points).

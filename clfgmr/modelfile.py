@@ -7,8 +7,10 @@ gain on the data), beside ``"rho0"``; version 3 adds ``"corridor_pull"`` (``{"co
 "points", "normals", "caps", "length", "time", "radius"}``, physical units); version 4 adds
 ``"rho0_data_rule": "climb"`` (where the gain on the data applies, :data:`clfgmr.field.RHO0_DATA_RULES`;
 a file with ``"rho0_data"`` and without it is of the earlier rule, ``"coverage"``, and loads with
-it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); a key this reader
-does not know is refused)::
+it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); version 5 adds
+``"no_go"`` (:meth:`clfgmr.terms.NoGoModulation.to_dict`: the zones' boundary segments in metres
+of the local frame, the clearance and the barrier's lengths, the zones' file and sha256); a key
+this reader does not know is refused)::
 
     {
       "format": "clfgmr-model",
@@ -70,7 +72,17 @@ from .demos import Scaling
 from .errors import ModelFileError, UsageError
 from .field import RHO0_DATA_RULES
 from .gmr import GMMParameters
-from .model import STATE_KEYS, ControlStep, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult
+from .model import (
+    STATE_KEYS,
+    ControlStep,
+    CorridorPull,
+    DisturbanceMargin,
+    FitResult,
+    GuidanceModel,
+    NoGoModulation,
+    SpeedEnvelope,
+    StageResult,
+)
 from .state import Frame, StateSpace
 
 __all__ = ["save_model", "load_model", "model_document", "model_from_document", "model_hash", "read_key",
@@ -84,15 +96,17 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: the term) are version 3; models with a decay rate, an envelope, a margin, the rest or
 #: ``rho0_data`` (coverage rule) but no pull are version 2, models with none of them version 1,
 #: which every clfgmr reads.
-SCHEMA_VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+SCHEMA_VERSION = 5
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 _V3_KEYS = ("corridor_pull",)
 _V4_KEYS = ("rho0_data_rule", "control_step")
+#: no-go zones (``"no_go"``: a field readers of versions 1-4 would evaluate without them)
+_V5_KEYS = ("no_go",)
 #: Every key a model's content may hold (any other is refused: a term this clfgmr does not know
 #: would otherwise be dropped silently and another field evaluated).
 _KNOWN_KEYS = frozenset(("n_dims", "n_gaussians", "n_asym", "rho0", "scaling", "gmm", "clf", "metadata", "fit_result",
-                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS))
+                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS, *_V5_KEYS))
 FORMAT = "clfgmr-model"
 
 
@@ -236,6 +250,8 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["corridor_pull"] = model.pull.to_dict()
     if model.control_step is not None:
         content["control_step"] = model.control_step.to_dict()
+    if model.no_go is not None:
+        content["no_go"] = model.no_go.to_dict()
     out: dict[str, Any] = content
     return out
 
@@ -283,6 +299,8 @@ def model_document(model: GuidanceModel, *, key: bytes | None = None) -> dict[st
 
 
 def _version_of(content: dict[str, Any]) -> int:
+    if any(k in content for k in _V5_KEYS):
+        return 5
     if any(k in content for k in _V4_KEYS):
         return 4
     if any(k in content for k in _V3_KEYS):
@@ -415,7 +433,8 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     if unknown:
         raise ModelFileError(f"{where}: unknown model key {unknown[0]!r} (a term this clfgmr does not know; "
                              f"a newer clfgmr may have written the file)")
-    later = {1: _V2_KEYS + _V3_KEYS + _V4_KEYS, 2: _V3_KEYS + _V4_KEYS, 3: _V4_KEYS}.get(version, ())
+    later = {1: _V2_KEYS + _V3_KEYS + _V4_KEYS + _V5_KEYS, 2: _V3_KEYS + _V4_KEYS + _V5_KEYS, 3: _V4_KEYS + _V5_KEYS,
+             4: _V5_KEYS}.get(version, ())
     if any(k in content for k in later):
         raise ModelFileError(f"{where}: a version {version} file cannot hold {', '.join(later)}")
     decay, rho0_data = content.get("decay_rate"), content.get("rho0_data")
@@ -423,9 +442,9 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
         if number is not None and (not isinstance(number, (int, float)) or isinstance(number, bool)):
             raise ModelFileError(f"{where}: '{key}' must be a number")
     env_doc, margin_doc, pull_doc = content.get("envelope"), content.get("margin"), content.get("corridor_pull")
-    step_doc = content.get("control_step")
+    step_doc, no_go_doc = content.get("control_step"), content.get("no_go")
     for key, value in (("envelope", env_doc), ("margin", margin_doc), ("corridor_pull", pull_doc),
-                       ("control_step", step_doc)):
+                       ("control_step", step_doc), ("no_go", no_go_doc)):
         if value is not None and not isinstance(value, dict):
             raise ModelFileError(f"{where}: '{key}' must be an object")
     rule = content.get("rho0_data_rule", "coverage")
@@ -440,8 +459,9 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
     pull = CorridorPull.from_dict(pull_doc) if pull_doc is not None else None
     step = ControlStep.from_dict(step_doc) if step_doc is not None else None
+    no_go = NoGoModulation.from_dict(no_go_doc) if no_go_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
                          rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data),
                          rho0_data_rule=rule if rho0_data is not None else "climb", pull=pull,
-                         control_step=step)
+                         control_step=step, no_go=no_go)

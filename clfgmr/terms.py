@@ -1,8 +1,9 @@
 """The guidance terms in physical units, and the internal-units settings of the closed loop.
 
 :class:`SpeedEnvelope` (speed limits per group of components), :class:`DisturbanceMargin`
-(robustness to a current), :class:`CorridorPull` (back to the demonstrated corridor) and
-:class:`ControlStep` (the fixed step the law will be run at) are what
+(robustness to a current), :class:`CorridorPull` (back to the demonstrated corridor),
+:class:`ControlStep` (the fixed step the law will be run at) and :class:`NoGoModulation` (no-go
+zones the field keeps out of) are what
 a model stores and a user gives; :func:`loop_settings` turns them, with Sontag's gains and the
 decay rate, into the :class:`clfgmr.field.LoopSettings` that both the fit and the fitted model
 build their field from (so the fitted field is the model's). :mod:`clfgmr.model` re-exports them.
@@ -17,9 +18,9 @@ from typing import Any
 
 from ._checks import Interval, index_groups, indices, is_integer, validate
 from .demos import Scaling
-from .field import LoopSettings, Margin, Pull, StepGuard, envelope_for
+from .field import LoopSettings, Margin, Modulation, Pull, StepGuard, envelope_for
 
-__all__ = ["SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "loop_settings"]
+__all__ = ["SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "NoGoModulation", "loop_settings"]
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,123 @@ class CorridorPull:
                    float(doc["time"]), float(doc["radius"]))
 
 
+Ring = tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True)
+class NoGoModulation:
+    """No-go zones the guidance keeps out of, on the plane of two ``components`` (east, north),
+    physical units (metres, seconds). ``polygons`` are the zones as ``(outline, holes)`` rings of
+    ``(east, north)`` vertices; with the barrier ``h`` of :func:`clfgmr.field.barrier` over their
+    edges (``clearance``, the berth's ``berth_radius`` and ``ramp``, the soft minimum's length
+    ``sigma``), ``n = grad h / |grad h|`` and, on the plane part ``f_p`` of the guidance,
+    ``f_n = f_p . n``, ``f_t = f_p - f_n n``::
+
+        w = clip(1 - h / influence, 0, 1),     f_n' = f_n - w min(f_n, 0),
+        M f_p = f_n' n + g f_t,   g = sqrt((|f_t|^2 + e^2 + beta (f_n^2 - f_n'^2)) / (|f_t|^2 + e^2)),
+
+    ``e^2 = 1e-4 |f_p|^2`` and ``beta`` a smooth step from 0 within ``boost_radius`` of the target
+    to 1 beyond twice it. So: away from the zones (``h >= influence``) and wherever ``f`` points
+    away from them, ``M f = f``; towards them the normal speed falls linearly to 0 at ``h = 0``
+    (so ``dh/dt >= 0`` there: the continuous flow cannot cross ``h = 0``), and away from the berth
+    the speed taken from the normal is given to the tangent (``|M f_p| <= |f_p|`` always, so a
+    speed envelope still holds); near the berth the approach is only slowed, not turned. Other
+    components (a heading) are not changed. ``source`` and ``sha256`` name the zones' file.
+    """
+
+    components: tuple[int, ...]
+    polygons: tuple[tuple[Ring, tuple[Ring, ...]], ...]
+    clearance: float
+    berth_radius: float
+    ramp: float
+    sigma: float
+    influence: float
+    boost_radius: float
+    source: str = ""
+    sha256: str = ""
+    reference_points: tuple[tuple[float, float], ...] = ()
+    reference_courses: tuple[tuple[float, float], ...] = ()
+    reference_length: float = 1.0
+    margin: float = 0.0
+
+    def __post_init__(self) -> None:
+        comps = indices("no-go components", self.components)
+        validate("no-go margin", self.margin, Interval(float, 0, None))
+        object.__setattr__(self, "margin", float(self.margin))
+        ref_p = _pairs("no-go reference points", self.reference_points)
+        ref_c = _pairs("no-go reference courses", self.reference_courses)
+        if len(ref_p) != len(ref_c):
+            raise ValueError(f"{len(ref_p)} reference points but {len(ref_c)} courses")
+        validate("no-go reference length", self.reference_length, Interval(float, 0, None, closed="neither"))
+        object.__setattr__(self, "reference_points", ref_p)
+        object.__setattr__(self, "reference_courses", ref_c)
+        object.__setattr__(self, "reference_length", float(self.reference_length))
+        if len(comps) != 2:
+            raise ValueError(f"no-go zones need a plane of two components, got {self.components!r}")
+        polys = []
+        for k, poly in enumerate(self.polygons):
+            try:
+                outline, holes = poly
+            except (TypeError, ValueError):
+                raise ValueError(f"no-go polygon {k} must be (outline, holes)") from None
+            rings = [_pairs(f"no-go polygon {k} ring {r}", ring) for r, ring in enumerate([outline, *holes])]
+            for r, ring in enumerate(rings):
+                if len(set(ring)) < 3:
+                    raise ValueError(f"no-go polygon {k} ring {r} needs three or more distinct vertices")
+            polys.append((rings[0], tuple(rings[1:])))
+        if not polys:
+            raise ValueError("no-go zones need at least one polygon")
+        validate("no-go clearance", self.clearance, Interval(float, 0, None))
+        validate("no-go berth radius", self.berth_radius, Interval(float, 0, None))
+        for name in ("ramp", "sigma", "influence", "boost_radius"):
+            validate(f"no-go {name}", getattr(self, name), Interval(float, 0, None, closed="neither"))
+        if self.berth_radius > 0 and self.ramp > self.berth_radius:
+            raise ValueError(f"no-go ramp {self.ramp!r} must not exceed the berth radius {self.berth_radius!r}")
+        object.__setattr__(self, "components", comps)
+        object.__setattr__(self, "polygons", tuple(polys))
+        for name in ("clearance", "berth_radius", "ramp", "sigma", "influence", "boost_radius"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @property
+    def segments(self) -> tuple[tuple[float, float, float, float], ...]:
+        """The zones' boundary edges ``(a_e, a_n, b_e, b_n)`` (each ring closed, zero-length edges left out)."""
+        out = []
+        for outline, holes in self.polygons:
+            for ring in (outline, *holes):
+                closed = ring if ring[0] == ring[-1] else (*ring, ring[0])
+                out += [(a[0], a[1], b[0], b[1]) for a, b in zip(closed[:-1], closed[1:]) if a != b]
+        return tuple(out)
+
+    def summary(self) -> dict[str, Any]:
+        """The C manifest's and the certificate's form: everything but the vertices."""
+        return {"components": list(self.components), "polygons": len(self.polygons), "segments": len(self.segments),
+                "clearance": self.clearance, "berth_radius": self.berth_radius, "ramp": self.ramp, "sigma": self.sigma,
+                "influence": self.influence, "boost_radius": self.boost_radius, "source": self.source,
+                "sha256": self.sha256, "reference_pieces": len(self.reference_points),
+                "reference_length": self.reference_length, "margin": self.margin}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The model-file form."""
+        doc = self.summary()
+        del doc["segments"], doc["reference_pieces"]
+        doc["reference_points"] = [list(p) for p in self.reference_points]
+        doc["reference_courses"] = [list(c) for c in self.reference_courses]
+        doc["polygons"] = [{"outline": [list(p) for p in outline], "holes": [[list(p) for p in h] for h in holes]}
+                           for outline, holes in self.polygons]
+        return doc
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> NoGoModulation:
+        polys = tuple((tuple(tuple(p) for p in poly["outline"]), tuple(tuple(tuple(p) for p in h) for h in poly["holes"]))
+                      for poly in doc["polygons"])
+        return cls(tuple(doc["components"]), polys, float(doc["clearance"]), float(doc["berth_radius"]),
+                   float(doc["ramp"]), float(doc["sigma"]), float(doc["influence"]), float(doc["boost_radius"]),
+                   str(doc.get("source", "")), str(doc.get("sha256", "")),
+                   tuple(tuple(p) for p in doc.get("reference_points", ())),
+                   tuple(tuple(c) for c in doc.get("reference_courses", ())), float(doc.get("reference_length", 1.0)),
+                   float(doc.get("margin", 0.0)))
+
+
 def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
     """Finite (x, y) pairs, or a ValueError naming the first bad row."""
     out = []
@@ -197,7 +315,8 @@ def _pairs(name: str, rows: Any) -> tuple[tuple[float, float], ...]:
 def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope | None,
                   scaling: Scaling, margin: DisturbanceMargin | None = None,
                   rho0_data: float | None = None, pull: CorridorPull | None = None, *,
-                  rho0_data_rule: str = "climb", step: ControlStep | None = None) -> LoopSettings:
+                  rho0_data_rule: str = "climb", step: ControlStep | None = None,
+                  no_go: NoGoModulation | None = None) -> LoopSettings:
     """The internal-units :class:`LoopSettings` of physical settings (the fit and the model
     share this, so the fitted field is the model's). ``rho0_data_rule`` and ``step`` are
     keyword-only: given by position they were once mistaken for each other, and the fit's field
@@ -219,4 +338,13 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
                              (float(scaling.position_scale[i]), float(scaling.position_scale[j])),
                              (float(vs[i]), float(vs[j])))
     guard = None if step is None else StepGuard(step.period * scaling.time_scale, step.gain)
-    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data, internal_pull, rho0_data_rule, guard)
+    modulation = None
+    if no_go is not None:
+        i, j = no_go.components
+        modulation = Modulation((i, j), no_go.segments, no_go.clearance, no_go.berth_radius, no_go.ramp, no_go.sigma,
+                                no_go.influence, no_go.boost_radius,
+                                (float(scaling.position_scale[i]), float(scaling.position_scale[j])),
+                                (float(scaling.velocity_scale[i]), float(scaling.velocity_scale[j])),
+                                no_go.reference_points, no_go.reference_courses, no_go.reference_length, no_go.margin)
+    return LoopSettings(rho0, decay, internal, internal_margin, rho0_data, internal_pull, rho0_data_rule, guard,
+                        modulation)

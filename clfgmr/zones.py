@@ -4,14 +4,16 @@ out of, with a clearance; which paths enter them, and how often rollouts from ra
 A :class:`NoGoZones` holds the zones in the model's local metric frame (metres from the target,
 east/north), as read from a lat/lon file by :func:`clfgmr.vessel.read_no_go`. The *keep-out
 region* is the zones inflated by the clearance, except near the berth: the berth may lie at a
-quay, next to land, closer to it than the clearance. Then within ``r_b = d_0 + c`` of the target
-(``d_0`` the target's distance to the zones, ``c`` the clearance) only the zones themselves count:
+quay, next to land, within about the clearance of it. Then within ``r_b = d_0 + c`` of the
+target (``d_0`` the target's distance to the zones, ``c`` the clearance) only the zones
+themselves count:
 
-    K = Z  ∪  ((Z ⊕ B_c) \\ B(0, r_b)),   r_b = d_0 + c if d_0 < c, else 0
+    K = Z  ∪  ((Z ⊕ B_c) \\ B(0, r_b)),   r_b = d_0 + c if d_0 < 2 c, else 0
 
 (``Z`` the zones, ``⊕ B_c`` the buffer by ``c``). The target is then ``d_0`` from ``K`` when
-``d_0 < c`` (a boat that arrives alongside the quay does not enter it), and ``d_0 - c`` from it
-otherwise: a berth farther than ``c`` from every zone needs no exemption, and gets none. Geometry is shapely's
+``d_0 < 2 c`` (a boat that arrives alongside the quay does not enter it), and ``d_0 - c >= c``
+from it otherwise: a berth farther than ``2 c`` from every zone needs no exemption, and gets
+none. Geometry is shapely's
 (GEOS): buffering, containment, and the exact test of whether a segment of a path meets ``K``
 (``intersects``, boundary included).
 
@@ -35,11 +37,17 @@ from ._typing import FloatArray
 from .demos import Demonstrations
 from .metrics import MAX_STARTS, settled_level
 from .model import GuidanceModel
+from .terms import CorridorPull, NoGoModulation
 
 if TYPE_CHECKING:
     from shapely.geometry import MultiPolygon
 
-__all__ = ["NoGoZones", "Crossing", "CrossingReport", "first_crossing", "crossings_from_random_starts"]
+__all__ = ["NoGoZones", "Crossing", "CrossingReport", "first_crossing", "crossings_from_random_starts",
+           "DEFAULT_INFLUENCE_M"]
+
+#: How far from the barrier the field starts to turn away from the zones (m): 5 s at the bundled
+#: log's median speed of ~2 m/s (measured on both port scenes: docs/benchmarks.md, "No-go zones").
+DEFAULT_INFLUENCE_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -78,9 +86,9 @@ class NoGoZones:
     @property
     def berth_radius(self) -> float:
         """``r_b``: within it of the target the clearance does not apply (``d_0 + c`` when the
-        berth is closer than ``c`` to a zone, else 0)."""
+        berth is closer than ``2 c`` to a zone, else 0)."""
         d0 = self.target_distance()
-        return d0 + self.clearance if d0 < self.clearance else 0.0
+        return d0 + self.clearance if d0 < 2 * self.clearance else 0.0
 
     @property
     def keep_out(self) -> Any:
@@ -119,6 +127,49 @@ class NoGoZones:
         region = self.keep_out
         shapely.prepare(region)
         return np.asarray(shapely.intersects_xy(region, pts[:, 0], pts[:, 1]), dtype=bool)
+
+    def modulation(self, components: tuple[int, int] = (0, 1), *, influence: float = DEFAULT_INFLUENCE_M,
+                   sigma: float | None = None, boost_radius: float | None = None,
+                   corridor: CorridorPull | None = None) -> NoGoModulation:
+        """The field term that keeps a model out of these zones (:class:`clfgmr.terms.NoGoModulation`):
+        the barrier of the zones' edges with this clearance and berth exemption (ramped over the
+        clearance, from ``d_0`` to ``r_b``), acting within ``influence`` metres of it. ``sigma``,
+        the soft minimum's length, defaults to ``min(0.25, d_0 / (4 ln(m + 1)))`` m (``m``
+        edges: the barrier at the target is then positive by at least ``3/4`` of ``d_0`` or of
+        ``c``); ``boost_radius`` (no turning along a zone within it of the berth) to ``d_0 + c``.
+        The barrier keeps ``max(sigma, c / 20)`` more room (the chord of a fixed step along a
+        corner of radius ``c`` cuts in by ``s^2 / (8 c)``: up to steps of ``0.63 c``)."""
+        polys = tuple((tuple((float(a), float(b)) for a, b in np.asarray(ext)),
+                       tuple(tuple((float(a), float(b)) for a, b in np.asarray(h)) for h in holes))
+                      for ext, holes in self.polygons)
+        n_edges = sum(len(ext) + sum(len(h) for h in holes) for ext, holes in self.polygons)
+        d0 = self.target_distance()
+        if not d0 > 0:
+            raise ValueError("the target lies on a zone: no-go zones must leave the berth outside them")
+        log_m = math.log(n_edges + 1.0)
+        s = min(0.25, d0 / (4 * log_m)) if sigma is None else float(sigma)
+        if self.clearance > 0:
+            s = min(s, self.clearance / (4 * log_m)) if sigma is None else s
+        rb = self.berth_radius
+        points: tuple[tuple[float, float], ...] = ()
+        courses: tuple[tuple[float, float], ...] = ()
+        length = 1.0
+        if corridor is not None:  # the course at each piece: its normal turned -90 degrees
+            points = corridor.points
+            courses = tuple((float(n[1]), float(-n[0])) for n in corridor.normals)
+            length = corridor.length
+        return NoGoModulation(components, polys, self.clearance, rb, self.clearance if rb > 0 else 1.0, s,
+                              float(influence), d0 + self.clearance if boost_radius is None else float(boost_radius),
+                              self.source, self.sha256, points, courses, length, max(s, 0.05 * self.clearance))
+
+    @classmethod
+    def of_model(cls, model: GuidanceModel) -> NoGoZones | None:
+        """The zones a model keeps out of (its :class:`clfgmr.terms.NoGoModulation`), or None."""
+        term = model.no_go
+        if term is None:
+            return None
+        return cls(tuple((np.asarray(outline, dtype=float), tuple(np.asarray(h, dtype=float) for h in holes))
+                         for outline, holes in term.polygons), term.clearance, source=term.source, sha256=term.sha256)
 
     def bounds(self) -> tuple[float, float, float, float]:
         """(min east, min north, max east, max north) of the zones (m)."""

@@ -15,6 +15,7 @@ import pytest
 
 from clfgmr import ControlStep, CorridorPull, OutputExistsError, SpeedEnvelope, model_hash
 from clfgmr.codegen import ERROR_CODES, STRICT_CFLAGS, ExportError, compile_c, export_c, find_c_compiler
+from clfgmr.zones import NoGoZones
 from problems.toy import planted_model, random_model
 
 pytestmark = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler (cc/gcc/clang) on this machine")
@@ -58,21 +59,29 @@ def _build(model, tmp_path, prefix="clfgmr_model"):
     return result, Library(lib, prefix, model.n_dims)
 
 
-@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d", "random-3d-envelope-rate-gain"])
+@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d", "random-3d-envelope-rate-gain", "random-3d-no-go"])
 def model(request, planted_fit):
     if request.param == "planted-2d":
         return planted_model()
     if request.param == "random-3d-K12":
         return random_model(3, 12, 1, seed=3)
-    if request.param == "random-3d-envelope-rate-gain":  # every optional term of the field, rho0_data and the step too
+    if request.param.startswith("random-3d-"):  # every optional term of the field, rho0_data and the step too
         base = random_model(3, 6, 1, seed=4)
         scale = base.scaling.position_scale
         pull = CorridorPull((0, 1), tuple((float(a * scale[0]), float(b * scale[1])) for a, b in
                                           ((-0.8, 0.1), (-0.4, 0.3), (0.2, -0.5), (0.6, 0.4))),
                             ((0.6, 0.8), (0.0, 1.0), (-0.8, 0.6), (1.0, 0.0)), (1.5, 2.0, 0.7, 1.1),
                             length=float(0.3 * scale[0]), time=0.8, radius=float(0.05 * scale[0]))
-        return dataclasses.replace(base, decay_rate=0.05, rho0_data=0.02, pull=pull,
-                                   envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)), control_step=ControlStep(0.1))
+        model = dataclasses.replace(base, decay_rate=0.05, rho0_data=0.02, pull=pull,
+                                    envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)), control_step=ControlStep(0.1))
+        if request.param == "random-3d-envelope-rate-gain":
+            return model
+        # and no-go zones (a square with a hole, a triangle) turning the field along their walls
+        sq = np.array([[0.3, 0.3], [0.9, 0.3], [0.9, 0.9], [0.3, 0.9]]) * scale[:2]
+        hole = np.array([[0.5, 0.5], [0.5, 0.7], [0.7, 0.7], [0.7, 0.5]]) * scale[:2]
+        tri = np.array([[-0.9, -0.2], [-0.5, -0.6], [-0.4, -0.1]]) * scale[:2]
+        zones = NoGoZones(((sq, (hole,)), (tri, ())), float(0.02 * scale[0]))
+        return dataclasses.replace(model, no_go=zones.modulation(influence=float(0.1 * scale[0]), corridor=pull))
     return planted_fit[1]
 
 

@@ -4,6 +4,7 @@ the random-start crossing count against a path-by-path recount."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -211,3 +212,113 @@ def test_random_start_crossings_match_a_path_by_path_recount():
     assert 0 < report.fraction_entering < 1  # the wall stands across part of the flow, not all of it
     arrived = [not c and np.linalg.norm(p[-1, :2]) <= tol for c, p in zip(recount, paths)]
     assert report.fraction_arriving == pytest.approx(np.mean(arrived))
+
+
+# -- the field keeps out of the zones ------------------------------------------------------------
+
+def _barrier_fn(term):
+    import casadi as ca
+
+    from clfgmr.field import barrier
+
+    pe, pn = ca.SX.sym("e"), ca.SX.sym("n")
+    return ca.Function("h", [pe, pn], list(barrier(pe, pn, term.segments, term.clearance, term.berth_radius, term.ramp,
+                                                     term.sigma, term.margin)))
+
+
+def test_barrier_is_a_soft_distance_below_the_exact_one():
+    """``h = softmin_i d_i - c`` against the closed-form distance to a rectangle: at most the
+    exact ``d - c`` and at least ``d - c - sigma ln 4`` (four edges), with a unit gradient away
+    from the zone outside its corners' reach."""
+    zones = NoGoZones(((SQUARE + 1000.0, ()),), 5.0)
+    term = zones.modulation(sigma=0.5)
+    h_fn = _barrier_fn(term)
+    pts = np.random.default_rng(0).uniform(1000.0, 1300.0, (500, 2))
+    d = _rect_distance(pts, (1100.0, 1100.0), (1200.0, 1200.0))
+    pts, d = pts[d > 1.0], d[d > 1.0]
+    h = np.array([float(h_fn(p[0], p[1])[0]) for p in pts])
+    m = term.margin
+    assert m == pytest.approx(0.5)  # max(sigma, c / 20)
+    assert np.all(h <= d - 5.0 - m + 1e-9) and np.all(h >= d - 5.0 - m - 0.5 * np.log(4) - 1e-9)
+    # straight out of the middle of an edge: the gradient is the edge's outward normal
+    _, he, hn = (float(v) for v in h_fn(1150.0, 1230.0))
+    assert (he, hn) == pytest.approx((0.0, 1.0), abs=1e-9)
+
+
+def _planted_with_wall(**kwargs):
+    from problems import toy
+
+    model = toy.planted_model()
+    demos = toy.planted_demos(model)
+    wall = np.array([[-0.66, 0.05], [-0.55, 0.05], [-0.55, 0.6], [-0.66, 0.6], [-0.66, 0.05]])
+    zones = NoGoZones(((wall, ()),), 0.08)
+    return model, demos, zones, dataclasses.replace(model, no_go=zones.modulation(influence=0.2, **kwargs))
+
+
+def test_modulation_never_speeds_up_leaves_the_field_alone_away_from_the_zones_and_meets_the_barrier_bound():
+    model, _, zones, mz = _planted_with_wall()
+    term = mz.no_go
+    h_fn = _barrier_fn(term)
+    pts = np.random.default_rng(1).uniform([-1.2, -0.3], [0.2, 1.0], (3000, 2))
+    f, fm = model.velocity(pts), mz.velocity(pts)
+    assert np.all(np.linalg.norm(fm, axis=1) <= np.linalg.norm(f, axis=1) * (1 + 1e-12))
+    hs = np.array([[float(v) for v in h_fn(p[0], p[1])] for p in pts])
+    h, grad = hs[:, 0], hs[:, 1:]
+    far = h >= term.influence
+    assert far.sum() > 1000 and np.array_equal(fm[far], f[far])  # exactly: the term is not evaluated there
+    band = (h >= 0) & (h < term.influence)
+    assert band.sum() > 50
+    normal_speed = np.sum(grad * fm, axis=1)
+    bound = -(h / term.influence) * np.linalg.norm(f, axis=1) * np.linalg.norm(grad, axis=1)
+    assert np.all(normal_speed[band] >= bound[band] - 1e-12)
+    # where the field points away from the wall it is not changed
+    away = band & (np.sum(grad * f, axis=1) > 0)
+    assert away.any() and np.array_equal(fm[away], f[away])
+    assert np.array_equal(mz.velocity(np.zeros(2)), model.velocity(np.zeros(2)))  # the target is far from the wall
+
+
+@pytest.mark.parametrize("method", ["rk4", "euler"])
+def test_rollouts_of_the_modulated_field_keep_out_of_the_zones(method):
+    """Random starts outside the keep-out region: the planted field runs a fifth of them into a
+    wall across its flow; with the zones in the field none meets it (exact segment test), at the
+    demos' period and twice it."""
+    model, demos, zones, mz = _planted_with_wall()
+    dt = demos.shortest_period()
+    before = crossings_from_random_starts(model, demos, zones, n_starts=200, dt=dt, method=method, tolerance=0.01)
+    assert before.fraction_entering > 0.05
+    for step in (dt, 2 * dt):
+        after = crossings_from_random_starts(mz, demos, zones, n_starts=200, dt=step, method=method, tolerance=0.01)
+        assert after.fraction_entering == 0.0, (step, after.entries[:3])
+        assert after.fraction_arriving >= 0.95
+
+
+def test_no_go_term_round_trips_through_the_model_file(tmp_path):
+    from clfgmr import load_model, save_model
+    from clfgmr.modelfile import model_document
+
+    _, _, zones, mz = _planted_with_wall()
+    path = save_model(mz, tmp_path / "m.json")
+    assert model_document(mz)["schema_version"] == 5
+    back = load_model(path)
+    assert back.no_go == mz.no_go
+    x = np.random.default_rng(2).uniform(-1, 1, (50, 2))
+    np.testing.assert_array_equal(back.velocity(x), mz.velocity(x))
+    got = NoGoZones.of_model(back)
+    assert got is not None and got.clearance == zones.clearance and got.zones.equals(zones.zones)
+    doc = json.loads(path.read_text())
+    doc["schema_version"] = 4
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    with pytest.raises(Exception, match="version 4 file cannot hold no_go|sha256|hash"):
+        load_model(tmp_path / "old.json")
+
+
+def test_certificate_checks_the_modulation():
+    from clfgmr.certify import certify
+
+    _, _, _, mz = _planted_with_wall()
+    cert = certify(mz, n_points=5000)
+    names = {c.name: c for c in cert.checks}
+    assert cert.passed, [c for c in cert.checks if not c.passed]
+    assert names["no_go_barrier"].passed and "states within h_i" in names["no_go_barrier"].note
+    assert "before the no-go modulation" in names["decrease"].formula
+    assert cert.facts["no_go"]["segments"] == 4

@@ -21,7 +21,7 @@ from ..zones import NoGoZones
 
 __all__ = ["EXIT_OK", "EXIT_INPUT", "EXIT_SOLVER", "Parser", "parents", "numbers", "interval", "log_columns",
            "optional", "exit_code", "error_message", "load", "key_from", "KEY_ENV",
-           "unit_slug", "rounded", "dumps", "scheduler_of", "require_dask", "SCHEDULER_ENV", "zones_of"]
+           "unit_slug", "rounded", "dumps", "scheduler_of", "require_dask", "SCHEDULER_ENV", "zones_of", "no_go_clearance"]
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER = 0, 2, 3
 
@@ -181,24 +181,31 @@ def _no_go_parser() -> argparse.ArgumentParser:
     return p
 
 
+def no_go_clearance(args: argparse.Namespace) -> float | None:
+    """The clearance ``--clearance`` or ``--beam`` give (None: the default)."""
+    if args.clearance is not None and args.beam is not None:
+        raise UsageError("give --clearance or --beam, not both")
+    try:
+        return args.clearance if args.clearance is not None else (
+            default_clearance(args.beam) if args.beam is not None else None)
+    except ValueError as e:
+        raise UsageError(f"--beam: {e}") from e
+
+
 def zones_of(args: argparse.Namespace, model: GuidanceModel, demos: Demonstrations | None = None) -> tuple[NoGoZones | None, list[str]]:
-    """The zones of ``--no-go`` in the model's frame (None without it) and the warnings of
-    checking them against ``demos`` (a zone containing the berth is an error; demonstrations
-    that enter a zone or its clearance are warnings: these may be rollouts)."""
+    """The zones of ``--no-go`` in the model's frame, else the ones the model keeps out of (None
+    if neither), and the warnings of checking them against ``demos`` (a zone containing the
+    berth is an error; demonstrations that enter a zone or its clearance are warnings: these may
+    be rollouts)."""
     path = getattr(args, "no_go", None)
     if path is None:
         if getattr(args, "clearance", None) is not None or getattr(args, "beam", None) is not None:
             raise UsageError("--clearance and --beam need --no-go FILE")
-        return None, []
-    if args.clearance is not None and args.beam is not None:
-        raise UsageError("give --clearance or --beam, not both")
+        zones = NoGoZones.of_model(model)
+        return zones, []
     if model.state.plane is None:
         raise UsageError(f"--no-go needs a model with an east/north plane; a {model.state.kind!r} state has none")
-    try:
-        clearance = args.clearance if args.clearance is not None else (
-            default_clearance(args.beam) if args.beam is not None else None)
-    except ValueError as e:
-        raise UsageError(f"--beam: {e}") from e
+    clearance = no_go_clearance(args)
     frame = local_frame(model)
     zones = read_no_go(path, frame, clearance=clearance)
     warnings: list[str] = []

@@ -19,9 +19,10 @@ from ..fit import GMM_SEEDINGS, SOLVERS, FitOptions
 from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
-from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, fit_options_for, missed_arrivals, read_log
+from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, check_zones, fit_options_for, missed_arrivals, read_log
 from ..vessel.defaults import GUIDANCE_DEFAULTS, OFF
-from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, numbers, optional, parents, require_dask, scheduler_of
+from ..zones import NoGoZones
+from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, no_go_clearance, numbers, optional, parents, require_dask, scheduler_of
 from ._progress import Reporter, dashboard_message
 
 __all__ = ["add", "run", "fit_and_save", "summary", "print_summary", "add_common_arguments", "fit_options_of", "prep_options_of",
@@ -35,7 +36,7 @@ AUTO_GAUSSIANS = (3, 5, 8, 12)
 def add(sub: Any) -> None:
     fit_defaults = FitOptions()
     p = sub.add_parser("fit", help="fit a model to recorded demonstrations (CSV)",
-                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"]])
+                       parents=[parents["force"], parents["quiet"], parents["json"], parents["columns"], parents["no_go"]])
     p.add_argument("demos", nargs="+", help="CSV log file(s): demo,t,lat,lon[,heading_deg] or x,y instead of lat,lon")
     p.add_argument("-o", "--output", default=None, help="model file to write (default: LOG.model.json beside the first log)")
     p.add_argument("--key-file", metavar="FILE", default=None,
@@ -239,6 +240,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "corridor_time_s": options.corridor_time if options.corridor_offset is not None else None,
         "corridor_pull_s": model.pull.time if model.pull is not None else None,
         "corridor_pull_pieces": len(model.pull.points) if model.pull is not None else None,
+        "no_go": model.no_go.summary() if model.no_go is not None else None,
         "p0_floor": options.p0_floor,
         "corridor_heading_deg": (math.degrees(options.corridor_heading)
                                  if options.corridor_heading is not None and options.corridor_offset is not None else None),
@@ -289,7 +291,9 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               if s["corridor_offset_m"] else "",
               f"a pull back to the demos' course within {s['corridor_pull_s']:g} s ({s['corridor_pull_pieces']} pieces)"
               if s.get("corridor_pull_s") else "",
-              f"P0 eigenvalues at least {s['p0_floor']:g}" if s.get("p0_floor") else ""]
+              f"P0 eigenvalues at least {s['p0_floor']:g}" if s.get("p0_floor") else "",
+              f"keeps out of the no-go zones of {Path(s['no_go']['source']).name} ({s['no_go']['segments']} edges, "
+              f"clearance {s['no_go']['clearance']:g} m)" if s.get("no_go") else ""]
     if any(extras):
         out.write("guidance: " + ", ".join(e for e in extras if e) + "\n")
     if s["corridor_offset_m"]:
@@ -342,12 +346,15 @@ def _score_text(v: float | None) -> str:
 def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, output: Path, force: bool,
                  err: TextIO, show_progress: bool, quiet: bool,
                  strict: bool = False, key: bytes | None = None,
-                 auto: AutoGaussians | None = None) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
+                 auto: AutoGaussians | None = None,
+                 no_go: tuple[str, float | None] | None = None) -> tuple[GuidanceModel, PreparedLog, dict[str, Any]]:
     """Fit ``log`` (or, with ``auto``, choose K by validation), check rollouts from the demo
     starts, save the model; returns (model, prepared log, summary). Warnings (e.g. large
     end-point corrections, rollouts that miss the berth) go into the summary and, unless
     ``quiet``, to ``err``: they do not stop the fit, except that with ``strict`` a missed berth
-    raises :class:`FitError` before anything is written."""
+    raises :class:`FitError` before anything is written. ``no_go`` (a zones file and the
+    clearance, None for the default) puts no-go zones into the model: they are checked against
+    the demonstrations first (a demonstration that crosses one is an error)."""
     t0 = time.perf_counter()
     chosen: dict[str, Any] | None = None
     with warnings.catch_warnings(record=True) as caught:
@@ -357,6 +364,9 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
         else:
             with Reporter(err, show_progress).fit() as progress:
                 model, prep = vessel.fit_log(log, prep_opts, fit_opts, progress)
+    if no_go is not None:
+        zones = _checked_zones(no_go, prep, model)
+        model = dataclasses.replace(model, no_go=zones.modulation(_plane(model), corridor=model.pull))
     cert = certify(model, n_points=FIT_POINTS)  # the cheap part of `clfgmr check`, kept in the model
     model = dataclasses.replace(model, metadata={**dict(model.metadata), "certificate": cert.record()})
     # distance to the target after 2x each demo's duration, from each demo's start
@@ -379,6 +389,26 @@ def fit_and_save(log: VesselLog, prep_opts: PrepOptions, fit_opts: FitOptions, o
     return model, prep, result
 
 
+def _plane(model: GuidanceModel) -> tuple[int, int]:
+    plane = model.state.plane
+    if plane is None:
+        raise UsageError(f"--no-go needs a state with an east/north plane; {model.state.kind!r} has none")
+    return plane
+
+
+def _checked_zones(no_go: tuple[str, float | None], prep: PreparedLog, model: GuidanceModel | None = None) -> NoGoZones:
+    """The zones of ``no_go`` in the prepared log's frame, refused if they contain the berth or
+    a demonstration crosses them (warnings for demonstrations within the clearance)."""
+    if prep.local_frame is None:
+        raise UsageError("--no-go needs a lat/lon log (the zones are in lat/lon)")
+    if prep.state.plane is None:
+        raise UsageError(f"--no-go needs a state with an east/north plane; {prep.state.kind!r} has none")
+    zones = vessel.read_no_go(no_go[0], prep.local_frame, clearance=no_go[1])
+    for w in check_zones(zones, prep.demos, prep.local_frame, prep.state.plane):
+        warnings.warn(w, stacklevel=2)
+    return zones
+
+
 def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if args.output is None:
         args.output = str(Path(args.demos[0]).with_suffix("")) + ".model.json"
@@ -393,9 +423,16 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         raise UsageError("--scheduler is for --gaussians auto (a single fit runs in this process)")
     if auto is not None:
         require_dask(auto.scheduler, "--gaussians auto")
+    no_go = None
+    if args.no_go is not None:  # checked before the fit: bad zones fail fast
+        no_go = (args.no_go, no_go_clearance(args))
+        with Reporter(err, not (args.quiet or args.json)).task("checking the no-go zones"):
+            _checked_zones(no_go, vessel.prepare_log(log, prep_opts))
+    elif args.clearance is not None or args.beam is not None:
+        raise UsageError("--clearance and --beam need --no-go FILE")
     _, _, result = fit_and_save(log, prep_opts, fit_opts, Path(args.output), args.force, err,
                                 show_progress=not (args.quiet or args.json), quiet=args.quiet, strict=args.strict,
-                                key=key, auto=auto)
+                                key=key, auto=auto, no_go=no_go)
     if args.json:
         out.write(dumps(result) + "\n")
     elif not args.quiet:
