@@ -392,3 +392,39 @@ def test_plot_draws_the_zones(small_model):
     land = next(p for p in patches if p.get_label() == "no-go zones")
     # the patch is the land: the berth's water is outside it, a point inland is inside
     assert not land.get_path().contains_point((0.0, 0.0)) and land.get_path().contains_point((0.0, -200.0))
+
+
+def test_fit_with_no_go_zones_keeps_the_model_out_of_them(small_log, tmp_path):
+    """fit --no-go stores the zones in the model: evaluate and simulate use them without the
+    flag, a run that heads into the land slides along it to the entrance, the C export holds
+    them; zones that a demonstration crosses are refused before the fit."""
+    harbour = example_path("harbour")
+    model_path = tmp_path / "z.json"
+    code, out, err = run_cli("fit", small_log, "-o", model_path, "--no-go", harbour, "--json")
+    assert code == 0, err
+    summary = strict_json(out)
+    assert summary["no_go"]["clearance"] == 6.75 and summary["no_go"]["segments"] > 4
+    assert summary["certificate"]["passed"] and "no_go_barrier" in summary["certificate"]["values"]
+    model = load_model(model_path)
+    assert model.no_go is not None and model.no_go.sha256 == summary["no_go"]["sha256"]
+    code, out, err = run_cli("simulate", model_path, "--start-local", "900,-100", "--duration", "1200", "--dt", "0.2",
+                             "-o", tmp_path / "t.csv", "--json")
+    assert code == 0, err
+    (run,) = strict_json(out)["runs"]
+    assert run["enters_no_go"] is None and run["final_distance_m"] < 5.0
+    code, out, err = run_cli("evaluate", model_path, small_log, "--json", "--starts", "40")
+    assert code == 0, err
+    rs = strict_json(out)["no_go"]["random_starts"]
+    assert rs["fraction_entering"] == 0.0 and rs["fraction_arriving"] == 1.0
+    code, out, err = run_cli("export-c", model_path, "-o", tmp_path / "c")
+    assert code == 0, err
+    assert strict_json((tmp_path / "c" / "manifest.json").read_text())["model_sha256"] == model_hash(model)
+    # a zone across the demonstrations' path is refused, naming where they cross it
+    lat, lon = 35.89298, -5.31089  # on run1's track, east of the entrance
+    d = 0.0003
+    ring = [[lon - d, lat - d], [lon + d, lat - d], [lon + d, lat + d], [lon - d, lat + d], [lon - d, lat - d]]
+    bad = tmp_path / "across.geojson"
+    bad.write_text('{"type": "Polygon", "coordinates": [' + str(ring) + "]}")
+    code, out, err = run_cli("fit", small_log, "-o", tmp_path / "never.json", "--no-go", bad)
+    assert code == 2 and "crosses a zone" in err and "across.geojson" in err
+    assert not (tmp_path / "never.json").exists()

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                   f"(within {conv['tolerance_m']:.1f} m; checked in {conv['wall_time_s']:.1f} s)\n")
         rs = summary["evaluation"]["no_go"]["random_starts"]
         out.write(f"harbour ({example_path('harbour').name}): {100 * rs['fraction_entering']:.0f} % of {rs['n_starts']} random "
-                  f"starts on the water enter the land or its {zones.clearance:g} m clearance (the field does not avoid "
-                  "no-go zones yet)\n")
+                  f"starts on the water enter the land or its {zones.clearance:g} m clearance (this model does not know "
+                  "the harbour: clfgmr fit --no-go puts it into the field)\n")
         out.write(f"wrote {files['model']}, {files['summary']}, {files['figure']} in {time.perf_counter() - t0:.1f} s\n")
     return EXIT_OK

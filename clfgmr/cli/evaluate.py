@@ -57,12 +57,13 @@ def _no_go_part(model: GuidanceModel, demos: Demonstrations, zones: NoGoZones, n
     for label, rep in zip(demos.labels, reproduce(model, demos)):
         hit = first_crossing(zones, rep[:, plane])
         demo_rows.append({"label": label, "enters": hit is not None})
-    part: dict[str, Any] = {"file": zones.source, "sha256": zones.sha256, "clearance_m": zones.clearance,
+    in_model = model.no_go is not None and model.no_go.sha256 == zones.sha256 and model.no_go.clearance == zones.clearance
+    part: dict[str, Any] = {"file": zones.source, "sha256": zones.sha256, "clearance_m": zones.clearance, "in_model": in_model,
                             "berth_radius_m": zones.berth_radius, "demo_starts": demo_rows, "random_starts": None}
     if n_starts:
         period = demos.shortest_period()
         with reporter.steps(f"no-go check ({n_starts} random starts)") as report:
-            c = crossings_from_random_starts(model, demos, zones, n_starts=n_starts, dt=2 * period, progress=report)
+            c = crossings_from_random_starts(model, demos, zones, n_starts=n_starts, dt=period, progress=report)
         entries = [{"east_m": e, "north_m": n} for e, n in c.entries[:5]]
         if frame is not None and entries:
             lat, lon = frame.to_geodetic(np.array(c.entries[:5]))
@@ -161,8 +162,9 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
         if rs:
             out.write(f"  random starts outside them: {100 * rs['fraction_entering']:.1f} % of {rs['n_starts']} enter them, "
                       f"{100 * rs['fraction_arriving']:.1f} % end within {rs['arrival_tolerance_m']:g} m of the berth "
-                      f"without entering (RK4 at {rs['dt_s']:g} s for {rs['horizon_s']:.0f} s; the field does not know the "
-                      "zones yet)\n")
+                      f"without entering (RK4 at {rs['dt_s']:g} s for {rs['horizon_s']:.0f} s; "
+                      + ("the model keeps out of these zones)\n" if z["in_model"] else
+                         "the model does not know these zones: fit it with --no-go)\n"))
     if report["fit"]:
         f = report["fit"]
         stop = "stopped by the stall rule" if f["stopped_by"] == "stall rule" else f"{f['stopped_by']}: {f['fit_status']}"
