@@ -71,6 +71,12 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
                      f"speed there, fading within {c.radius:.6g} of the target; added before Sontag's formula.")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
+    if model.no_go is not None:
+        z = model.no_go
+        lines.append(f"No-go zones: {len(z.polygons)} polygon(s), {len(z.segments)} edges (from {z.source or 'an unnamed file'}, "
+                     f"sha256 {z.sha256 or '-'}); the velocity keeps {z.clearance:.6g} m clear of them (less near the berth), "
+                     f"turning along them within {z.influence:.6g} m, never faster than without them; "
+                     f"dV/dt < 0 is not guaranteed there.")
     if model.control_step is not None:
         st = model.control_step
         lines.append(f"Control step: the decrease beats {st.gain:.6g} x the second-order growth of V over an explicit "

@@ -159,6 +159,7 @@ def export_c(
                       **({"margin": model.margin.to_dict()} if model.margin is not None else {}),
                       **({"corridor_pull": model.pull.summary()} if model.pull is not None else {}),
                       **({"control_step": model.control_step.to_dict()} if model.control_step is not None else {}),
+                      **({"no_go": model.no_go.summary()} if model.no_go is not None else {}),
                       **({"envelope": model.envelope.to_dict()} if model.envelope is not None else {})},
             "functions": {
                 f"{prefix}_{suffix}": {"output": name, "size": model.n_dims if size == "nx" else 1, "doc": doc}

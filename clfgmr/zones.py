@@ -29,6 +29,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -137,7 +138,8 @@ class NoGoZones:
         the soft minimum's length, defaults to ``min(0.25, d_0 / (4 ln(m + 1)))`` m (``m``
         edges: the barrier at the target is then positive by at least ``3/4`` of ``d_0`` or of
         ``c``); ``boost_radius`` (no turning along a zone within it of the berth) to ``d_0 + c``.
-        The barrier keeps ``max(sigma, c / 20)`` more room (the chord of a fixed step along a
+        The term names the zones' file by its name (not its folder: the model's identity does
+        not depend on where the file was) and sha256. The barrier keeps ``max(sigma, c / 20)`` more room (the chord of a fixed step along a
         corner of radius ``c`` cuts in by ``s^2 / (8 c)``: up to steps of ``0.63 c``)."""
         polys = tuple((tuple((float(a), float(b)) for a, b in np.asarray(ext)),
                        tuple(tuple((float(a), float(b)) for a, b in np.asarray(h)) for h in holes))
@@ -160,7 +162,7 @@ class NoGoZones:
             length = corridor.length
         return NoGoModulation(components, polys, self.clearance, rb, self.clearance if rb > 0 else 1.0, s,
                               float(influence), d0 + self.clearance if boost_radius is None else float(boost_radius),
-                              self.source, self.sha256, points, courses, length, max(s, 0.05 * self.clearance))
+                              PurePath(self.source).name, self.sha256, points, courses, length, max(s, 0.05 * self.clearance))
 
     @classmethod
     def of_model(cls, model: GuidanceModel) -> NoGoZones | None:

@@ -371,6 +371,8 @@ def test_no_go_zones_in_evaluate_simulate_and_plot(small_model, small_log, tmp_p
     assert fig.stat().st_size > 20_000
     code, out, err = run_cli("plot", path, "--clearance", "3", "-o", tmp_path / "x.png")
     assert code == 2 and "--no-go" in err
+    code, out, err = run_cli("export-c", path, "-o", tmp_path / "c", "--no-go", harbour)
+    assert code == 2 and "keeps out of no zones" in err and not (tmp_path / "c").exists()
     bad = tmp_path / "bad.geojson"
     bad.write_text('{"type": "Point", "coordinates": [-5.3, 35.9]}')
     code, out, err = run_cli("evaluate", path, small_log, "--no-go", bad)
@@ -416,8 +418,10 @@ def test_fit_with_no_go_zones_keeps_the_model_out_of_them(small_log, tmp_path):
     assert code == 0, err
     rs = strict_json(out)["no_go"]["random_starts"]
     assert rs["fraction_entering"] == 0.0 and rs["fraction_arriving"] == 1.0
-    code, out, err = run_cli("export-c", model_path, "-o", tmp_path / "c")
+    code, out, err = run_cli("export-c", model_path, "-o", tmp_path / "c", "--no-go", harbour)
     assert code == 0, err
+    code, out, err = run_cli("export-c", model_path, "-o", tmp_path / "c2", "--no-go", harbour, "--clearance", "3")
+    assert code == 2 and "not of" in err and "refit" in err
     assert strict_json((tmp_path / "c" / "manifest.json").read_text())["model_sha256"] == model_hash(model)
     # a zone across the demonstrations' path is refused, naming where they cross it
     lat, lon = 35.89298, -5.31089  # on run1's track, east of the entrance
