@@ -1,4 +1,5 @@
-"""Two symbolic primitives shared by the GMR field and the Lyapunov controller.
+"""Two symbolic primitives shared by the GMR field and the Lyapunov controller, and the options
+of the CasADi Functions that evaluate and export a model.
 
 Both are written with ``fabs`` instead of ``fmax`` on purpose: C compilers inline ``fabs`` (one
 bit mask) but must call ``fmax`` from libm (its NaN rules forbid the ``maxsd`` instruction), and
@@ -17,6 +18,12 @@ import casadi as ca
 #: would report every ``a + b``). Everything else in the package is checked strictly.
 Sym: TypeAlias = Any
 
+#: Options of every Function that evaluates or exports a model: common-subexpression elimination,
+#: so that a sub-expression built twice the same way (the corridor pull's and the no-go
+#: reference's piece weights, see :func:`clfgmr.field.piece_weights`) is computed once. It
+#: changes no value: the same operations on the same operands, each done once.
+FUNCTION_OPTIONS: dict[str, Any] = {"cse": True}
+
 
 def positive_part(y: Sym) -> Sym:
     """``max(y, 0)``, exactly (``y + |y|`` is ``2y`` or ``0`` with no rounding)."""
@@ -27,3 +34,8 @@ def maximum(a: Sym, b: Sym) -> Sym:
     """``max(a, b)`` to within one rounding (used where any value this close to the max serves,
     e.g. the shift of a log-sum-exp or a normalising scale)."""
     return 0.5 * (a + b + ca.fabs(a - b))
+
+
+def minimum(a: Sym, b: Sym) -> Sym:
+    """``min(a, b)`` to within one rounding (see :func:`maximum`)."""
+    return 0.5 * (a + b - ca.fabs(a - b))

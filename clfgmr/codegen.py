@@ -34,6 +34,7 @@ silenced (GCC/clang pragmas) around that one include, so the whole export builds
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -49,8 +50,10 @@ import casadi as ca
 
 from ._csource import ERROR_CODES, FUNCTIONS, header, main_c, makefile, source, state_layout
 from ._files import jsonable
+from ._sym import FUNCTION_OPTIONS
 from ._version import __version__
 from .errors import ExportError, OutputExistsError
+from .field import Modulation
 from .model import GuidanceModel
 from .modelfile import model_hash
 
@@ -82,7 +85,31 @@ class ExportResult:
 def _functions(model: GuidanceModel, prefix: str) -> list[ca.Function]:
     x = ca.SX.sym("x", model.n_dims)
     e = model.expressions(x)
-    return [ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name]) for suffix, name, _, _ in FUNCTIONS]
+    out = [ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name], dict(FUNCTION_OPTIONS))
+           for suffix, name, _, _ in FUNCTIONS]
+    modulation = model.loop_settings().modulation
+    if modulation is not None:  # the zones' modulation only where it can act (the same values: see _skip_far)
+        out[[name for _, name, _, _ in FUNCTIONS].index("v")] = _skip_far(model, prefix, modulation)
+    return out
+
+
+def _skip_far(model: GuidanceModel, prefix: str, modulation: Modulation) -> ca.Function:
+    """The guidance ``v`` of a model with no-go zones as a branch: farther than the
+    modulation's reach from every edge (:meth:`clfgmr.field.Modulation.untouched`, squared
+    distances only) the model without zones, else the whole model. The values are the
+    whole model's, bit for bit: where the test passes its modulation returns ``f`` itself
+    (``w = 0``), the same operations as the model without it. The generated C evaluates one
+    branch only (CasADi's short-circuiting ``if_else``)."""
+    d = model.n_dims
+    x = ca.SX.sym("x", d)
+    xi = x * ca.DM(1 / model.scaling.position_scale)
+    bare = dataclasses.replace(model, no_go=None)
+    clear = ca.Function(f"{prefix}_cg_clear", [x], [modulation.untouched(xi)], ["x"], ["clear"], dict(FUNCTION_OPTIONS))
+    near = ca.Function(f"{prefix}_cg_near", [x], [model.expressions(x)["v"]], ["x"], ["v"], dict(FUNCTION_OPTIONS))
+    far = ca.Function(f"{prefix}_cg_far", [x], [bare.expressions(x)["v"]], ["x"], ["v"], dict(FUNCTION_OPTIONS))
+    xm = ca.MX.sym("x", d)
+    v = ca.if_else(clear(xm), far(xm), near(xm), True)
+    return ca.Function(f"{prefix}_cg_velocity", [xm], [v], ["x"], ["v"])
 
 
 def _sha256(path: Path) -> str:

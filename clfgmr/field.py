@@ -30,12 +30,13 @@ The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import casadi as ca
 
-from ._sym import Sym, maximum, positive_part
+from ._sym import Sym, maximum, minimum, positive_part
 from ._typing import FloatArray
 from .clf import energy, energy_curvature, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field
@@ -195,14 +196,35 @@ class LoopSettings:
     modulation: Modulation | None = None
 
 
+def piece_weights(xe: Sym, xn: Sym, points: Sequence[tuple[float, float]], length: float) -> tuple[Sym, Sym]:
+    """Softmax numerators of pieces at plane ``points`` (metres) with reach ``length`` at plane
+    points ``(xe, xn)`` (rows (1, n)): ``e_j = exp(max(q_j - max_i q_i, EXP_FLOOR))`` with
+    ``q_j = -|x - p_j|^2 / (2 length^2)`` (the largest is 1), and ``max_i q_i``. The corridor
+    :class:`Pull` and the no-go :class:`Modulation`'s corridor reference build their weights
+    here, so that the same pieces give the very same expressions and a Function with
+    common-subexpression elimination (:data:`FUNCTION_OPTIONS`) computes them once."""
+    k = len(points)
+    q = ca.vertcat(*[-((xe - p[0]) ** 2 + (xn - p[1]) ** 2) / (2 * length**2) for p in points])
+    top = q[0, :]
+    for r in range(1, k):
+        top = maximum(top, q[r, :])
+    return ca.exp(maximum(q - ca.repmat(top, k, 1), EXP_FLOOR)), top
+
+
 def _sqrt0(a: Sym) -> Sym:
     """``sqrt(a)`` for ``a >= 0`` with a finite derivative at 0 (``a / sqrt(a + [a = 0])``)."""
     return a / ca.sqrt(a + (a == 0))
 
 
+def _clip01(t: Sym) -> Sym:
+    """``t`` clipped to [0, 1]: exactly 0 for ``t <= 0`` and 1 for ``t >= 1``, ``t`` to within one
+    rounding between (written with ``fabs``, see the module :mod:`clfgmr._sym`: no libm call)."""
+    return 1 - positive_part(1 - positive_part(t))
+
+
 def _smoothstep(t: Sym) -> tuple[Sym, Sym]:
     """``S(t) = 3t^2 - 2t^3`` on ``t`` clipped to [0, 1] (C^1), and ``S'(t)``."""
-    c = ca.fmin(ca.fmax(t, 0), 1)
+    c = _clip01(t)
     return c * c * (3 - 2 * c), 6 * c * (1 - c)
 
 
@@ -222,26 +244,26 @@ def barrier(pe: Sym, pn: Sym, segments: Sequence[tuple[float, float, float, floa
     keep-out region, by at least ``margin`` (room for the chords of a fixed-step integration round
     the region's rounded corners). ``h`` is smooth wherever every ``d_i > 0``, which holds on
     ``h = 0``."""
-    dist, ge, gn = [], [], []
+    # per segment one sqrt, one exp and one division (the C's cost is these: no libm min/max)
+    dist, off_e, off_n = [], [], []
     for ax, ay, bx, by in segments:
         ex, ey = bx - ax, by - ay
-        length2 = ex * ex + ey * ey
-        t = ca.fmin(ca.fmax(((pe - ax) * ex + (pn - ay) * ey) / length2, 0), 1)
+        t = _clip01(((pe - ax) * ex + (pn - ay) * ey) * (1.0 / (ex * ex + ey * ey)))
         de, dn = pe - (ax + t * ex), pn - (ay + t * ey)
-        d = ca.sqrt(de * de + dn * dn + 1e-18)
-        dist.append(d)
-        ge.append(de / d)
-        gn.append(dn / d)
+        dist.append(ca.sqrt(de * de + dn * dn + 1e-18))
+        off_e.append(de)
+        off_n.append(dn)
     dmat = ca.vertcat(*dist)
     low = dist[0]
     for d in dist[1:]:
-        low = ca.fmin(low, d)
+        low = minimum(low, d)
     k = len(dist)
-    weights = ca.exp(-(dmat - ca.repmat(low, k, 1)) / sigma)  # the nearest segment's is 1
+    weights = ca.exp((ca.repmat(low, k, 1) - dmat) * (1.0 / sigma))  # the nearest segment's is 1 (to rounding)
     total = ca.sum1(weights)
     soft = low - sigma * ca.log(total)
-    grad_e = ca.sum1(weights * ca.vertcat(*ge)) / total
-    grad_n = ca.sum1(weights * ca.vertcat(*gn)) / total
+    per_metre = weights / dmat  # grad d_i = (offset_i) / d_i
+    grad_e = ca.sum1(per_metre * ca.vertcat(*off_e)) / total
+    grad_n = ca.sum1(per_metre * ca.vertcat(*off_n)) / total
     if berth_radius > 0:
         r = ca.sqrt(pe * pe + pn * pn + 1e-18)
         s, ds = _smoothstep((r - (berth_radius - ramp)) / ramp)
@@ -279,21 +301,44 @@ class Modulation:
 
     def reference(self, pe: Sym, pn: Sym) -> tuple[Sym, Sym]:
         """``r(x) = sum_j w_j ((p_j - x) / length + c_j)``, ``w`` the softmax of ``-|x - p_j|^2 / (2
-        length^2)``: towards the demonstrated course and along it (rows (1, n))."""
-        k = len(self.reference_points)
-        q = ca.vertcat(*[-((pe - p[0]) ** 2 + (pn - p[1]) ** 2) / (2 * self.reference_length**2)
-                         for p in self.reference_points])
-        top = q[0, :]
-        for r in range(1, k):
-            top = maximum(top, q[r, :])
-        e = ca.exp(q - ca.repmat(top, k, 1))
+        length^2)``: towards the demonstrated course and along it (rows (1, n)). Computed as
+        ``sum_j w_j a_j - x / length`` with the constants ``a_j = p_j / length + c_j`` (the
+        weights sum to 1): two multiply-adds a piece."""
+        e, _ = piece_weights(pe, pn, self.reference_points, self.reference_length)
+        scale = 1.0 / self.reference_length
         re: Sym = 0
         rn: Sym = 0
         for r, (p, c) in enumerate(zip(self.reference_points, self.reference_courses)):
-            re = re + e[r, :] * ((p[0] - pe) / self.reference_length + c[0])
-            rn = rn + e[r, :] * ((p[1] - pn) / self.reference_length + c[1])
-        total = ca.sum1(e)
-        return re / total, rn / total
+            re = re + e[r, :] * (p[0] * scale + c[0])
+            rn = rn + e[r, :] * (p[1] * scale + c[1])
+        total: Sym = ca.sum1(e)
+        inv_total = 1 / total
+        return re * inv_total - pe * scale, rn * inv_total - pn * scale
+
+    def reach(self) -> float:
+        """A distance (metres) from the zones' edges beyond which :meth:`apply` returns ``f``
+        itself, exactly: there ``h >= min_i d_i - sigma ln(m) - clearance - margin >= influence``
+        (the soft minimum of ``m`` distances is at least their minimum less ``sigma ln m``, and
+        ``c_eff <= clearance``), so ``w = 0``. Padded by a millionth and a micrometre for the
+        roundings of ``h``."""
+        r = self.influence + self.clearance + self.margin + self.sigma * math.log(len(self.segments))
+        return r * (1 + 1e-6) + 1e-6
+
+    def untouched(self, x: Sym) -> Sym:
+        """1 at internal states ``x`` (d, n) farther than :meth:`reach` from every edge, where
+        :meth:`apply` is the identity exactly, else 0 (1, n): a test without a square root or an
+        exponential (squared distances against ``reach^2``), for code that skips the
+        modulation where it does nothing (:func:`clfgmr.codegen.export_c`)."""
+        i, j = self.components
+        pe, pn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
+        low: Sym = None
+        for ax, ay, bx, by in self.segments:
+            ex, ey = bx - ax, by - ay
+            t = _clip01(((pe - ax) * ex + (pn - ay) * ey) * (1.0 / (ex * ex + ey * ey)))
+            de, dn = pe - (ax + t * ex), pn - (ay + t * ey)
+            d2 = de * de + dn * dn
+            low = d2 if low is None else minimum(low, d2)
+        return low >= self.reach() ** 2
 
     def apply(self, x: Sym, f: Sym) -> Sym:
         """``M(x) f`` at internal states ``x`` for the internal guidance ``f`` (d, n): (d, n)."""
@@ -305,8 +350,8 @@ class Modulation:
         ne, nn = he / norm, hn / norm
         normal = fe * ne + fn_ * nn  # f . n, < 0 towards the zones
         te, tn = fe - normal * ne, fn_ - normal * nn
-        w = ca.fmin(ca.fmax(1 - h / self.influence, 0), 1)
-        inward = ca.fmin(normal, 0)
+        w = _clip01(1 - h * (1.0 / self.influence))
+        inward = -positive_part(-normal)  # min(f . n, 0), exactly
         damped = normal - w * inward  # (1 - w) f.n towards the zones, f.n away from them
         lost = normal * normal - damped * damped  # >= 0: the square of the normal speed taken away
         r = ca.sqrt(pe * pe + pn * pn + 1e-18)
@@ -355,11 +400,7 @@ class Pull:
         i, j = self.components
         xe, xn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
         k = len(self.points)
-        q = ca.vertcat(*[-((xe - p[0]) ** 2 + (xn - p[1]) ** 2) / (2 * self.length**2) for p in self.points])
-        top = q[0, :]
-        for r in range(1, k):
-            top = maximum(top, q[r, :])
-        e: Sym = ca.exp(maximum(q - ca.repmat(top, k, 1), EXP_FLOOR))  # softmax numerators, the largest 1
+        e, top = piece_weights(xe, xn, self.points, self.length)  # softmax numerators, the largest 1
         g: Sym = e * ca.repmat(ca.exp(maximum(top, EXP_FLOOR)), k, 1)  # exp(q_j): each piece's own reach
         reach: Sym = 1
         for r in range(k):

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._checks import Interval, Options, check_spd, is_integer, validate
-from ._sym import Sym
+from ._sym import FUNCTION_OPTIONS, Sym
 from ._typing import FloatArray
 from .demos import Scaling
 from .field import RHO0_DATA_RULES, FieldParameters, LoopSettings, closed_loop
@@ -285,7 +285,7 @@ class GuidanceModel:
     def _function(self) -> ca.Function:
         x = ca.SX.sym("x", self.n_dims)
         e = self.expressions(x)
-        return ca.Function(FUNCTION_NAME, [x], [e[k] for k in OUTPUT_NAMES], ["x"], list(OUTPUT_NAMES))
+        return ca.Function(FUNCTION_NAME, [x], [e[k] for k in OUTPUT_NAMES], ["x"], list(OUTPUT_NAMES), dict(FUNCTION_OPTIONS))
 
     def casadi_function(self) -> ca.Function:
         """``clfgmr_guidance: x (d,1) -> (v, v_gmr, u, V)`` in physical units.
@@ -339,7 +339,7 @@ class GuidanceModel:
     @cached_property
     def _gmr_function(self) -> ca.Function:
         x = ca.SX.sym("x", self.n_dims)
-        return ca.Function("g", [x], [self.expressions(x)["v_gmr"]])
+        return ca.Function("g", [x], [self.expressions(x)["v_gmr"]], dict(FUNCTION_OPTIONS))
 
     def _step(self, field: str, method: str) -> ca.Function:
         key = (field, method)

@@ -55,6 +55,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives 
 import argparse
 import dataclasses
 import math
+import statistics
 import tempfile
 import time
 import warnings
@@ -64,6 +65,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from clfgmr import GuidanceModel
+from clfgmr.certify import data_box
 from clfgmr.data import example_path
 from clfgmr.integrate import rk4_step
 from clfgmr.metrics import distance_to_target, evaluate_demos, swept_error_area
@@ -478,6 +480,55 @@ def _c_rollouts(model: GuidanceModel, starts: np.ndarray, dt: float, n_steps: in
     return paths, float(run.stderr.decode().split()[0])
 
 
+#: A timing driver for the generated C: ns per velocity call over states from stdin.
+C_TIMER = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "clfgmr_model.h"
+#define D clfgmr_model_NX
+int main(int argc, char **argv) {
+    long n = atol(argv[1]), reps = atol(argv[2]), k, r; double v[D], sink = 0.0;
+    double *x = malloc(sizeof(double) * D * (size_t)n);
+    struct timespec t0, t1;
+    if (argc < 3 || x == NULL || fread(x, sizeof(double), D * (size_t)n, stdin) != (size_t)(D * n)) return 2;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    for (r = 0; r < reps; ++r) for (k = 0; k < n; ++k) { clfgmr_model_velocity(x + D * k, v); sink += v[0]; }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    printf("%.3f %g\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / ((double)reps * (double)n), sink);
+    free(x);
+    return 0;
+}
+"""
+
+
+def _c_timings(models: dict[str, GuidanceModel], sets: dict[str, np.ndarray], workdir: Path,
+               runs: int = 5) -> dict[tuple[str, str], float]:
+    """Median ns per velocity call of each model's generated C (driver at -O2) on each state
+    set, the models run alternately ``runs`` times (so that a slower moment of the machine
+    hits all of them)."""
+    import subprocess
+
+    from clfgmr.codegen import compile_c, export_c
+
+    exes = {}
+    for k, (name, model) in enumerate(models.items()):
+        folder = workdir / f"timer{k}"
+        export_c(model, folder, force=True)
+        (folder / "timer.c").write_text(C_TIMER)
+        exes[name] = compile_c([folder / "timer.c", folder / "clfgmr_model.c"], folder / "timer",
+                               flags=["-O2", "-std=c99", "-lm"])
+    seen: dict[tuple[str, str], list[float]] = {(m, s): [] for m in models for s in sets}
+    for _ in range(runs):
+        for set_name, states in sets.items():
+            for name, exe in exes.items():
+                out = subprocess.run([str(exe), str(len(states)), str(max(1, 100_000 // len(states)))],
+                                     input=np.ascontiguousarray(states, dtype=float).tobytes(), capture_output=True, check=True)
+                seen[(name, set_name)].append(float(out.stdout.split()[0]))
+    return {key: statistics.median(v) for key, v in seen.items()}
+
+
 def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, reference: bool = True) -> tuple[list[str], list[str]]:
     """The ``--no-go`` measurement of one scene and state: printed lines and doc lines
     (``reference=False``: the slide along a wall follows ``f``, not the corridor)."""
@@ -542,7 +593,7 @@ def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, referen
         # the generated C: 200 of the starts, RK4 at 2p
         starts = random_starts_outside(zones, mz, prep.demos, min(200, n_starts))
         steps = int(math.ceil(3 * max(durations) / (2 * p)))
-        c_paths, ns = _c_rollouts(mz, starts, 2 * p, steps, work)
+        c_paths, _ = _c_rollouts(mz, starts, 2 * p, steps, work)
         plane = list(mz.state.plane or (0, 1))
         region = zones.keep_out
         shapely.prepare(region)
@@ -553,8 +604,21 @@ def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, referen
         rows.append((f"generated C, {len(starts)} starts, RK4 2p: entering; arriving; largest gap to Python's paths [m]",
                      f"{100 * np.mean(hits):.1f} %; {100 * np.mean(arrived):.1f} %; {gap:.1e}",
                      "yes" if not any(hits) else "**no**"))
-        rows.append(("generated C: ns per velocity call with the zones (driver, -O2)", f"{ns:.0f}",
-                     "yes" if ns <= 1000 else "**no**"))
+        # ns per call, the model without and with its zones side by side: on the C paths' states,
+        # and on states where the zones act (within influence of the keep-out region: the worst case)
+        path_states = c_paths[:, ::10].reshape(-1, mz.n_dims)
+        path_states = path_states[np.all(np.isfinite(path_states), axis=1)][:4000]
+        lo, hi = data_box(mz)
+        grid = np.random.default_rng(0).uniform(lo, hi, (20_000, mz.n_dims))
+        acts = np.any(mz.velocity(grid) != model.velocity(grid), axis=1)
+        timing = _c_timings({"without": model, "with": mz}, {"paths": path_states, "walls": grid[acts][:2000]}, work)
+        added = {k: timing[("with", k)] - timing[("without", k)] for k in ("paths", "walls")}
+        rows.append(("generated C: ns per velocity call without / with the zones, on the paths; where they act "
+                     f"({100 * acts.mean():.0f} % of the box) (-O2, medians of 5)",
+                     f"{timing[('without', 'paths')]:.0f} / {timing[('with', 'paths')]:.0f}; "
+                     f"{timing[('without', 'walls')]:.0f} / {timing[('with', 'walls')]:.0f}", ""))
+        rows.append(("generated C: ns the zones add to a call, on the paths; where they act (the worst)",
+                     f"{added['paths']:.0f}; {added['walls']:.0f}", "yes" if added["walls"] <= 1000 else "**no**"))
         term = mz.no_go
         head = (f"scene {scene}, state {state}{'' if reference else ' (no corridor reference)'}: fit {wall:.1f} s; "
                 f"zones: {len(term.segments) if term else 0} edges, "

@@ -104,6 +104,29 @@ def test_compiled_functions_equal_the_python_model(model, tmp_path):
     assert code == 0 and v_target[0] == 0.0
 
 
+def test_no_go_export_skips_the_zones_far_from_them_with_the_same_bits(tmp_path):
+    """The C evaluates the zones' modulation only within its reach of an edge (a branch):
+    on states both sides of the test the velocity is the Python model's to the last bit."""
+    base = random_model(2, 5, 1, seed=6)
+    scale = base.scaling.position_scale
+    wall = np.array([[0.3, -0.2], [0.6, -0.2], [0.6, 0.5], [0.3, 0.5]]) * scale
+    model = dataclasses.replace(base, no_go=NoGoZones(((wall, ()),), float(0.02 * scale[0])).modulation(
+        influence=float(0.1 * scale[0])))
+    _, lib = _build(model, tmp_path)
+    loop = model.loop_settings().modulation
+    x = ca.SX.sym("x", 2)
+    test = ca.Function("t", [x], [loop.untouched(x / ca.DM(scale))])
+    states = np.random.default_rng(7).uniform(-1.0, 1.0, (3000, 2)) * scale
+    clear = np.array(test.map(len(states))(states.T)).ravel() == 1
+    assert clear.sum() > 1000 and (~clear).sum() > 200
+    expected = model.velocity(states)
+    bare = dataclasses.replace(model, no_go=None).velocity(states)
+    assert not np.array_equal(expected[~clear], bare[~clear])  # the zones act near the wall
+    for xi, want in zip(states, expected):
+        code, got = lib.call("velocity", xi)
+        assert code == 0 and np.array_equal(got, want), (xi, got, want)
+
+
 def test_error_codes_and_zeroed_outputs(tmp_path):
     model = random_model(3, 4, 1, seed=1)
     _, lib = _build(model, tmp_path)

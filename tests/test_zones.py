@@ -277,6 +277,37 @@ def test_modulation_never_speeds_up_leaves_the_field_alone_away_from_the_zones_a
     assert np.array_equal(mz.velocity(np.zeros(2)), model.velocity(np.zeros(2)))  # the target is far from the wall
 
 
+def test_the_reach_test_is_shapelys_distance_and_the_modulation_is_the_identity_beyond_it():
+    """``untouched`` (squared distances, no sqrt) against shapely's distance to the zones' edges,
+    and where it holds the modulation returns ``f`` bit for bit, also just beyond the reach."""
+    import casadi as ca
+    import shapely
+
+    model, _, zones, mz = _planted_with_wall()
+    loop = mz.loop_settings().modulation
+    reach = loop.reach()
+    bound = loop.influence + loop.clearance + loop.margin + loop.sigma * np.log(len(loop.segments))
+    assert bound < reach <= bound * (1 + 2e-6) + 2e-6  # the closed-form bound, padded for roundings only
+    x = ca.SX.sym("x", 2)
+    test = ca.Function("t", [x], [loop.untouched(x / ca.DM(mz.scaling.position_scale))])
+    rng = np.random.default_rng(5)
+    pts = rng.uniform([-1.2, -0.3], [0.2, 1.0], (4000, 2))
+    # and points planted a hair either side of the reach, straight out of the wall's east edge
+    ys = rng.uniform(0.1, 0.55, 200)
+    planted = np.concatenate([np.column_stack([-0.55 + reach * (1 + 1e-4) * np.ones(100), ys[:100]]),
+                              np.column_stack([-0.55 + reach * (1 - 1e-4) * np.ones(100), ys[100:]])])
+    pts = np.concatenate([pts, planted])
+    boundary = shapely.boundary(zones.zones)
+    dist = shapely.distance(boundary, shapely.points(pts))
+    clear = np.array(test.map(len(pts))(pts.T)).ravel() == 1
+    np.testing.assert_array_equal(clear, dist >= reach)  # no point lies within rounding of the reach
+    assert clear[-200:-100].all() and not clear[-100:].any()
+    assert clear.sum() > 1000 and (~clear).sum() > 300
+    f, fm = model.velocity(pts), mz.velocity(pts)
+    assert np.array_equal(fm[clear], f[clear])
+    assert not np.array_equal(fm[~clear], f[~clear])  # and it does act inside the reach
+
+
 @pytest.mark.parametrize("method", ["rk4", "euler"])
 def test_rollouts_of_the_modulated_field_keep_out_of_the_zones(method):
     """Random starts outside the keep-out region: the planted field runs a fifth of them into a
