@@ -35,7 +35,3 @@ def maximum(a: Sym, b: Sym) -> Sym:
     e.g. the shift of a log-sum-exp or a normalising scale)."""
     return 0.5 * (a + b + ca.fabs(a - b))
 
-
-def minimum(a: Sym, b: Sym) -> Sym:
-    """``min(a, b)`` to within one rounding (see :func:`maximum`)."""
-    return 0.5 * (a + b - ca.fabs(a - b))

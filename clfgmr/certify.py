@@ -221,7 +221,7 @@ def _no_go_checks(model: GuidanceModel, states: FloatArray, f: FloatArray, f_bas
                  _worst(states, k))]
     pe, pn = ca.SX.sym("e", 1, states.shape[0]), ca.SX.sym("n", 1, states.shape[0])
     h_fn = ca.Function("clfgmr_barrier", [pe, pn], list(barrier(pe, pn, term.segments, term.clearance, term.berth_radius,
-                                                                      term.ramp, term.sigma, term.margin)))
+                                                                      term.ramp, term.sigma, term.margin, term.influence)))
     h, he, hn = (np.array(v).reshape(-1) for v in h_fn(states[:, i], states[:, j]))
     band = (h >= 0) & (h < term.influence) & np.isfinite(speed_base)
     slack = he * f[:, i] + hn * f[:, j] + (h / term.influence) * speed_base * np.hypot(he, hn)

@@ -53,9 +53,10 @@ from ._files import jsonable
 from ._sym import FUNCTION_OPTIONS
 from ._version import __version__
 from .errors import ExportError, OutputExistsError
-from .field import Modulation
+from .field import Modulation, closed_loop
 from .model import GuidanceModel
 from .modelfile import model_hash
+from .zones import edge_grid
 
 __all__ = [
     "ExportError",
@@ -88,28 +89,51 @@ def _functions(model: GuidanceModel, prefix: str) -> list[ca.Function]:
     out = [ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name], dict(FUNCTION_OPTIONS))
            for suffix, name, _, _ in FUNCTIONS]
     modulation = model.loop_settings().modulation
-    if modulation is not None:  # the zones' modulation only where it can act (the same values: see _skip_far)
-        out[[name for _, name, _, _ in FUNCTIONS].index("v")] = _skip_far(model, prefix, modulation)
+    if modulation is not None:  # the zones' modulation only near them, each cell's edges only (the same values)
+        out[[name for _, name, _, _ in FUNCTIONS].index("v")] = _zoned_velocity(model, prefix, modulation)
     return out
 
 
-def _skip_far(model: GuidanceModel, prefix: str, modulation: Modulation) -> ca.Function:
-    """The guidance ``v`` of a model with no-go zones as a branch: farther than the
-    modulation's reach from every edge (:meth:`clfgmr.field.Modulation.untouched`, squared
-    distances only) the model without zones, else the whole model. The values are the
-    whole model's, bit for bit: where the test passes its modulation returns ``f`` itself
-    (``w = 0``), the same operations as the model without it. The generated C evaluates one
-    branch only (CasADi's short-circuiting ``if_else``)."""
+def _zoned_velocity(model: GuidanceModel, prefix: str, modulation: Modulation) -> ca.Function:
+    """The guidance ``v`` of a model with no-go zones, as a switch over the cells of an
+    :class:`clfgmr.zones.EdgeGrid`: in a cell farther than ``r_1`` from every edge (and off the
+    grid) the model without zones, in the others the model before its modulation, the
+    barrier over the cell's edges only and the modulation. The values are the whole model's,
+    bit for bit: where the modulation does nothing it returns ``f`` itself (``w = 0``), and the
+    edges a cell leaves out add exactly 0 to the barrier there (:func:`clfgmr.field.barrier`).
+    The generated C evaluates one case (CasADi's ``Function.conditional``: a ``switch``)."""
     d = model.n_dims
+    opts = dict(FUNCTION_OPTIONS)
     x = ca.SX.sym("x", d)
-    xi = x * ca.DM(1 / model.scaling.position_scale)
+    xi = x * ca.DM(1 / model.scaling.position_scale)  # as GuidanceModel.expressions
+    scale = ca.DM(model.scaling.velocity_scale)
+    settings = model.loop_settings()
     bare = dataclasses.replace(model, no_go=None)
-    clear = ca.Function(f"{prefix}_cg_clear", [x], [modulation.untouched(xi)], ["x"], ["clear"], dict(FUNCTION_OPTIONS))
-    near = ca.Function(f"{prefix}_cg_near", [x], [model.expressions(x)["v"]], ["x"], ["v"], dict(FUNCTION_OPTIONS))
-    far = ca.Function(f"{prefix}_cg_far", [x], [bare.expressions(x)["v"]], ["x"], ["v"], dict(FUNCTION_OPTIONS))
+    f = closed_loop(xi, model.field_parameters(), dataclasses.replace(settings, modulation=None)).f
+    ref = modulation.reference_at(xi)
+    pre = ca.Function(f"{prefix}_cg_unmodulated", [x], [f] + ([] if ref is None else list(ref)), opts)
+    f_in = ca.SX.sym("f", d)
+    ref_in = None if ref is None else (ca.SX.sym("re"), ca.SX.sym("rn"))
+    bar_in = (ca.SX.sym("h"), ca.SX.sym("he"), ca.SX.sym("hn"))
+    combine = ca.Function(f"{prefix}_cg_modulate", [x, f_in, *(ref_in or ()), *bar_in],
+                          [modulation.combine(xi, f_in, bar_in, ref_in) * scale], opts)
+    far = ca.Function(f"{prefix}_cg_far", [x], [bare.expressions(x)["v"]], opts)
+    grid = edge_grid(modulation.segments, modulation.cutoff())
     xm = ca.MX.sym("x", d)
-    v = ca.if_else(clear(xm), far(xm), near(xm), True)
-    return ca.Function(f"{prefix}_cg_velocity", [xm], [v], ["x"], ["v"])
+    cases = [far]
+    for k, edges in enumerate(grid.subsets):
+        bar = ca.Function(f"{prefix}_cg_barrier{k}", [x], list(modulation.barrier_at(xi, edges)), opts)
+        v = combine.call([xm, *pre.call([xm]), *bar.call([xm])])[0]
+        cases.append(ca.Function(f"{prefix}_cg_near{k}", [xm], [v]))
+    switch = ca.Function.conditional(f"{prefix}_cg_cells", cases, far)
+    i, j = modulation.components
+    nx, ny = grid.shape
+    cx = ca.floor((xm[i] - grid.origin[0]) * (1.0 / grid.size))
+    cy = ca.floor((xm[j] - grid.origin[1]) * (1.0 / grid.size))
+    inside = (cx >= 0) * (cx < nx) * (cy >= 0) * (cy < ny)
+    cell = ca.if_else(inside, cx * ny + cy, nx * ny)  # off the grid (or not a number): the last, case 0
+    case = ca.MX(ca.DM(list(grid.cases) + [0]))[cell]
+    return ca.Function(f"{prefix}_cg_velocity", [xm], [switch(case, xm)], ["x"], ["v"])
 
 
 def _sha256(path: Path) -> str:

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from ._sym import Sym, maximum, minimum, positive_part
+from ._sym import Sym, maximum, positive_part
 from ._typing import FloatArray
 from .clf import energy, energy_curvature, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field
@@ -228,42 +228,78 @@ def _smoothstep(t: Sym) -> tuple[Sym, Sym]:
     return c * c * (3 - 2 * c), 6 * c * (1 - c)
 
 
+def barrier_cutoff(influence: float, clearance: float, margin: float, sigma: float, n_edges: int) -> tuple[float, float]:
+    """The distances ``(r_1, r_2)`` (metres) between which :func:`barrier` lets an edge go:
+    ``r_1 = influence + clearance + margin + sigma ln(m + 1)`` (``m`` edges), beyond which ``h >=
+    influence`` (the modulation does nothing), and ``r_2 = r_1 + max(4 sigma, influence / 10)``,
+    beyond which an edge adds exactly 0."""
+    r1 = influence + clearance + margin + sigma * math.log(n_edges + 1)
+    return r1, r1 + max(4 * sigma, 0.1 * influence)
+
+
 def barrier(pe: Sym, pn: Sym, segments: Sequence[tuple[float, float, float, float]], clearance: float,
-            berth_radius: float, ramp: float, sigma: float, margin: float = 0.0) -> tuple[Sym, Sym, Sym]:
+            berth_radius: float, ramp: float, sigma: float, margin: float, influence: float,
+            n_edges: int | None = None) -> tuple[Sym, Sym, Sym]:
     """The keep-out barrier ``h`` (metres) at plane points ``(pe, pn)`` (rows (1, n), metres from
     the target) and its gradient ``(dh/de, dh/dn)``::
 
-        h(x) = softmin_sigma(d_1(x), ..., d_m(x)) - c_eff(x) - margin,
-        softmin_sigma(d) = -sigma log sum_i exp(-d_i / sigma)  (<= min_i d_i),
+        h(x) = S(x) - c_eff(x) - margin,
+        S(x) = -sigma ln( sum_i b(d_i) exp(-d_i / sigma) + exp(-max(d_min, r_2) / sigma) ),
 
-    ``d_i`` the distance to segment ``i`` of the zones' boundaries, ``c_eff = clearance`` except
-    near a berth closer to the zones than the clearance (``berth_radius > 0``): there it falls
-    smoothly to 0 between ``berth_radius`` and ``berth_radius - ramp`` from the target. Since the
-    soft minimum is at most the distance to the zones' boundary, ``h < 0`` on every point within
-    ``c_eff`` of a zone (and on the boundary itself): ``{h >= 0}``'s water part is outside the
-    keep-out region, by at least ``margin`` (room for the chords of a fixed-step integration round
-    the region's rounded corners). ``h`` is smooth wherever every ``d_i > 0``, which holds on
-    ``h = 0``."""
-    # per segment one sqrt, one exp and one division (the C's cost is these: no libm min/max)
-    dist, off_e, off_n = [], [], []
+    ``d_i`` the distance to edge ``i`` of the zones' boundaries, ``d_min = min_i d_i``, ``b`` a C^1
+    step from 1 (``d <= r_1``) to 0 (``d >= r_2``, :func:`barrier_cutoff`), and ``c_eff =
+    clearance`` except near a berth closer to the zones than the clearance (``berth_radius >
+    0``): there it falls smoothly to 0 between ``berth_radius`` and ``berth_radius - ramp`` from
+    the target. Where ``d_min <= r_1`` the nearest edge's term is ``exp(-d_min / sigma)``, so ``S <=
+    d_min``: ``h < 0`` on every point within ``c_eff`` of a zone (and on the boundary itself), and
+    ``{h >= 0}``'s water part is outside the keep-out region by at least ``margin`` (room for the
+    chords of a fixed-step integration round the region's rounded corners). Everywhere ``S >=
+    d_min - sigma ln(m + 1)`` (``m = n_edges`` terms and the floor, none above ``exp(-d_min /
+    sigma)``), so ``h >= influence`` where ``d_min >= r_1``.
+
+    ``S`` is a log-sum-exp (smooth: computed shifted by ``d_min``, which cancels) wherever
+    ``d_min < r_2``, so ``h`` is C^1 there (where every ``d_i > 0``, which holds on ``h = 0``);
+    ``d_min >= r_2`` is beyond the modulation's reach. An edge farther than ``r_2`` adds exactly
+    0 to every sum, so the value is the same, bit for bit, without it: the generated C evaluates
+    only the edges near each cell of a grid (:func:`clfgmr.codegen.export_c`), ``segments`` a
+    subset in the same order and ``n_edges`` the whole count."""
+    m = len(segments) if n_edges is None else n_edges
+    r1, r2 = barrier_cutoff(influence, clearance, margin, sigma, m)
+    low: Sym = None
+    low_e: Sym = None
+    low_n: Sym = None
+    dist, grads = [], []
     for ax, ay, bx, by in segments:
         ex, ey = bx - ax, by - ay
         t = _clip01(((pe - ax) * ex + (pn - ay) * ey) * (1.0 / (ex * ex + ey * ey)))
         de, dn = pe - (ax + t * ex), pn - (ay + t * ey)
-        dist.append(ca.sqrt(de * de + dn * dn + 1e-18))
-        off_e.append(de)
-        off_n.append(dn)
-    dmat = ca.vertcat(*dist)
-    low = dist[0]
-    for d in dist[1:]:
-        low = minimum(low, d)
-    k = len(dist)
-    weights = ca.exp((ca.repmat(low, k, 1) - dmat) * (1.0 / sigma))  # the nearest segment's is 1 (to rounding)
-    total = ca.sum1(weights)
+        d = ca.sqrt(de * de + dn * dn + 1e-18)
+        inv = 1 / d
+        ge, gn = de * inv, dn * inv
+        dist.append(d)
+        grads.append((ge, gn))
+        if low is None:
+            low, low_e, low_n = d, ge, gn
+        else:  # exactly the minimum and its gradient (selects)
+            nearer = d < low
+            low, low_e, low_n = ca.if_else(nearer, d, low), ca.if_else(nearer, ge, low_e), ca.if_else(nearer, gn, low_n)
+    scale = 1.0 / sigma
+    width = r2 - r1
+    beyond = low > r2
+    total: Sym = ca.exp((low - ca.if_else(beyond, low, r2)) * scale)  # the floor exp(-max(d_min, r_2)/sigma), shifted
+    sum_e: Sym = ca.if_else(beyond, low_e, 0)  # the floor's -sigma d/dx: 1 x grad d_min beyond r_2 (shifted), else 0
+    sum_n: Sym = ca.if_else(beyond, low_n, 0)
+    for d, (ge, gn) in zip(dist, grads):
+        b, db = _smoothstep((r2 - d) * (1.0 / width))  # b(d) = S((r_2 - d) / width): 1 within r_1, 0 beyond r_2
+        a = ca.exp((low - d) * scale)  # <= 1, the nearest edge's is 1
+        total = total + a * b
+        c = a * (b + sigma * db * (1.0 / width))  # -sigma d/dd (b e^(-d/sigma)), shifted: >= 0
+        sum_e = sum_e + c * ge
+        sum_n = sum_n + c * gn
+    inv_total = 1 / total
     soft = low - sigma * ca.log(total)
-    per_metre = weights / dmat  # grad d_i = (offset_i) / d_i
-    grad_e = ca.sum1(per_metre * ca.vertcat(*off_e)) / total
-    grad_n = ca.sum1(per_metre * ca.vertcat(*off_n)) / total
+    grad_e = sum_e * inv_total
+    grad_n = sum_n * inv_total
     if berth_radius > 0:
         r = ca.sqrt(pe * pe + pn * pn + 1e-18)
         s, ds = _smoothstep((r - (berth_radius - ramp)) / ramp)
@@ -315,37 +351,43 @@ class Modulation:
         inv_total = 1 / total
         return re * inv_total - pe * scale, rn * inv_total - pn * scale
 
-    def reach(self) -> float:
-        """A distance (metres) from the zones' edges beyond which :meth:`apply` returns ``f``
-        itself, exactly: there ``h >= min_i d_i - sigma ln(m) - clearance - margin >= influence``
-        (the soft minimum of ``m`` distances is at least their minimum less ``sigma ln m``, and
-        ``c_eff <= clearance``), so ``w = 0``. Padded by a millionth and a micrometre for the
-        roundings of ``h``."""
-        r = self.influence + self.clearance + self.margin + self.sigma * math.log(len(self.segments))
-        return r * (1 + 1e-6) + 1e-6
+    def cutoff(self) -> tuple[float, float]:
+        """The barrier's ``(r_1, r_2)`` (:func:`barrier_cutoff`): within ``r_1`` of an edge the
+        modulation may act; farther than ``r_1`` from every edge it returns ``f`` itself, exactly
+        (``h >= influence``, ``w = 0``), and an edge farther than ``r_2`` does not enter ``h``."""
+        return barrier_cutoff(self.influence, self.clearance, self.margin, self.sigma, len(self.segments))
 
-    def untouched(self, x: Sym) -> Sym:
-        """1 at internal states ``x`` (d, n) farther than :meth:`reach` from every edge, where
-        :meth:`apply` is the identity exactly, else 0 (1, n): a test without a square root or an
-        exponential (squared distances against ``reach^2``), for code that skips the
-        modulation where it does nothing (:func:`clfgmr.codegen.export_c`)."""
+    def plane(self, x: Sym) -> tuple[Sym, Sym]:
+        """The plane position (metres) of internal states ``x``: rows (1, n)."""
         i, j = self.components
-        pe, pn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
-        low: Sym = None
-        for ax, ay, bx, by in self.segments:
-            ex, ey = bx - ax, by - ay
-            t = _clip01(((pe - ax) * ex + (pn - ay) * ey) * (1.0 / (ex * ex + ey * ey)))
-            de, dn = pe - (ax + t * ex), pn - (ay + t * ey)
-            d2 = de * de + dn * dn
-            low = d2 if low is None else minimum(low, d2)
-        return low >= self.reach() ** 2
+        return x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
+
+    def barrier_at(self, x: Sym, edges: Sequence[int] | None = None) -> tuple[Sym, Sym, Sym]:
+        """``(h, dh/de, dh/dn)`` at internal states ``x``; ``edges``: the indices of the edges to
+        evaluate (in order; None: all), for a region where the others are farther than ``r_2``
+        (then the values are the same, bit for bit)."""
+        pe, pn = self.plane(x)
+        segments = self.segments if edges is None else [self.segments[k] for k in edges]
+        return barrier(pe, pn, segments, self.clearance, self.berth_radius, self.ramp, self.sigma, self.margin,
+                       self.influence, n_edges=len(self.segments))
+
+    def reference_at(self, x: Sym) -> tuple[Sym, Sym] | None:
+        """The corridor reference at internal states ``x`` (None without reference points)."""
+        if not self.reference_points:
+            return None
+        return self.reference(*self.plane(x))
 
     def apply(self, x: Sym, f: Sym) -> Sym:
         """``M(x) f`` at internal states ``x`` for the internal guidance ``f`` (d, n): (d, n)."""
+        return self.combine(x, f, self.barrier_at(x), self.reference_at(x))
+
+    def combine(self, x: Sym, f: Sym, bar: tuple[Sym, Sym, Sym], ref: tuple[Sym, Sym] | None) -> Sym:
+        """:meth:`apply` from the barrier's values ``bar`` (:meth:`barrier_at`) and the corridor
+        reference ``ref`` (:meth:`reference_at`)."""
         i, j = self.components
-        pe, pn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
+        pe, pn = self.plane(x)
         fe, fn_ = f[i, :] * self.velocity_scale[0], f[j, :] * self.velocity_scale[1]
-        h, he, hn = barrier(pe, pn, self.segments, self.clearance, self.berth_radius, self.ramp, self.sigma, self.margin)
+        h, he, hn = bar
         norm = ca.sqrt(he * he + hn * hn + 1e-24)
         ne, nn = he / norm, hn / norm
         normal = fe * ne + fn_ * nn  # f . n, < 0 towards the zones
@@ -357,8 +399,8 @@ class Modulation:
         r = ca.sqrt(pe * pe + pn * pn + 1e-18)
         boost, _ = _smoothstep((r - self.boost_radius) / self.boost_radius)  # 0 near the berth, 1 beyond 2 radii
         speed2 = fe * fe + fn_ * fn_
-        if self.reference_points:  # the lost normal speed goes along the wall, the way the reference points
-            re, rn = self.reference(pe, pn)
+        if ref is not None:  # the lost normal speed goes along the wall, the way the reference points
+            re, rn = ref
             along = -nn * re + ne * rn  # r . t, t = n turned +90 degrees
             sign = ca.tanh(along / (0.1 * ca.sqrt(re * re + rn * rn) + 1e-12))
             extra = boost * _sqrt0(lost) * sign

@@ -334,3 +334,64 @@ def polygon_arrays(geometry: Any) -> list[tuple[FloatArray, tuple[FloatArray, ..
             continue
         out.append((np.asarray(poly.exterior.coords), tuple(np.asarray(r.coords) for r in poly.interiors)))
     return out
+
+
+@dataclass(frozen=True)
+class EdgeGrid:
+    """Which edges of a no-go modulation matter where: a grid of ``shape = (nx, ny)`` square cells
+    of side ``size`` (metres) from ``origin`` (the corner of least east and north), ``cases[ix *
+    ny + iy]`` the case of cell ``(ix, iy)``: 0 where every point is farther than the barrier's
+    ``r_1`` from every edge (the modulation returns ``f`` itself there), else ``k >= 1``, whose
+    edges ``subsets[k - 1]`` are all that lie within ``r_2`` of the cell (the others add exactly 0
+    to the barrier there). Outside the grid every point is farther than ``r_1`` from every edge.
+    Built by :func:`edge_grid` from shapely's exact distances between cells and edges."""
+
+    origin: tuple[float, float]
+    size: float
+    shape: tuple[int, int]
+    cases: tuple[int, ...]
+    subsets: tuple[tuple[int, ...], ...]
+
+    def case_of(self, points: FloatArray) -> np.ndarray:
+        """The case of plane points (n, 2), metres (0 outside the grid)."""
+        p = np.asarray(points, dtype=float)
+        ix = np.floor((p[:, 0] - self.origin[0]) * (1.0 / self.size))
+        iy = np.floor((p[:, 1] - self.origin[1]) * (1.0 / self.size))
+        nx, ny = self.shape
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        cell = np.where(inside, ix * ny + iy, 0).astype(int)
+        return np.where(inside, np.asarray(self.cases)[cell], 0)
+
+
+def edge_grid(segments: Sequence[tuple[float, float, float, float]], cutoff: tuple[float, float], *,
+              cells: int = 64) -> EdgeGrid:
+    """The :class:`EdgeGrid` of the edges ``segments`` (metres) for the barrier's ``cutoff = (r_1,
+    r_2)`` (:meth:`clfgmr.field.Modulation.cutoff`): at most ``cells`` cells along the longer side
+    of the edges' box grown by ``r_1``, none smaller than ``r_2 / 4``. Distances carry a pad of a
+    micrometre per kilometre of the box for the roundings of the points' cell and of ``d_i``."""
+    import shapely  # deferred: ~0.1 s
+
+    r1, r2 = cutoff
+    seg = np.asarray(segments, dtype=float).reshape(-1, 4)
+    lo = np.minimum(seg[:, :2], seg[:, 2:]).min(axis=0) - r1
+    hi = np.maximum(seg[:, :2], seg[:, 2:]).max(axis=0) + r1
+    pad = 1e-9 * (1.0 + float(np.max(np.abs(np.concatenate([lo, hi])))) + float(np.max(hi - lo)))
+    lo, hi = lo - 2 * pad, hi + 2 * pad
+    size = max(float(np.max(hi - lo)) / cells, r2 / 4)
+    nx, ny = (int(math.ceil(float(v) / size)) for v in (hi - lo))
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    x0, y0 = lo[0] + ix.ravel() * size, lo[1] + iy.ravel() * size
+    boxes = shapely.box(x0, y0, x0 + size, y0 + size)
+    lines = np.asarray(shapely.linestrings(seg.reshape(-1, 2, 2)))
+    dist = shapely.distance(boxes[:, None], lines[None, :])  # (cells, edges), exact
+    near = dist < r2 + pad
+    far = dist.min(axis=1) >= r1 + pad
+    subsets: dict[tuple[int, ...], int] = {}
+    cases = []
+    for k in range(len(boxes)):
+        if far[k]:
+            cases.append(0)
+            continue
+        subset = tuple(int(e) for e in np.flatnonzero(near[k]))
+        cases.append(subsets.setdefault(subset, len(subsets) + 1))
+    return EdgeGrid((float(lo[0]), float(lo[1])), size, (nx, ny), tuple(cases), tuple(subsets))

@@ -104,24 +104,26 @@ def test_compiled_functions_equal_the_python_model(model, tmp_path):
     assert code == 0 and v_target[0] == 0.0
 
 
-def test_no_go_export_skips_the_zones_far_from_them_with_the_same_bits(tmp_path):
-    """The C evaluates the zones' modulation only within its reach of an edge (a branch):
-    on states both sides of the test the velocity is the Python model's to the last bit."""
+def test_no_go_export_evaluates_each_cells_edges_only_with_the_same_bits(tmp_path):
+    """The C switches over the cells of the zones' edge grid (the bare model far from every
+    edge, a cell's edges only near them): on states off the grid, in far cells and in several
+    near cells the velocity is the Python model's to the last bit."""
+    from clfgmr.zones import edge_grid
+
     base = random_model(2, 5, 1, seed=6)
     scale = base.scaling.position_scale
-    wall = np.array([[0.3, -0.2], [0.6, -0.2], [0.6, 0.5], [0.3, 0.5]]) * scale
+    wall = np.array([[0.3, -0.2], [0.6, -0.2], [0.6, 0.5], [0.45, 0.1], [0.3, 0.5]]) * scale
     model = dataclasses.replace(base, no_go=NoGoZones(((wall, ()),), float(0.02 * scale[0])).modulation(
         influence=float(0.1 * scale[0])))
     _, lib = _build(model, tmp_path)
     loop = model.loop_settings().modulation
-    x = ca.SX.sym("x", 2)
-    test = ca.Function("t", [x], [loop.untouched(x / ca.DM(scale))])
+    grid = edge_grid(loop.segments, loop.cutoff())
     states = np.random.default_rng(7).uniform(-1.0, 1.0, (3000, 2)) * scale
-    clear = np.array(test.map(len(states))(states.T)).ravel() == 1
-    assert clear.sum() > 1000 and (~clear).sum() > 200
+    case = grid.case_of(states)
+    assert (case == 0).sum() > 1000 and (case > 0).sum() > 200 and len(set(case[case > 0])) >= 3
     expected = model.velocity(states)
     bare = dataclasses.replace(model, no_go=None).velocity(states)
-    assert not np.array_equal(expected[~clear], bare[~clear])  # the zones act near the wall
+    assert not np.array_equal(expected[case > 0], bare[case > 0])  # the zones act near the wall
     for xi, want in zip(states, expected):
         code, got = lib.call("velocity", xi)
         assert code == 0 and np.array_equal(got, want), (xi, got, want)

@@ -223,15 +223,18 @@ def _barrier_fn(term):
 
     pe, pn = ca.SX.sym("e"), ca.SX.sym("n")
     return ca.Function("h", [pe, pn], list(barrier(pe, pn, term.segments, term.clearance, term.berth_radius, term.ramp,
-                                                     term.sigma, term.margin)))
+                                                     term.sigma, term.margin, term.influence)))
 
 
 def test_barrier_is_a_soft_distance_below_the_exact_one():
-    """``h = softmin_i d_i - c`` against the closed-form distance to a rectangle: at most the
-    exact ``d - c`` and at least ``d - c - sigma ln 4`` (four edges), with a unit gradient away
-    from the zone outside its corners' reach."""
+    """``h = softmin_i d_i - c - margin`` against the closed-form distance to a rectangle: at
+    least ``d - c - margin - sigma ln 5`` (four edges and the floor) everywhere, at most ``d - c -
+    margin`` within ``r_1``, at least the influence beyond it, with a unit gradient away from the
+    zone outside its corners' reach."""
+    from clfgmr.field import barrier_cutoff
+
     zones = NoGoZones(((SQUARE + 1000.0, ()),), 5.0)
-    term = zones.modulation(sigma=0.5)
+    term = zones.modulation(sigma=0.5, influence=30.0)
     h_fn = _barrier_fn(term)
     pts = np.random.default_rng(0).uniform(1000.0, 1300.0, (500, 2))
     d = _rect_distance(pts, (1100.0, 1100.0), (1200.0, 1200.0))
@@ -239,10 +242,28 @@ def test_barrier_is_a_soft_distance_below_the_exact_one():
     h = np.array([float(h_fn(p[0], p[1])[0]) for p in pts])
     m = term.margin
     assert m == pytest.approx(0.5)  # max(sigma, c / 20)
-    assert np.all(h <= d - 5.0 - m + 1e-9) and np.all(h >= d - 5.0 - m - 0.5 * np.log(4) - 1e-9)
+    r1, _ = barrier_cutoff(term.influence, term.clearance, term.margin, term.sigma, len(term.segments))
+    inner = d <= r1
+    assert inner.sum() > 50 and (~inner).sum() > 50
+    assert np.all(h[inner] <= d[inner] - 5.0 - m + 1e-9) and np.all(h >= d - 5.0 - m - 0.5 * np.log(len(term.segments) + 1) - 1e-9)
+    assert np.all(h[~inner] >= term.influence - 1e-9)
+    assert np.any(h[inner] > d[inner] - 5.0 - m - 0.5 * np.log(4))  # the bounds are not loose
     # straight out of the middle of an edge: the gradient is the edge's outward normal
-    _, he, hn = (float(v) for v in h_fn(1150.0, 1230.0))
+    _, he, hn = (float(v) for v in h_fn(1150.0, 1210.0))
     assert (he, hn) == pytest.approx((0.0, 1.0), abs=1e-9)
+    # the stated gradient is h's (CasADi's derivative of the expression), also where edges fade out
+    import casadi as ca
+
+    e, n = ca.SX.sym("e"), ca.SX.sym("n")
+    h_sym, he_sym, hn_sym = h_fn(e, n)
+    check = ca.Function("g", [e, n], [ca.jacobian(h_sym, ca.vertcat(e, n)), ca.horzcat(he_sym, hn_sym)])
+    _, r2 = barrier_cutoff(term.influence, term.clearance, term.margin, term.sigma, len(term.segments))
+    fading = 0
+    for p, dp in zip(pts, d):
+        ad, stated = (np.array(v).ravel() for v in check(p[0], p[1]))
+        np.testing.assert_allclose(stated, ad, rtol=1e-9, atol=1e-12)
+        fading += r1 < dp < r2
+    assert fading > 10
 
 
 def _planted_with_wall(**kwargs):
@@ -277,35 +298,52 @@ def test_modulation_never_speeds_up_leaves_the_field_alone_away_from_the_zones_a
     assert np.array_equal(mz.velocity(np.zeros(2)), model.velocity(np.zeros(2)))  # the target is far from the wall
 
 
-def test_the_reach_test_is_shapelys_distance_and_the_modulation_is_the_identity_beyond_it():
-    """``untouched`` (squared distances, no sqrt) against shapely's distance to the zones' edges,
-    and where it holds the modulation returns ``f`` bit for bit, also just beyond the reach."""
+def test_the_edge_grid_is_shapelys_distance_and_each_cells_edges_give_the_whole_barrier():
+    """The grid the C switches over: in a cell of case 0 every point is farther than ``r_1``
+    from every edge (shapely's distance) and the modulation returns ``f`` bit for bit; in a
+    near cell the edges it leaves out are farther than ``r_2`` and the barrier of its edges
+    alone is the whole barrier, bit for bit. Not vacuous: without one of a cell's edges the
+    barrier changes."""
     import casadi as ca
     import shapely
 
+    from clfgmr.zones import edge_grid
+
     model, _, zones, mz = _planted_with_wall()
     loop = mz.loop_settings().modulation
-    reach = loop.reach()
-    bound = loop.influence + loop.clearance + loop.margin + loop.sigma * np.log(len(loop.segments))
-    assert bound < reach <= bound * (1 + 2e-6) + 2e-6  # the closed-form bound, padded for roundings only
-    x = ca.SX.sym("x", 2)
-    test = ca.Function("t", [x], [loop.untouched(x / ca.DM(mz.scaling.position_scale))])
-    rng = np.random.default_rng(5)
-    pts = rng.uniform([-1.2, -0.3], [0.2, 1.0], (4000, 2))
-    # and points planted a hair either side of the reach, straight out of the wall's east edge
-    ys = rng.uniform(0.1, 0.55, 200)
-    planted = np.concatenate([np.column_stack([-0.55 + reach * (1 + 1e-4) * np.ones(100), ys[:100]]),
-                              np.column_stack([-0.55 + reach * (1 - 1e-4) * np.ones(100), ys[100:]])])
-    pts = np.concatenate([pts, planted])
-    boundary = shapely.boundary(zones.zones)
-    dist = shapely.distance(boundary, shapely.points(pts))
-    clear = np.array(test.map(len(pts))(pts.T)).ravel() == 1
-    np.testing.assert_array_equal(clear, dist >= reach)  # no point lies within rounding of the reach
-    assert clear[-200:-100].all() and not clear[-100:].any()
-    assert clear.sum() > 1000 and (~clear).sum() > 300
+    r1, r2 = loop.cutoff()
+    assert r1 == pytest.approx(loop.influence + loop.clearance + loop.margin + loop.sigma * np.log(len(loop.segments) + 1))
+    grid = edge_grid(loop.segments, (r1, r2), cells=16)
+    pts = np.random.default_rng(5).uniform([-1.2, -0.3], [0.2, 1.0], (4000, 2))
+    case = grid.case_of(pts)
+    lines = shapely.linestrings(np.asarray(loop.segments).reshape(-1, 2, 2))
+    dist = shapely.distance(shapely.points(pts)[:, None], lines[None, :])  # (points, edges)
+    far = case == 0
+    assert far.sum() > 1000 and (~far).sum() > 300 and len(set(case[~far])) >= 2
+    assert np.all(dist[far].min(axis=1) >= r1)
     f, fm = model.velocity(pts), mz.velocity(pts)
-    assert np.array_equal(fm[clear], f[clear])
-    assert not np.array_equal(fm[~clear], f[~clear])  # and it does act inside the reach
+    assert np.array_equal(fm[far], f[far])
+    assert not np.array_equal(fm[~far], f[~far])  # and it does act near the wall
+    x = ca.SX.sym("x", 2)
+    xi = x / ca.DM(mz.scaling.position_scale)
+    whole = ca.Function("b", [x], list(loop.barrier_at(xi)))
+    dropped = 0
+    for k, edges in enumerate(grid.subsets, start=1):
+        here = pts[case == k]
+        if not len(here):
+            continue
+        left_out = [e for e in range(len(loop.segments)) if e not in edges]
+        assert np.all(dist[case == k][:, left_out] >= r2)
+        part = ca.Function("p", [x], list(loop.barrier_at(xi, edges)))
+        want = np.vstack([np.array(v) for v in whole.map(len(here))(here.T)])  # (3, points)
+        got = np.vstack([np.array(v) for v in part.map(len(here))(here.T)])
+        near = dist[case == k][:, list(edges)].min(axis=1) < r2
+        np.testing.assert_array_equal(got[:, near], want[:, near])
+        assert np.all(got[0, ~near] >= loop.influence) and np.all(want[0, ~near] >= loop.influence)  # w = 0 both
+        if len(edges) > 1 and near.any():  # a cell without its nearest edges is another barrier
+            fewer = ca.Function("q", [x], list(loop.barrier_at(xi, edges[1:])))
+            dropped += not np.array_equal(np.vstack([np.array(v) for v in fewer.map(len(here))(here.T)]), want)
+    assert dropped >= 1
 
 
 @pytest.mark.parametrize("method", ["rk4", "euler"])
