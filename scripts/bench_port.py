@@ -55,6 +55,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives 
 import argparse
 import dataclasses
 import math
+import re
 import statistics
 import tempfile
 import time
@@ -504,10 +505,13 @@ int main(int argc, char **argv) {
 
 
 def _c_timings(models: dict[str, GuidanceModel], sets: dict[str, np.ndarray], workdir: Path,
-               runs: int = 5) -> dict[tuple[str, str], float]:
-    """Median ns per velocity call of each model's generated C (driver at -O2) on each state
-    set, the models run alternately ``runs`` times (so that a slower moment of the machine
-    hits all of them)."""
+               runs: int = 15) -> tuple[dict[tuple[str, str], list[float]], dict[tuple[str, str], float]]:
+    """Per-run ns per velocity call of each model's generated C (driver at -O2) on each state
+    set, the models run alternately ``runs`` times, ~50 000 calls each (so that a slower moment
+    of the machine hits all of them: compare runs pairwise), and the exact machine instructions
+    per call under valgrind's callgrind where it is installed (the count of 2 passes over the
+    set less that of 1: the call alone, deterministic; empty without valgrind)."""
+    import shutil
     import subprocess
 
     from clfgmr.codegen import compile_c, export_c
@@ -519,14 +523,30 @@ def _c_timings(models: dict[str, GuidanceModel], sets: dict[str, np.ndarray], wo
         (folder / "timer.c").write_text(C_TIMER)
         exes[name] = compile_c([folder / "timer.c", folder / "clfgmr_model.c"], folder / "timer",
                                flags=["-O2", "-std=c99", "-lm"])
+    data = {s: np.ascontiguousarray(v, dtype=float).tobytes() for s, v in sets.items()}
     seen: dict[tuple[str, str], list[float]] = {(m, s): [] for m in models for s in sets}
     for _ in range(runs):
         for set_name, states in sets.items():
             for name, exe in exes.items():
-                out = subprocess.run([str(exe), str(len(states)), str(max(1, 100_000 // len(states)))],
-                                     input=np.ascontiguousarray(states, dtype=float).tobytes(), capture_output=True, check=True)
+                out = subprocess.run([str(exe), str(len(states)), str(max(1, 50_000 // len(states)))],
+                                     input=data[set_name], capture_output=True, check=True)
                 seen[(name, set_name)].append(float(out.stdout.split()[0]))
-    return {key: statistics.median(v) for key, v in seen.items()}
+    counts: dict[tuple[str, str], float] = {}
+    if shutil.which("valgrind"):
+        for set_name, states in sets.items():
+            for name, exe in exes.items():
+                ir = []
+                for reps in (1, 2):
+                    cg = workdir / f"callgrind.{name}.{set_name}.{reps}"
+                    run = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={cg}", str(exe),
+                                          str(len(states)), str(reps)], input=data[set_name], capture_output=True, check=True)
+                    found = re.search(r"Collected\s*:\s*(\d+)", run.stderr.decode())
+                    if found is None:
+                        break
+                    ir.append(int(found.group(1)))
+                if len(ir) == 2:
+                    counts[(name, set_name)] = (ir[1] - ir[0]) / len(states)
+    return seen, counts
 
 
 def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, reference: bool = True) -> tuple[list[str], list[str]]:
@@ -611,14 +631,25 @@ def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, referen
         lo, hi = data_box(mz)
         grid = np.random.default_rng(0).uniform(lo, hi, (20_000, mz.n_dims))
         acts = np.any(mz.velocity(grid) != model.velocity(grid), axis=1)
-        timing = _c_timings({"without": model, "with": mz}, {"paths": path_states, "walls": grid[acts][:2000]}, work)
-        added = {k: timing[("with", k)] - timing[("without", k)] for k in ("paths", "walls")}
+        runs, counts = _c_timings({"without": model, "with": mz}, {"paths": path_states, "walls": grid[acts][:2000]}, work)
+        timing = {k: statistics.median(v) for k, v in runs.items()}
+        added = {k: statistics.median(np.subtract(runs[("with", k)], runs[("without", k)])) for k in ("paths", "walls")}
         rows.append(("generated C: ns per velocity call without / with the zones, on the paths; where they act "
-                     f"({100 * acts.mean():.0f} % of the box) (-O2, medians of 5)",
+                     f"({100 * acts.mean():.0f} % of the box) (-O2, medians of {len(runs[('with', 'paths')])})",
                      f"{timing[('without', 'paths')]:.0f} / {timing[('with', 'paths')]:.0f}; "
                      f"{timing[('without', 'walls')]:.0f} / {timing[('with', 'walls')]:.0f}", ""))
-        rows.append(("generated C: ns the zones add to a call, on the paths; where they act (the worst)",
-                     f"{added['paths']:.0f}; {added['walls']:.0f}", "yes" if added["walls"] <= 1000 else "**no**"))
+        rows.append(("generated C: ns the zones add to a call (median of the runs' differences), on the paths; where "
+                     "they act (the worst)", f"{added['paths']:.0f}; {added['walls']:.0f}",
+                     "yes" if added["walls"] <= 1000 else "**no**"))
+        if counts:  # deterministic, beside the noisy clock
+            extra = {k: counts[("with", k)] - counts[("without", k)] for k in ("paths", "walls")}
+            per_ns = counts[("without", "walls")] / timing[("without", "walls")]
+            rows.append(("generated C: machine instructions per call without / with the zones, paths; walls (callgrind), "
+                         "and the walls' extra at the model's own instructions per ns",
+                         f"{counts[('without', 'paths')]:.0f} / {counts[('with', 'paths')]:.0f}; "
+                         f"{counts[('without', 'walls')]:.0f} / {counts[('with', 'walls')]:.0f}; "
+                         f"+{extra['walls']:.0f} ≈ {extra['walls'] / per_ns:.0f} ns",
+                         "yes" if extra["walls"] / per_ns <= 1000 else "**no**"))
         term = mz.no_go
         head = (f"scene {scene}, state {state}{'' if reference else ' (no corridor reference)'}: fit {wall:.1f} s; "
                 f"zones: {len(term.segments) if term else 0} edges, "
