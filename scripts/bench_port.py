@@ -35,8 +35,9 @@ land, ``port_harbour.geojson``) with the default clearance, the model fitted as 
 model with the zones in its field (``clfgmr fit --no-go``): of 1000 random starts in the data box
 + 20 % outside the keep-out region, the share whose path meets it (exact segment test) and the
 share within 5 m of the berth after 3x the longest demo without meeting it, RK4 and Euler at p
-and 2p; SEA per demo and item 3's time to 5 m with the zones; 200 of the starts integrated by RK4
-at 2p in the generated C (a small driver linked with the export), and its ns per call.
+and 2p; SEA per demo and item 3's time to 5 m with the zones; the same starts integrated by RK4
+at p and 2p in the generated C (a small driver linked with the export); and what a C call costs
+without and with the zones (clock and callgrind's instruction count).
 
 ``--states polar`` (distance, heading; a table of its own in the doc): items 1-3 with the rate of
 the distance as the speed and circles replaced by the points 1 m and 0.1 m from the berth at the
@@ -610,20 +611,24 @@ def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, referen
             ratios.append(math.inf if i is None else i * p / dur)
         rows.append(("item 3 with zones: time to 5 m / demo duration (worst)", f"{max(ratios):.2f}",
                      "yes" if max(ratios) <= 1.3 else "**no**"))
-        # the generated C: 200 of the starts, RK4 at 2p
-        starts = random_starts_outside(zones, mz, prep.demos, min(200, n_starts))
-        steps = int(math.ceil(3 * max(durations) / (2 * p)))
-        c_paths, _ = _c_rollouts(mz, starts, 2 * p, steps, work)
+        # the generated C: the same starts (random_starts_outside is seeded like the check above), RK4 at p and 2p
+        starts = random_starts_outside(zones, mz, prep.demos, n_starts)
         plane = list(mz.state.plane or (0, 1))
-        region = zones.keep_out
-        shapely.prepare(region)
-        hits = [first_crossing(zones, q[:, plane]) is not None for q in c_paths]
-        arrived = [not h and float(np.linalg.norm(q[-1, plane])) <= ARRIVAL_M for h, q in zip(hits, c_paths)]
-        py_paths = mz.rollout(starts[:20], 2 * p, steps)
+        shapely.prepare(zones.keep_out)  # the crossing tests below query it 1000s of times
+        c_rows = []
+        worst_c = (0.0, 1.0)
+        for k in (1, 2):
+            steps = int(math.ceil(3 * max(durations) / (k * p)))
+            c_paths, _ = _c_rollouts(mz, starts, k * p, steps, work)
+            hits = [first_crossing(zones, q[:, plane]) is not None for q in c_paths]
+            arrived = [not h and float(np.linalg.norm(q[-1, plane])) <= ARRIVAL_M for h, q in zip(hits, c_paths)]
+            worst_c = (max(worst_c[0], float(np.mean(hits))), min(worst_c[1], float(np.mean(arrived))))
+            c_rows.append(f"{100 * np.mean(hits):.1f} % / {100 * np.mean(arrived):.1f} %")
+        py_paths = mz.rollout(starts[:20], 2 * p, steps)  # steps and c_paths: those of 2p
         gap = float(np.max(np.abs(py_paths - c_paths[:20])))
-        rows.append((f"generated C, {len(starts)} starts, RK4 2p: entering; arriving; largest gap to Python's paths [m]",
-                     f"{100 * np.mean(hits):.1f} %; {100 * np.mean(arrived):.1f} %; {gap:.1e}",
-                     "yes" if not any(hits) else "**no**"))
+        rows.append((f"generated C, the {len(starts)} starts: entering / arriving, RK4 p; 2p; largest gap to Python's "
+                     "paths (20, 2p) [m]", f"{c_rows[0]}; {c_rows[1]}; {gap:.1e}",
+                     "yes" if worst_c[0] == 0 and worst_c[1] >= 0.995 else "**no**"))
         # ns per call, the model without and with its zones side by side: on the C paths' states,
         # and on states where the zones act (within influence of the keep-out region: the worst case)
         path_states = c_paths[:, ::10].reshape(-1, mz.n_dims)
