@@ -50,7 +50,7 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     model, prep, summary = fit_and_save(read_log([source]), PrepOptions(state="xy"), fit_opts, files["model"], True,
                                         err, show_progress=not args.quiet, quiet=args.quiet)
     reporter = Reporter(err, not args.quiet)
-    # the simulated harbour's land, drawn and checked (the field does not avoid it yet)
+    # the simulated harbour's land, drawn and checked: this model is fitted without it (fit --no-go puts it in)
     zones = read_no_go(example_path("harbour"), prep.local_frame)
     summary["evaluation"] = evaluation(model, prep.demos, DEMO_STARTS, True, reporter, zones, prep.local_frame)
     write_json(files["summary"], rounded(summary), force=True, strict=False)
