@@ -20,7 +20,7 @@ Sym: TypeAlias = Any
 
 #: Options of every Function that evaluates or exports a model: common-subexpression elimination,
 #: so that a sub-expression built twice the same way (the corridor pull's and the no-go
-#: reference's piece weights, see :func:`clfgmr.field.piece_weights`) is computed once. It
+#: reference's piece weights, see :func:`clfgmr.gmr.piece_weights`) is computed once. It
 #: changes no value: the same operations on the same operands, each done once.
 FUNCTION_OPTIONS: dict[str, Any] = {"cse": True}
 

@@ -22,7 +22,7 @@ Checks (``x ≠ 0``; physical units, ``s(x) = |f| / |v_gmr + u|`` the envelope f
   before the modulation ``M`` (which keeps out of the zones and may climb V near them), and two
   checks of ``M`` itself: ``no_go_speed``, ``|M f|_plane ≤ |f|_plane (1 + 1e-12)`` (never
   faster), and ``no_go_barrier``, ``∇h·M f ≥ −(h / h_i) |f| |∇h|`` wherever ``0 ≤ h < h_i``
-  (the barrier ``h`` of :func:`clfgmr.field.barrier`, ``h_i`` the influence distance): the
+  (the barrier ``h`` of :func:`clfgmr.modulation.barrier`, ``h_i`` the influence distance): the
   normal speed towards the zones vanishes at ``h = 0``, so the flow cannot cross it.
 """
 
@@ -45,8 +45,8 @@ from ._threads import threads
 from ._typing import FloatArray
 from .codegen import compile_c
 from .errors import InputFileError
-from .field import barrier
 from .model import GuidanceModel
+from .modulation import barrier
 
 __all__ = ["Check", "Certificate", "certify", "data_box", "summary_lines", "stored_certificate", "MIN_POINTS",
            "FIT_POINTS"]

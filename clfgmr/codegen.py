@@ -53,9 +53,10 @@ from ._files import jsonable
 from ._sym import FUNCTION_OPTIONS
 from ._version import __version__
 from .errors import ExportError, OutputExistsError
-from .field import Modulation, closed_loop
+from .field import closed_loop
 from .model import GuidanceModel
 from .modelfile import model_hash
+from .modulation import Modulation
 from .zones import edge_grid
 
 __all__ = [
@@ -100,7 +101,7 @@ def _zoned_velocity(model: GuidanceModel, prefix: str, modulation: Modulation) -
     grid) the model without zones, in the others the model before its modulation, the
     barrier over the cell's edges only and the modulation. The values are the whole model's,
     bit for bit: where the modulation does nothing it returns ``f`` itself (``w = 0``), and the
-    edges a cell leaves out add exactly 0 to the barrier there (:func:`clfgmr.field.barrier`).
+    edges a cell leaves out add exactly 0 to the barrier there (:func:`clfgmr.modulation.barrier`).
     The generated C evaluates one case (CasADi's ``Function.conditional``: a ``switch``)."""
     d = model.n_dims
     opts = dict(FUNCTION_OPTIONS)

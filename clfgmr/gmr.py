@@ -28,6 +28,7 @@ so the same expression serves one point (code generation) and all data at once (
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,7 +42,8 @@ from ._typing import FloatArray
 #: The floor of every exponent (see :func:`_shifted_exp`).
 EXP_FLOOR = -500.0
 
-__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities", "coverage"]
+__all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities", "coverage",
+           "piece_weights"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -272,3 +274,18 @@ def gmr_field(
         local = ca.mtimes(a, x) + ca.repmat(c, 1, n)
         out = out + ca.repmat(e[k, :], d, 1) * local
     return out * ca.repmat(1 / ca.sum1(e), d, 1)
+
+
+def piece_weights(xe: Sym, xn: Sym, points: Sequence[tuple[float, float]], length: float) -> tuple[Sym, Sym]:
+    """Softmax numerators of pieces at plane ``points`` (metres) with reach ``length`` at plane
+    points ``(xe, xn)`` (rows (1, n)): ``e_j = exp(max(q_j - max_i q_i, EXP_FLOOR))`` with
+    ``q_j = -|x - p_j|^2 / (2 length^2)`` (the largest is 1), and ``max_i q_i``. The corridor
+    :class:`clfgmr.field.Pull` and the no-go :class:`clfgmr.modulation.Modulation`'s corridor reference build their weights
+    here, so that the same pieces give the very same expressions and a Function with
+    common-subexpression elimination (:data:`FUNCTION_OPTIONS`) computes them once."""
+    k = len(points)
+    q = ca.vertcat(*[-((xe - p[0]) ** 2 + (xn - p[1]) ** 2) / (2 * length**2) for p in points])
+    top = q[0, :]
+    for r in range(1, k):
+        top = maximum(top, q[r, :])
+    return ca.exp(maximum(q - ca.repmat(top, k, 1), EXP_FLOOR)), top

@@ -18,7 +18,8 @@ from typing import Any
 
 from ._checks import Interval, index_groups, indices, is_integer, validate
 from .demos import Scaling
-from .field import LoopSettings, Margin, Modulation, Pull, StepGuard, envelope_for
+from .field import LoopSettings, Margin, Pull, StepGuard, envelope_for
+from .modulation import Modulation
 
 __all__ = ["SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "NoGoModulation", "loop_settings"]
 
@@ -188,7 +189,7 @@ Ring = tuple[tuple[float, float], ...]
 class NoGoModulation:
     """No-go zones the guidance keeps out of, on the plane of two ``components`` (east, north),
     physical units (metres, seconds). ``polygons`` are the zones as ``(outline, holes)`` rings of
-    ``(east, north)`` vertices; with the barrier ``h`` of :func:`clfgmr.field.barrier` over their
+    ``(east, north)`` vertices; with the barrier ``h`` of :func:`clfgmr.modulation.barrier` over their
     edges (``clearance``, the berth's ``berth_radius`` and ``ramp``, the soft minimum's length
     ``sigma``), ``n = grad h / |grad h|`` and, on the plane part ``f_p`` of the guidance,
     ``f_n = f_p . n``, ``f_t = f_p - f_n n``::

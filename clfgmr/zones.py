@@ -366,7 +366,7 @@ class EdgeGrid:
 def edge_grid(segments: Sequence[tuple[float, float, float, float]], cutoff: tuple[float, float], *,
               cells: int = 64) -> EdgeGrid:
     """The :class:`EdgeGrid` of the edges ``segments`` (metres) for the barrier's ``cutoff = (r_1,
-    r_2)`` (:meth:`clfgmr.field.Modulation.cutoff`): at most ``cells`` cells along the longer side
+    r_2)`` (:meth:`clfgmr.modulation.Modulation.cutoff`): at most ``cells`` cells along the longer side
     of the edges' box grown by ``r_1``, none smaller than ``r_2 / 4``. Distances carry a pad of a
     micrometre per kilometre of the box for the roundings of the points' cell and of ``d_i``."""
     import shapely  # deferred: ~0.1 s

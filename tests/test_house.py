@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "clfgmr"
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "_sym", "_checks", "_typing", "_version", "_files", "_integrity", "_threads", "state", "data"}),
     frozenset({"demos", "gmr", "clf"}),
-    frozenset({"field", "integrate", "terms"}),
+    frozenset({"field", "modulation", "integrate", "terms"}),
     frozenset({"model"}),
     frozenset({"fit"}),
     frozenset({"modelfile", "metrics", "simulate", "codegen", "_csource", "plot", "certify", "estimator",

@@ -219,7 +219,7 @@ def test_random_start_crossings_match_a_path_by_path_recount():
 def _barrier_fn(term):
     import casadi as ca
 
-    from clfgmr.field import barrier
+    from clfgmr.modulation import barrier
 
     pe, pn = ca.SX.sym("e"), ca.SX.sym("n")
     return ca.Function("h", [pe, pn], list(barrier(pe, pn, term.segments, term.clearance, term.berth_radius, term.ramp,
@@ -231,7 +231,7 @@ def test_barrier_is_a_soft_distance_below_the_exact_one():
     least ``d - c - margin - sigma ln 5`` (four edges and the floor) everywhere, at most ``d - c -
     margin`` within ``r_1``, at least the influence beyond it, with a unit gradient away from the
     zone outside its corners' reach."""
-    from clfgmr.field import barrier_cutoff
+    from clfgmr.modulation import barrier_cutoff
 
     zones = NoGoZones(((SQUARE + 1000.0, ()),), 5.0)
     term = zones.modulation(sigma=0.5, influence=30.0)
