@@ -67,6 +67,7 @@ from ._integrity import (
     read_key,
     signature_field,
 )
+from ._records import result_from_dict, stage_to_dict, state_from_metadata, state_metadata
 from ._typing import FloatArray
 from .demos import Scaling
 from .errors import ModelFileError, UsageError
@@ -77,13 +78,10 @@ from .model import (
     ControlStep,
     CorridorPull,
     DisturbanceMargin,
-    FitResult,
     GuidanceModel,
     NoGoModulation,
     SpeedEnvelope,
-    StageResult,
 )
-from .state import Frame, StateSpace
 
 __all__ = ["save_model", "load_model", "model_document", "model_from_document", "model_hash", "read_key",
            "sign_model_file", "SIGNATURE_ALGORITHM",
@@ -110,93 +108,6 @@ _KNOWN_KEYS = frozenset(("n_dims", "n_gaussians", "n_asym", "rho0", "scaling", "
 FORMAT = "clfgmr-model"
 
 
-def _state_metadata(state: StateSpace) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if state.kind is not None:
-        out["state"] = state.kind
-    if state.names is not None:
-        out["state_names"] = list(state.names)
-    if state.units is not None:
-        out["state_units"] = list(state.units)
-    if state.frame is not None:
-        out["frame"] = state.frame.to_dict()
-    return out
-
-
-def _state_from_metadata(meta: dict[str, Any], n_dims: int, where: str) -> StateSpace:
-    """Pop the state keys from ``meta`` and build the description."""
-    kind = meta.pop("state", None)
-    names = meta.pop("state_names", None)
-    units = meta.pop("state_units", None)
-    frame_doc = meta.pop("frame", None)
-    for key, value in (("state_names", names), ("state_units", units)):
-        if value is not None and not (isinstance(value, list) and all(isinstance(v, str) for v in value)):
-            raise ModelFileError(f"{where}: metadata '{key}' must be a list of strings")
-    if kind is not None and not isinstance(kind, str):
-        raise ModelFileError(f"{where}: metadata 'state' must be a string")
-    if frame_doc is not None and not (isinstance(frame_doc, dict) and isinstance(frame_doc.get("target"), dict)):
-        raise ModelFileError(f"{where}: metadata 'frame' must be an object with a 'target' object")
-    try:
-        frame = Frame.from_dict(frame_doc) if frame_doc is not None else None
-        base = StateSpace.of_kind(kind, frame) if kind is not None else StateSpace.generic(n_dims)
-        return StateSpace(
-            n_dims,
-            base.kind,
-            tuple(names) if names is not None else base.names,
-            tuple(units) if units is not None else base.units,
-            base.angles,
-            base.position,
-            base.radial,
-            frame,
-        )
-    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as err:
-        raise ModelFileError(f"{where}: invalid state description in 'metadata': {err}") from err
-
-
-def _stage_to_dict(s: StageResult) -> dict[str, Any]:
-    return {"stage": s.stage, "f": s.objective, "status": s.status, "iterations": s.iterations, "time": s.time}
-
-
-def _typed(doc: Any, spec: dict[str, type | tuple[type, ...]], what: str, where: str) -> dict[str, Any]:
-    """``doc`` as an object with exactly the keys of ``spec``, each of its type (a float field
-    takes an integer; no field takes a bool unless it is one)."""
-    if not isinstance(doc, dict):
-        raise ModelFileError(f"{where}: {what} must be an object")
-    unknown, missing = sorted(set(doc) - set(spec)), sorted(set(spec) - set(doc))
-    if unknown or missing:
-        raise ModelFileError(f"{where}: {what}: " + "; ".join(
-            ([f"unknown keys {unknown}"] if unknown else []) + ([f"missing keys {missing}"] if missing else [])))
-    for key, kind in spec.items():
-        value = doc[key]
-        ok = isinstance(value, kind) and not (isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple)
-                                                                                         else (kind,)))
-        if not ok:
-            raise ModelFileError(f"{where}: {what}: '{key}' has the wrong type ({type(value).__name__})")
-    return dict(doc)
-
-
-_NUMBER = (int, float)
-_STAGE_FIELDS: dict[str, type | tuple[type, ...]] = {
-    "stage": str, "f": _NUMBER, "status": str, "iterations": int, "time": _NUMBER}
-_RESULT_FIELDS: dict[str, type | tuple[type, ...]] = {
-    "success": bool, "status": str, "message": str, "iterations": int, "objective_gmr": _NUMBER,
-    "objective_warm_start": _NUMBER, "objective_after_clf_prefit": _NUMBER, "objective": _NUMBER,
-    "wall_time": _NUMBER, "stages": list}
-
-
-def _stage_from_dict(doc: Any, where: str = "model file") -> StageResult:
-    d = _typed(doc, _STAGE_FIELDS, "a fit_result stage", where)
-    return StageResult(d["stage"], float(d["f"]), d["status"], d["iterations"], float(d["time"]))
-
-
-def _result_from_dict(doc: Any, where: str) -> FitResult:
-    d = _typed(doc, _RESULT_FIELDS, "'fit_result'", where)
-    stages = tuple(_stage_from_dict(x, where) for x in d.pop("stages"))
-    return FitResult(d["success"], d["status"], d["message"], d["iterations"], float(d["objective_gmr"]),
-                     float(d["objective_warm_start"]), float(d["objective_after_clf_prefit"]),
-                     float(d["objective"]), float(d["wall_time"]), stages)
-
-
 def _content(model: GuidanceModel) -> dict[str, Any]:
     result = None
     r = model.fit_result
@@ -211,7 +122,7 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
             "objective_after_clf_prefit": r.objective_after_clf_prefit,
             "objective": r.objective,
             "wall_time": r.wall_time,
-            "stages": [_stage_to_dict(s) for s in r.stages],
+            "stages": [stage_to_dict(s) for s in r.stages],
         }
     content = jsonable(
         {
@@ -229,7 +140,7 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
                 "covariances": model.gmm.covariances,
             },
             "clf": {"p0": model.p0, "p_asym": model.p_asym, "mu_asym": model.mu_asym},
-            "metadata": {**dict(model.metadata), **_state_metadata(model.state)},
+            "metadata": {**dict(model.metadata), **state_metadata(model.state)},
             "fit_result": result,
         },
         "model",
@@ -423,12 +334,12 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     p_asym = _array(clf_doc, "p_asym", (l, d, d), where)
     mu_asym = _array(clf_doc, "mu_asym", (l, d), where)
     result_doc = content.get("fit_result")
-    result = None if result_doc is None else _result_from_dict(result_doc, where)
+    result = None if result_doc is None else result_from_dict(result_doc, where)
     metadata = content.get("metadata") or {}
     if not isinstance(metadata, dict):
         raise ModelFileError(f"{where}: 'metadata' must be an object")
     metadata = dict(metadata)
-    state = _state_from_metadata(metadata, d, where)
+    state = state_from_metadata(metadata, d, where)
     unknown = sorted(set(content) - _KNOWN_KEYS)
     if unknown:
         raise ModelFileError(f"{where}: unknown model key {unknown[0]!r} (a term this clfgmr does not know; "
