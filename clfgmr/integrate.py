@@ -7,16 +7,13 @@ arrays (the disturbed rollouts of :mod:`clfgmr.simulate`, the toy problems).
 
 from __future__ import annotations
 
-import atexit
-import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
 
+from . import _jit
 from ._threads import threads
 from ._typing import FloatArray
 
@@ -67,44 +64,19 @@ def step_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str, metho
 #: Rollouts of at least this many steps in all (starts x steps) run a compiled step (see
 #: :func:`compiled`); shorter ones are not worth the compiler's ~0.2 s.
 JIT_MIN_STEPS = 50_000
-#: Flags of the compiled step: no fused multiply-adds and no fast-math, so that the compiled step
-#: computes the same doubles as CasADi's virtual machine (checked bit for bit by the tests).
-JIT_FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
 #: Where a compiled step comes from: called only when a rollout is long enough to want it (the
 #: caller keeps what it returns, e.g. :class:`clfgmr.GuidanceModel` per step Function).
 Compiler = Callable[[], ca.Function]
 
 
 def compiled(step: ca.Function) -> ca.Function:
-    """``step`` compiled to machine code by the system C compiler (CasADi's ``jit`` through the
-    ``shell`` compiler; 3-4x faster per step, the same numbers), or ``step`` itself when there is
-    no working compiler or ``$CLFGMR_JIT`` is ``0``. Not cached here: the caller keeps it."""
-    if os.environ.get("CLFGMR_JIT", "1") == "0":
-        return step
-    cc = next((c for c in (os.environ.get("CC"), "cc", "gcc", "clang") if c and shutil.which(c)), None)
-    if cc is None:
+    """``step`` compiled to machine code by the system C compiler (:func:`clfgmr._jit.compiled`;
+    3-4x faster per step, the same numbers), or ``step`` itself when there is no working compiler
+    or ``$CLFGMR_JIT`` is ``0``."""
+    if not _jit.enabled():
         return step
     x = [ca.SX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
-    options: dict[str, Any] = {"compiler": cc, "flags": list(JIT_FLAGS), "verbose": False, "directory": _jit_folder(),
-                               "cleanup": False}  # the folder goes at exit (CasADi would warn, finding it gone)
-    try:
-        return ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out(),
-                           {"jit": True, "jit_cleanup": False, "compiler": "shell", "jit_options": options})
-    except RuntimeError:  # the compiler failed: the virtual machine computes the same
-        return step
-
-
-_FOLDER: list[str] = []
-
-
-def _jit_folder() -> str:
-    """A private temporary folder for the compiler's files (not the working directory), removed
-    when the process ends."""
-    if not _FOLDER:
-        folder = tempfile.mkdtemp(prefix="clfgmr-jit-")
-        atexit.register(shutil.rmtree, folder, True)
-        _FOLDER.append(folder + os.sep)
-    return _FOLDER[0]
+    return _jit.compiled(ca.Function(f"{step.name()}_jit", x, step.call(x), step.name_in(), step.name_out()))
 
 
 def _fast(step: ca.Function, fast: Compiler | None, total_steps: int) -> ca.Function:

@@ -113,15 +113,14 @@ def test_counted_gauss_newton_factors_equal_the_residual_jacobian(rest):
     settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=2).scaling, None)
     theta = random_theta(lay, rng)
     factors = _nlp.residual_jacobian(lay, x, v, settings, None, counts=counts)
-    flat = np.asarray(factors.jacobian(theta))
-    blocks = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n)])
+    blocks = factors.stacked(theta)
     g = np.eye(p)
     if rest:
         g[factors.rows] = np.asarray(factors.chain(theta))
     t = ca.MX.sym("t", p)
     counted = _nlp.residual(lay, t, x, v, settings, None, counts)
     reference = np.asarray(ca.Function("J", [t], [ca.jacobian(counted, t)])(theta))
-    np.testing.assert_allclose((blocks @ g).reshape(2 * n, p), reference, atol=1e-12, rtol=1e-10)
+    np.testing.assert_allclose(blocks @ g, reference, atol=1e-12, rtol=1e-10)
     plain = np.asarray(ca.Function("r", [t], [_nlp.residual(lay, t, x, v, settings, None)])(theta)).reshape(n, 2)
     np.testing.assert_allclose(np.asarray(ca.Function("r", [t], [counted])(theta)).reshape(n, 2),
                                np.sqrt(counts)[:, None] * plain, rtol=1e-13)

@@ -228,8 +228,7 @@ def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
     settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)
     theta = random_theta(lay, rng)
     factors = _nlp.residual_jacobian(lay, x, v, settings, None)
-    flat = np.asarray(factors.jacobian(theta))  # (d, P N): sample-major (d, P) blocks
-    per_sample = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n)])
+    stacked = factors.stacked(theta)  # (d N, P): row d s + c for sample s, component c
     assert (factors.chain is not None) == rest
     g = np.eye(p)
     if rest:
@@ -237,7 +236,7 @@ def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
         assert not np.allclose(g, np.eye(p))
     t = ca.MX.sym("t", p)
     reference = ca.Function("J", [t], [ca.jacobian(_nlp.residual(lay, t, x, v, settings, None), t)])
-    np.testing.assert_allclose((per_sample @ g).reshape(2 * n, p), np.asarray(reference(theta)), atol=1e-12, rtol=1e-10)
+    np.testing.assert_allclose(stacked @ g, np.asarray(reference(theta)), atol=1e-12, rtol=1e-10)
 
 
 @pytest.mark.parametrize("rest", [False, True])
@@ -337,15 +336,14 @@ def test_rollout_window_jacobian_equals_the_residual_jacobian(rest):
     settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=3).scaling, None)
     theta = random_theta(lay, rng)
     factors = _nlp.residual_jacobian(lay, x, v, settings, None, windows=windows)
-    flat = np.asarray(factors.jacobian(theta))
-    blocks = np.stack([flat[:, s * p : (s + 1) * p] for s in range(n + nw)])
+    blocks = factors.stacked(theta)
     g = np.eye(p)
     if rest:
         g[factors.rows] = np.asarray(factors.chain(theta))
     t = ca.MX.sym("t", p)
     stacked = ca.vertcat(_nlp.residual(lay, t, x, v, settings, None), windows.residual(lay.field_parameters(t), settings, None))
     reference = np.asarray(ca.Function("J", [t], [ca.jacobian(stacked, t)])(theta))
-    np.testing.assert_allclose((blocks @ g).reshape(2 * (n + nw), p), reference, atol=1e-12, rtol=1e-10)
+    np.testing.assert_allclose(blocks @ g, reference, atol=1e-12, rtol=1e-10)
 
 
 def test_one_euler_step_window_is_the_mean_velocity_error():

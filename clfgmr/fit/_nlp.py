@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .. import _jit
 from .._sym import Sym
 from .._threads import threads
 from .._typing import FloatArray, IntArray
@@ -147,9 +148,10 @@ def objective_function(layout: Layout, x: FloatArray, v: FloatArray, settings: L
 class ResidualJacobian:
     """The residual Jacobian for the Gauss-Newton Hessian, possibly in two factors.
 
-    ``jacobian``: ``theta -> J_phi`` laid out ``(d, P N)`` (sample-major blocks of ``(d, P)``),
-    the per-sample Jacobian with respect to the *effective* vector ``phi`` of
-    :meth:`Layout.effective`. ``chain``: None when ``phi = theta``; otherwise ``theta ->
+    ``jacobian``: ``theta -> J_phi^T`` laid out ``(P, d N)`` (sample-major blocks of ``(P, d)``:
+    in column-major memory, the rows of the ``(d N, P)`` matrix ``J_phi``, one per sample and
+    component; :meth:`stacked`), the per-sample Jacobian with respect to the *effective* vector
+    ``phi`` of :meth:`Layout.effective`. ``chain``: None when ``phi = theta``; otherwise ``theta ->
     d phi[rows] / d theta`` for the entries ``rows`` that differ (the offsets of the rest
     parametrisation), so that ``J_theta = J_phi G`` with ``G`` the identity but for those rows.
     """
@@ -158,6 +160,11 @@ class ResidualJacobian:
     chain: ca.Function | None = None
     rows: IntArray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
+    def stacked(self, theta: FloatArray) -> FloatArray:
+        """``J_phi`` at ``theta`` as a ``(d N, P)`` array, row ``d s + c`` for sample ``s``,
+        component ``c`` (samples' rows, then windows')."""
+        return np.asarray(self.jacobian(theta)).T
+
 
 class NormalEquations:
     """``theta -> (J_r^T J_r / N, J_r^T r / N)`` of a :class:`ResidualJacobian` (the Gauss-Newton
@@ -165,7 +172,11 @@ class NormalEquations:
     the Levenberg-Marquardt loop.
 
     The Jacobian is evaluated straight into numpy memory (``Function.buffer``): converting the
-    returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s). With the
+    returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s). It arrives
+    as the C-ordered ``(d N, P)`` matrix ``A``; the products are ``dot(A^T, A)`` and
+    ``dot(A^T, r)`` with ``A^T`` copied to C order once per evaluation — the BLAS calls (and so
+    the rounding) of ``numpy.tensordot``, which made two copies of a differently laid-out array
+    (3-D case: 0.20 of 0.44 s per iteration in those copies). With the
     rest parametrisation ``J_theta = J_phi G`` and the matrix is ``G^T (J_phi^T J_phi) G`` (the
     second derivatives of ``phi(theta)`` are left out, as Gauss-Newton leaves out those of the
     residual).
@@ -177,9 +188,9 @@ class NormalEquations:
         self._chain, self._chain_rows = factors.chain, factors.rows
         self.scale = 1.0 / n_samples
         self._x = np.zeros(n_x)
-        self.d = int(jacobian.size1_out(0))
-        # (d, n_x * N) column-major = (N, n_x, d) row-major
-        self._jac = np.zeros((int(jacobian.size2_out(0)) // n_x, n_x, self.d))
+        self.n_rows = int(jacobian.size2_out(0))  # d N rows: (P, d N) column-major = (d N, P) row-major
+        self._jac = np.zeros((self.n_rows, n_x))
+        self._jac_t = np.zeros((n_x, self.n_rows))  # A^T in C order, filled per evaluation
         self._buffer, self._trigger = jacobian.buffer()
         # CasADi's stubs want a size argument that its Python binding takes from the memoryview
         self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
@@ -192,7 +203,7 @@ class NormalEquations:
     def gradient_at_last(self, r: FloatArray) -> FloatArray:
         """``J_r^T r / N`` with the Jacobian of the point last given to :meth:`with_gradient` and
         another residual ``r`` (the structured secant's ``J_k^T r_{k+1}``; no new evaluation)."""
-        g = np.tensordot(self._jac, r.reshape(-1, self.d), axes=([0, 2], [0, 1])) * self.scale
+        g = np.dot(self._jac_t, r.reshape(-1)) * self.scale
         gm = self._chain_matrix()
         return np.asarray(g if gm is None else gm.T @ g)
 
@@ -209,8 +220,9 @@ class NormalEquations:
         (``vec`` of the (d, n) residuals, samples' then windows'; None: an empty gradient)."""
         self._x[:] = np.asarray(x).reshape(-1)
         self._trigger()
-        h = np.tensordot(self._jac, self._jac, axes=([0, 2], [0, 2])) * self.scale
-        g = np.zeros(0) if r is None else np.tensordot(self._jac, r.reshape(-1, self.d), axes=([0, 2], [0, 1])) * self.scale
+        self._jac_t[...] = self._jac.T
+        h = np.dot(self._jac_t, self._jac) * self.scale
+        g = np.zeros(0) if r is None else np.dot(self._jac_t, r.reshape(-1)) * self.scale
         gm = self._chain_matrix()
         if gm is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
             h = gm.T @ h @ gm
@@ -224,8 +236,10 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     """The residual Jacobian of the Gauss-Newton Hessian (see :class:`ResidualJacobian`).
 
     One SX function of a single sample, differentiated and ``map``-ped over the data (on two
-    threads: the samples are independent, so the result is the same bit for bit): built in
-    0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279), where the Jacobian of the MX
+    threads: the samples are independent, so the result is the same bit for bit) and compiled
+    to machine code when the data are large enough (:data:`JIT_MIN_ROWS`; the same doubles):
+    built in 0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279; today 0.13 s on the
+    virtual machine, 0.03 s compiled), where the Jacobian of the MX
     graph of all samples took 13.5 s to build and 0.42 s to evaluate. The per-sample function
     is always that of the plain field: the rest parametrisation's correction, which depends on
     every gating parameter, is differentiated once per iteration (``chain``) instead of once per
@@ -249,7 +263,8 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights, ci if pulled else None)
     if counts is not None:
         r = ni * r
-    one = ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts))])
+    one = _fast(ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts)).T]),
+                x.shape[0])
     many = one.map(x.shape[0], "thread", min(2, threads()))
     pull = _pull_at(settings, x)
     if pull is None:
@@ -261,7 +276,8 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
         if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
             za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
             rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
-            one_w = ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts))])
+            one_w = _fast(ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts)).T]),
+                          windows.n * windows.substeps)
             out = ca.horzcat(out, one_w.map(windows.n, "thread", min(2, threads()))(p, _columns(windows.za), _columns(windows.zb),
                                                                       ca.DM(windows.tw.reshape(1, -1))))
         return out
@@ -274,6 +290,22 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     chain = ca.Function("clfgmr_rest_chain", [th], [ca.densify(ca.jacobian(phi[rows.tolist()], th))])
     jac = ca.Function("clfgmr_residual_jacobian", [th], [blocks(phi)])
     return ResidualJacobian(jac, chain, rows)
+
+
+#: A stage's per-sample Jacobian is compiled (:func:`clfgmr._jit.compiled`; the same doubles, 4-5
+#: times faster to evaluate) when it is evaluated at least this many times per call of the
+#: mapped Jacobian (samples; windows times their Euler steps), or when this process compiled the
+#: same source before. Compiling costs 0.3 s (2-D, K = 5) to 2 s (3-D, K = 12); below ~2000
+#: samples a stage's iterations do not win that back.
+JIT_MIN_ROWS = 2000
+
+
+def _fast(one: ca.Function, rows: int) -> ca.Function:
+    """``one`` compiled when ``rows`` evaluations per call pay for the compiler (see
+    :data:`JIT_MIN_ROWS`), or when it is compiled already; else ``one``."""
+    if rows >= JIT_MIN_ROWS:
+        return _jit.compiled(one)
+    return _jit.lookup(one) or one
 
 
 def axis_weights(options: FitOptions, vs: FloatArray) -> FloatArray | None:

@@ -1,0 +1,103 @@
+"""Compiled CasADi Functions (clfgmr._jit) compute the virtual machine's doubles, once per source."""
+
+from __future__ import annotations
+
+import logging
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from clfgmr import _jit
+
+needs_cc = pytest.mark.skipif(_jit.compiler() is None, reason="no C compiler: the virtual machine is used")
+
+
+def _function(name: str = "clfgmr_test_jit", scale: float = 0.3) -> ca.Function:
+    """Transcendentals, a branch-free max, sums whose order matters for rounding, a Jacobian."""
+    x = ca.SX.sym("x", 3)
+    p = ca.SX.sym("p", 4)
+    e = ca.exp(-scale * ca.sumsqr(x - p[:3])) * ca.tanh(p[3] * x[0]) + ca.sqrt(1 + x[1] ** 2) * ca.fmax(x[2], p[0])
+    out = ca.vertcat(e, ca.log1p(ca.fabs(x[0] * p[1])) / (1 + p[2] ** 2), x[0] * x[1] + x[1] * x[2] + x[2] * x[0])
+    return ca.Function(name, [x, p], [out, ca.jacobian(out, p)], ["x", "p"], ["f", "jac"])
+
+
+@needs_cc
+def test_the_compiled_function_returns_the_virtual_machines_doubles(monkeypatch):
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    fn = _function()
+    fast = _jit.compiled(fn)
+    assert fast is not fn and fast.name() == fn.name()
+    assert [fast.name_in(i) for i in range(2)] == ["x", "p"] and fast.size_out(1) == fn.size_out(1)
+    rng = np.random.default_rng(0)
+    xs, ps = rng.normal(size=(3, 500)) * 3, rng.normal(size=(4, 500)) * 2
+    vm, jit = fn.map(500), fast.map(500, "thread", 2)
+    for a, b in zip(vm(xs, ps), jit(xs, ps)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bit for bit, not approximately
+
+
+@needs_cc
+def test_a_source_is_compiled_once_and_looked_up_after(monkeypatch):
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    fn = _function("clfgmr_test_jit_once", scale=0.7)
+    assert _jit.lookup(fn) is None  # never compiled in this process
+    fast = _jit.compiled(fn)
+    assert _jit.compiled(_function("clfgmr_test_jit_once", scale=0.7)) is fast  # the same source: the same library
+    assert _jit.lookup(fn) is fast
+    other = _function("clfgmr_test_jit_once", scale=0.71)  # another constant is another source
+    assert _jit.lookup(other) is None
+
+
+def test_off_by_environment_returns_the_function_itself(monkeypatch):
+    monkeypatch.setenv(_jit.JIT_ENV, "0")
+    fn = _function("clfgmr_test_jit_off")
+    assert _jit.compiled(fn) is fn
+    assert _jit.lookup(fn) is None
+    assert not _jit.enabled()
+
+
+def test_a_failing_compiler_falls_back_to_the_virtual_machine(monkeypatch, tmp_path, caplog):
+    broken = tmp_path / "broken-cc"
+    broken.write_text("#!/bin/sh\necho 'broken-cc: cannot compile' >&2\nexit 1\n")
+    broken.chmod(0o755)
+    monkeypatch.setenv("CC", str(broken))
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    fn = _function("clfgmr_test_jit_broken", scale=0.9)
+    with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
+        assert _jit.compiled(fn) is fn
+    assert "cannot compile" in caplog.text and "clfgmr_test_jit_broken" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
+        assert _jit.compiled(fn) is fn  # not retried, not logged again
+    assert caplog.text == ""
+
+
+@needs_cc
+def test_the_fits_jacobian_is_compiled_for_large_stages_with_the_same_numbers(monkeypatch):
+    """The residual Jacobian of a stage with many samples is compiled, and it equals the virtual
+    machine's bit for bit (so a fit's path is the same with or without a compiler)."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+    from problems import toy
+
+    from helpers import random_theta
+
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    rng = np.random.default_rng(4)
+    lay = Layout(2, 3, 1, True)
+    n = _nlp.JIT_MIN_ROWS
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=5).scaling, None)
+    theta = random_theta(lay, rng)
+    before = len(_jit._LIBRARIES)
+    small = _nlp.residual_jacobian(lay, x[: n - 1], v[: n - 1], settings, None)  # too few samples to pay
+    assert len(_jit._LIBRARIES) == before
+    fast = _nlp.residual_jacobian(lay, x, v, settings, None)
+    assert len(_jit._LIBRARIES) == before + 1  # the per-sample Jacobian, compiled
+    monkeypatch.setenv(_jit.JIT_ENV, "0")
+    slow = _nlp.residual_jacobian(lay, x, v, settings, None)
+    a, b = fast.stacked(theta), slow.stacked(theta)
+    assert a.shape == (2 * n, lay.size) and np.abs(a).max() > 0
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(small.stacked(theta), b[: 2 * (n - 1)])
