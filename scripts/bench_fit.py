@@ -11,11 +11,20 @@ the best J known for the case; that best J comes from a long reference run (``--
 the same pipeline with the stall rule off and a large iteration limit, run once and printed), or
 from ``--best`` when known. Every run also reports its own final J.
 
+Side by side with another checkout (``--baseline``): each run is a fresh process of one checkout
+(its own ``clfgmr``, ``problems/`` and ``scripts/``), the two alternating, ``--repeat`` rounds;
+it prints the median wall time of ``fit()`` (or of the vessel pipeline's ``fit_log``) for each,
+their final J and whether the two fits are the same to the last bit. The vessel cases are the
+port benchmark's scenes with the vessel defaults (``entry`` = the bundled log, ``basin`` = the
+generated second harbour).
+
 Usage::
 
     python scripts/bench_fit.py --case 2d --repeat 5
     python scripts/bench_fit.py --case 2d --reference --max-iter 3000
     python scripts/bench_fit.py --case 2d --hessian exact --repeat 3      # compare configurations
+    git worktree add /tmp/base HEAD~1
+    python scripts/bench_fit.py --baseline /tmp/base --cases 2d 3d entry-xy entry-xyh basin-xy basin-xyh --repeat 3
 """
 
 from __future__ import annotations
@@ -26,7 +35,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives at the repository root
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import time
 import warnings
 
@@ -65,7 +77,75 @@ def time_to(trace: list[tuple[str, float, float]], final_stage: str, target: flo
     return None
 
 
+VESSEL_CASES = ("entry-xy", "entry-xyh", "basin-xy", "basin-xyh")
+
+
+def child(root: str, case: str) -> None:
+    """One fit of ``case`` with the checkout at ``root`` (its own package, problems/ and scripts/);
+    prints one JSON line: the fit's wall time, J and a digest of the fitted numbers."""
+    import hashlib
+    import tempfile
+
+    sys.path[:0] = [str(Path(root) / "scripts"), root]
+    for name in [m for m in sys.modules if m == "clfgmr" or m.startswith(("clfgmr.", "problems"))]:
+        del sys.modules[name]
+    import numpy as np
+    import sklearn.mixture  # noqa: F401  - a one-time import, kept out of the timings
+
+    import clfgmr
+
+    assert Path(clfgmr.__file__).resolve().is_relative_to(Path(root).resolve()), clfgmr.__file__
+    with warnings.catch_warnings(), tempfile.TemporaryDirectory() as tmp:
+        warnings.simplefilter("ignore")
+        if case in VESSEL_CASES:
+            import bench_port
+
+            scene, state = case.split("-")
+            log = bench_port.scene_log(scene, Path(tmp))
+            model, _, _ = bench_port.fit_scene(log, state)
+        else:
+            from clfgmr import fit as fit_
+            from problems.lasa import load_shape as load
+            from problems.lasa import load_shape_with_heading as load3
+
+            demos = load("Angle", [0, 1, 2]) if case == "2d" else load3("Angle", [0, 1, 2], 3000)
+            model = fit_(demos, n_gaussians=CASES[case]["n_gaussians"], n_asym=CASES[case]["n_asym"], rho0=0.1,
+                         random_state=0)
+    r = model.fit_result
+    digest = hashlib.sha256(np.ascontiguousarray(model.gmm.means).tobytes() + np.asarray(model.p0).tobytes()).hexdigest()
+    print(json.dumps({"wall": r.wall_time, "J": r.objective, "digest": digest[:16],
+                      "stages": [(s.stage, s.iterations, round(s.time, 2)) for s in r.stages]}))
+
+
+def compare(baseline: str, cases: list[str], repeat: int) -> None:
+    """``--baseline``: each case ``repeat`` times with each checkout, alternating, medians side by side."""
+    here = str(Path(__file__).resolve().parents[1])
+    roots = {"baseline": str(Path(baseline).resolve()), "current": here}
+    print(f"baseline {roots['baseline']} against current {here}; {repeat} rounds, each run a fresh process")
+    rows = []
+    for case in cases:
+        runs: dict[str, list[dict]] = {"baseline": [], "current": []}
+        for _ in range(repeat):
+            for which, root in roots.items():
+                out = subprocess.run([sys.executable, __file__, "--child", root, case], capture_output=True, text=True,
+                                     check=True, env={**os.environ, "PYTHONHASHSEED": "0"})
+                runs[which].append(json.loads(out.stdout.strip().splitlines()[-1]))
+                print(f"  {case:10s} {which:8s} wall {runs[which][-1]['wall']:7.2f} s  J {runs[which][-1]['J']:.6g}  "
+                      f"stages {runs[which][-1]['stages']}", flush=True)
+        b, c = runs["baseline"], runs["current"]
+        same = all(r["digest"] == b[0]["digest"] for r in b + c)
+        rows.append((case, statistics.median(r["wall"] for r in b), statistics.median(r["wall"] for r in c),
+                     statistics.median(r["J"] for r in b), statistics.median(r["J"] for r in c), same))
+    print("\n| case | baseline: median wall [s] | current: median wall [s] | speed-up | J baseline | J current | same fit, bit for bit |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for case, wb, wc, jb, jc, same in rows:
+        print(f"| {case} | {wb:.2f} | {wc:.2f} | {wb / wc:.2f}x | {jb:.6g} | {jc:.6g} | {'yes' if same else 'no'} |")
+
+
 def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--child":
+        child(sys.argv[2], sys.argv[3])
+        return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", choices=sorted(CASES), default="2d")
     ap.add_argument("--repeat", type=int, default=3)
@@ -78,7 +158,13 @@ def main() -> None:
                     help="FitOptions.axis_weights (J of 'balanced' runs is weighted: compare their Vrms)")
     ap.add_argument("--reference", action="store_true", help="one long run (stall rule off) to get the best J")
     ap.add_argument("--best", type=float, default=None, help="best known J for the 1 %% criterion")
+    ap.add_argument("--baseline", default=None, help="a checkout of the previous state: run side by side with it")
+    ap.add_argument("--cases", nargs="+", default=None, choices=sorted(CASES) + list(VESSEL_CASES),
+                    help="with --baseline: the cases to compare (default: --case)")
     args = ap.parse_args()
+    if args.baseline is not None:
+        compare(args.baseline, args.cases or [args.case], args.repeat)
+        return
 
     spec = CASES[args.case]
     kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], rho0=0.1, random_state=0, hessian=args.hessian)

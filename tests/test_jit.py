@@ -86,7 +86,7 @@ def test_the_fits_jacobian_is_compiled_for_large_stages_with_the_same_numbers(mo
     monkeypatch.delenv(_jit.JIT_ENV, raising=False)
     rng = np.random.default_rng(4)
     lay = Layout(2, 3, 1, True)
-    n = _nlp.JIT_MIN_ROWS
+    n = -(-_nlp.JIT_MIN_EVALUATIONS // _nlp.EXPECTED_ITERATIONS["joint"])  # the fewest rows that compile
     x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
     settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=5).scaling, None)
     theta = random_theta(lay, rng)

@@ -237,7 +237,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
 
     One SX function of a single sample, differentiated and ``map``-ped over the data (on two
     threads: the samples are independent, so the result is the same bit for bit) and compiled
-    to machine code when the data are large enough (:data:`JIT_MIN_ROWS`; the same doubles):
+    to machine code when the data are large enough (:data:`JIT_MIN_EVALUATIONS`; the same doubles):
     built in 0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279; today 0.13 s on the
     virtual machine, 0.03 s compiled), where the Jacobian of the MX
     graph of all samples took 13.5 s to build and 0.42 s to evaluate. The per-sample function
@@ -264,7 +264,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     if counts is not None:
         r = ni * r
     one = _fast(ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts)).T]),
-                x.shape[0])
+                x.shape[0], "joint" if fixed_head is None else "clf")
     many = one.map(x.shape[0], "thread", min(2, threads()))
     pull = _pull_at(settings, x)
     if pull is None:
@@ -277,7 +277,7 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
             za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
             rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
             one_w = _fast(ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts)).T]),
-                          windows.n * windows.substeps)
+                          windows.n)
             out = ca.horzcat(out, one_w.map(windows.n, "thread", min(2, threads()))(p, _columns(windows.za), _columns(windows.zb),
                                                                       ca.DM(windows.tw.reshape(1, -1))))
         return out
@@ -292,18 +292,23 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     return ResidualJacobian(jac, chain, rows)
 
 
-#: A stage's per-sample Jacobian is compiled (:func:`clfgmr._jit.compiled`; the same doubles, 4-5
-#: times faster to evaluate) when it is evaluated at least this many times per call of the
-#: mapped Jacobian (samples; windows times their Euler steps), or when this process compiled the
-#: same source before. Compiling costs 0.3 s (2-D, K = 5) to 2 s (3-D, K = 12); below ~2000
-#: samples a stage's iterations do not win that back.
-JIT_MIN_ROWS = 2000
+#: A per-sample Jacobian is compiled (:func:`clfgmr._jit.compiled`; the same doubles, 4-5 times
+#: faster to evaluate) when a stage is expected to evaluate it at least this many times (rows
+#: times iterations), or when this process compiled the same source before. Both costs scale
+#: with the function's size (measured here: compiling ~0.4 ms, the virtual machine ~3 ns per
+#: instruction and row on two threads), so the break-even is a count of evaluations, whatever
+#: the model: ~140 000.
+JIT_MIN_EVALUATIONS = 150_000
+#: Iterations a stage is expected to run, for that rule: the joint stages' per-sample function is
+#: the same source in both (compiled once, ~60-300 iterations in all); the CLF pre-fit's has the
+#: GMR's numbers in it (its own source) and usually stops at the stall rule's burn-in (60).
+EXPECTED_ITERATIONS = {"joint": 150, "clf": 60}
 
 
-def _fast(one: ca.Function, rows: int) -> ca.Function:
-    """``one`` compiled when ``rows`` evaluations per call pay for the compiler (see
-    :data:`JIT_MIN_ROWS`), or when it is compiled already; else ``one``."""
-    if rows >= JIT_MIN_ROWS:
+def _fast(one: ca.Function, rows: int, kind: str = "joint") -> ca.Function:
+    """``one`` compiled when ``rows`` evaluations per call over a stage's expected iterations pay
+    for the compiler (:data:`JIT_MIN_EVALUATIONS`), or when it is compiled already; else ``one``."""
+    if rows * EXPECTED_ITERATIONS[kind] >= JIT_MIN_EVALUATIONS:
         return _jit.compiled(one)
     return _jit.lookup(one) or one
 
