@@ -62,11 +62,13 @@ def step_function(field: Callable[[ca.SX], ca.SX], n_dims: int, name: str, metho
 
 
 #: Rollouts of at least this many steps in all (starts x steps) run a compiled step (see
-#: :func:`compiled`); shorter ones are not worth the compiler's ~0.2 s.
+#: :func:`compiled`); shorter ones are not worth the compiler's ~0.2 s, but they run it too once
+#: it exists (a long check's later, shorter segments: the starts that settled drop out).
 JIT_MIN_STEPS = 50_000
-#: Where a compiled step comes from: called only when a rollout is long enough to want it (the
-#: caller keeps what it returns, e.g. :class:`clfgmr.GuidanceModel` per step Function).
-Compiler = Callable[[], ca.Function]
+#: Where a compiled step comes from: ``fast(True)`` compiles it if need be (called when a rollout
+#: is long enough to want it), ``fast(False)`` returns it only if it exists already, else None
+#: (the caller keeps it, e.g. :class:`clfgmr.GuidanceModel` per step Function).
+Compiler = Callable[[bool], "ca.Function | None"]
 
 
 def compiled(step: ca.Function) -> ca.Function:
@@ -80,7 +82,9 @@ def compiled(step: ca.Function) -> ca.Function:
 
 
 def _fast(step: ca.Function, fast: Compiler | None, total_steps: int) -> ca.Function:
-    return fast() if fast is not None and total_steps >= JIT_MIN_STEPS else step
+    if fast is None:
+        return step
+    return fast(total_steps >= JIT_MIN_STEPS) or step
 
 
 def _mapped(fn: ca.Function, m: int) -> ca.Function:
@@ -91,7 +95,8 @@ def _mapped(fn: ca.Function, m: int) -> ca.Function:
 def rollout(step: ca.Function, starts: FloatArray, dt: float, n_steps: int, fast: Compiler | None = None) -> FloatArray:
     """``n_steps`` steps of ``step`` (from :func:`rk4_function`) from each row of ``starts``
     (m, d), evaluated as one mapped CasADi call on :func:`clfgmr._threads.threads` threads; with ``fast``, its
-    compiled form when there are at least :data:`JIT_MIN_STEPS` steps in all. Returns
+    compiled form when there are at least :data:`JIT_MIN_STEPS` steps in all or it is compiled
+    already (the same numbers either way). Returns
     (m, n_steps + 1, d)."""
     m, d = starts.shape
     out = np.zeros((m, n_steps + 1, d))

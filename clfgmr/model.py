@@ -351,13 +351,14 @@ class GuidanceModel:
             cache[key] = step_function(rhs, self.n_dims, f"clfgmr_{method}{suffix}", method)
         return cache[key]
 
-    def _compiled_step(self, field: str, method: str) -> ca.Function:
-        """:meth:`_step` compiled to machine code (:func:`clfgmr.integrate.compiled`), once per model."""
+    def _compiled_step(self, field: str, method: str, compile: bool = True) -> ca.Function | None:
+        """:meth:`_step` compiled to machine code (:func:`clfgmr.integrate.compiled`), once per model;
+        with ``compile=False`` only if that was done already (else None)."""
         key = (field, method)
         cache: dict[tuple[str, str], ca.Function] = self.__dict__.setdefault("_compiled_steps", {})
-        if key not in cache:
+        if key not in cache and compile:
             cache[key] = compiled(self._step(field, method))
-        return cache[key]
+        return cache.get(key)
 
     def rollout(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop",
                 method: str = "rk4") -> FloatArray:
@@ -385,7 +386,7 @@ class GuidanceModel:
             raise ValueError(f"{starts.shape[0]} rollouts of {int(n_steps)} steps hold {size:.3g} numbers, more than "
                              f"{MAX_ROLLOUT_VALUES:.0e} ({MAX_ROLLOUT_VALUES * 8 / 2**30:.0f} GiB): fewer starts, "
                              f"fewer steps or a larger dt (or advance(), which keeps only the end)")
-        out = rollout(self._step(field, method), starts, dt, int(n_steps), lambda: self._compiled_step(field, method))
+        out = rollout(self._step(field, method), starts, dt, int(n_steps), lambda now: self._compiled_step(field, method, now))
         return out[0] if single else out
 
     def advance(self, x0: ArrayLike, dt: float, n_steps: int, *, field: str = "closed-loop",
@@ -393,7 +394,7 @@ class GuidanceModel:
         """The end of :meth:`rollout` (equal to its last sample bit for bit) without storing the
         path: (d,) -> (d,) or (m, d) -> (m, d). Use it for many starts or long horizons."""
         starts, single = self._starts(x0, dt, n_steps, field, method)
-        end = advance(self._step(field, method), starts, dt, int(n_steps), lambda: self._compiled_step(field, method))
+        end = advance(self._step(field, method), starts, dt, int(n_steps), lambda now: self._compiled_step(field, method, now))
         return end[0] if single else end
 
     def _starts(self, x0: ArrayLike, dt: float, n_steps: int, field: str, method: str) -> tuple[FloatArray, bool]:

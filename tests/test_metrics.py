@@ -151,6 +151,12 @@ def test_the_compiled_step_computes_the_same_numbers(monkeypatch):
     jit = model.advance(starts, 0.05, 400)
     path = model.rollout(starts, 0.05, 400)
     monkeypatch.setattr(integrate, "JIT_MIN_STEPS", 10**12)
-    vm = model.advance(starts, 0.05, 400)
+    used = []
+    real_fast = integrate._fast
+    monkeypatch.setattr(integrate, "_fast", lambda *a: used.append(real_fast(*a).name()) or real_fast(*a))
+    short = model.advance(starts, 0.05, 400)  # too short to compile, but compiled already: it runs compiled
+    vm = random_model(3, 6, 1, seed=11).advance(starts, 0.05, 400)  # the same model, never compiled
+    assert used == ["clfgmr_rk4_jit", "clfgmr_rk4"]
     np.testing.assert_array_equal(jit, vm)
+    np.testing.assert_array_equal(short, vm)
     np.testing.assert_array_equal(path[:, -1], vm)
