@@ -33,8 +33,12 @@ logger = logging.getLogger("clfgmr.jit")
 
 #: Environment variable: ``0`` turns compilation off.
 JIT_ENV = "CLFGMR_JIT"
-#: Compiler flags: no fused multiply-adds, no fast-math (the virtual machine's doubles).
-FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
+#: Compiler flags: no fused multiply-adds, no fast-math (the virtual machine's doubles). ``-O1``:
+#: these are long straight-line functions, which ``-O2`` compiles 1.5x slower for no faster code
+#: (measured here: a vessel model's RK4 step, 16 000 instructions, 3.3 s vs 5.1 s to compile,
+#: 1.24 vs 1.28 s for 51 200 steps; the 3-D fit's per-sample Jacobian 2.1 vs 2.3 s, 0.026 vs 0.033 s
+#: per evaluation; the same doubles at -O1, -O2 and -O3).
+FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
 
 _LOCK = threading.Lock()
 _LIBRARIES: dict[str, ca.Function] = {}  # source hash -> loaded Function
