@@ -39,7 +39,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import subprocess
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -48,6 +47,7 @@ from pathlib import Path
 
 import casadi as ca
 
+from . import _jit
 from ._csource import ERROR_CODES, FUNCTIONS, header, main_c, makefile, source, state_layout
 from ._files import jsonable
 from ._sym import FUNCTION_OPTIONS
@@ -227,13 +227,9 @@ def export_c(
 
 
 def find_c_compiler() -> str | None:
-    """Path of a C compiler (``$CC``, ``cc``, ``gcc``, ``clang``), or None."""
-    for candidate in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if candidate:
-            found = shutil.which(candidate)
-            if found:
-                return found
-    return None
+    """Path of a C compiler (``$CC``, ``cc``, ``gcc``, ``clang``), or None (the one
+    :func:`clfgmr._jit.compiler` finds)."""
+    return _jit.compiler()
 
 
 def compile_c(
