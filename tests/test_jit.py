@@ -101,3 +101,45 @@ def test_the_fits_jacobian_is_compiled_for_large_stages_with_the_same_numbers(mo
     assert a.shape == (2 * n, lay.size) and np.abs(a).max() > 0
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(small.stacked(theta), b[: 2 * (n - 1)])
+
+
+@needs_cc
+def test_a_stage_switches_to_the_compiled_jacobian_once_the_virtual_machine_cost_as_much(monkeypatch):
+    """Ski rental: a stage too small to compile up front runs on the virtual machine until its
+    evaluations there have cost what compiling would, then switches; the numbers never change."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+    from problems import toy
+
+    from helpers import random_theta
+
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setattr(_nlp, "JIT_MIN_EVALUATIONS", 400)
+    monkeypatch.setattr(_nlp, "EXPECTED_ITERATIONS", {"joint": 1, "clf": 1})
+    rng = np.random.default_rng(6)
+    lay = Layout(2, 3, 1, True)
+    n, nw = 30, 10
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    windows = _nlp.Windows(rng.uniform(-1, 1, (nw, 2)), rng.uniform(-1, 1, (nw, 2)), rng.uniform(0.1, 0.5, nw), 2.0, 2)
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=8).scaling, None)
+    before = set(_jit._LIBRARIES)
+    factors = _nlp.residual_jacobian(lay, x, v, settings, None, windows=windows)
+    assert set(_jit._LIBRARIES) == before and factors.upgrade is not None  # nothing compiled yet
+    after = factors.upgrade.after  # 400 row evaluations, rows weighted by each function's size: 30 and 10
+    assert 400 / 30 < after <= 400 / 10
+    normal = _nlp.NormalEquations(factors, lay.size, n + nw)
+    monkeypatch.setenv(_jit.JIT_ENV, "0")
+    reference = _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None, windows=windows), lay.size, n + nw)
+    monkeypatch.delenv(_jit.JIT_ENV)
+    r = rng.normal(size=2 * (n + nw))
+    for i in range(after + 3):
+        theta = random_theta(lay, rng)
+        h, g = normal.with_gradient(theta, r)
+        assert normal.upgrade_pending == (i < after)  # `after` calls on the virtual machine, then compiled
+        h0, g0 = reference.with_gradient(theta, r)
+        np.testing.assert_array_equal(h, h0)
+        np.testing.assert_array_equal(g, g0)
+    assert not normal.upgrade_pending
+    # the windows' Jacobian is compiled now (the samples' one may share an earlier test's source)
+    assert "clfgmr_window_jacobian" in {_jit._LIBRARIES[k].name() for k in set(_jit._LIBRARIES) - before}

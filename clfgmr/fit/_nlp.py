@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -145,6 +146,15 @@ def objective_function(layout: Layout, x: FloatArray, v: FloatArray, settings: L
 
 
 @dataclass(frozen=True)
+class Upgrade:
+    """A compiled form of a :class:`ResidualJacobian`'s ``jacobian`` (the same doubles), to switch to
+    after ``after`` evaluations on the virtual machine; ``build`` compiles what is not yet."""
+
+    after: int
+    build: Callable[[], ca.Function]
+
+
+@dataclass(frozen=True)
 class ResidualJacobian:
     """The residual Jacobian for the Gauss-Newton Hessian, possibly in two factors.
 
@@ -154,11 +164,14 @@ class ResidualJacobian:
     ``phi`` of :meth:`Layout.effective`. ``chain``: None when ``phi = theta``; otherwise ``theta ->
     d phi[rows] / d theta`` for the entries ``rows`` that differ (the offsets of the rest
     parametrisation), so that ``J_theta = J_phi G`` with ``G`` the identity but for those rows.
+    ``upgrade``: its compiled form, to switch to once the evaluations on the virtual machine have
+    cost what compiling does (None: nothing left to compile, or compilation is off).
     """
 
     jacobian: ca.Function
     chain: ca.Function | None = None
     rows: IntArray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    upgrade: Upgrade | None = None
 
     def stacked(self, theta: FloatArray) -> FloatArray:
         """``J_phi`` at ``theta`` as a ``(d N, P)`` array, row ``d s + c`` for sample ``s``,
@@ -184,17 +197,27 @@ class NormalEquations:
 
     def __init__(self, factors: ResidualJacobian, n_x: int, n_samples: float) -> None:
         jacobian = factors.jacobian
-        self._jacobian_fn, self.n_x = jacobian, n_x  # kept alive with the buffer
+        self.n_x = n_x
         self._chain, self._chain_rows = factors.chain, factors.rows
         self.scale = 1.0 / n_samples
         self._x = np.zeros(n_x)
         self.n_rows = int(jacobian.size2_out(0))  # d N rows: (P, d N) column-major = (d N, P) row-major
         self._jac = np.zeros((self.n_rows, n_x))
         self._jac_t = np.zeros((n_x, self.n_rows))  # A^T in C order, filled per evaluation
+        self._bind(jacobian)
+        self._upgrade, self.evaluations = factors.upgrade, 0
+
+    def _bind(self, jacobian: ca.Function) -> None:
+        self._jacobian_fn = jacobian  # kept alive with the buffer
         self._buffer, self._trigger = jacobian.buffer()
         # CasADi's stubs want a size argument that its Python binding takes from the memoryview
         self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
         self._buffer.set_res(0, memoryview(self._jac))  # type: ignore[call-arg, arg-type]
+
+    @property
+    def upgrade_pending(self) -> bool:
+        """Whether a compiled form will replace the virtual machine after more evaluations."""
+        return self._upgrade is not None
 
     def matrix(self, x: FloatArray) -> FloatArray:
         """``J_r^T J_r / N`` at ``x``."""
@@ -219,7 +242,11 @@ class NormalEquations:
         """The matrix at ``x`` and the gradient ``J_r^T r / N`` for the residual ``r`` there
         (``vec`` of the (d, n) residuals, samples' then windows'; None: an empty gradient)."""
         self._x[:] = np.asarray(x).reshape(-1)
+        if self._upgrade is not None and self.evaluations >= self._upgrade.after:
+            self._bind(self._upgrade.build())  # the same doubles from here on, faster
+            self._upgrade = None
         self._trigger()
+        self.evaluations += 1
         self._jac_t[...] = self._jac.T
         h = np.dot(self._jac_t, self._jac) * self.scale
         g = np.zeros(0) if r is None else np.dot(self._jac_t, r.reshape(-1)) * self.scale
@@ -263,33 +290,62 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     r, _ = residuals(plain.field_parameters(full), xi, vi, settings, weights, ci if pulled else None)
     if counts is not None:
         r = ni * r
-    one = _fast(ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts)).T]),
-                x.shape[0], "joint" if fixed_head is None else "clf")
-    many = one.map(x.shape[0], "thread", min(2, threads()))
+    kind = "joint" if fixed_head is None else "clf"
+    parts = [_Part(ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts)).T]),
+                   x.shape[0], kind)]
     pull = _pull_at(settings, x)
     if pull is None:
         pull = ca.DM.zeros(d, x.shape[0])
     root = ca.DM(np.ones((1, x.shape[0])) if counts is None else np.sqrt(counts).reshape(1, -1))
-
-    def blocks(p: ca.MX) -> ca.MX:
-        out = many(p, _columns(x), _columns(v), pull, root)
-        if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
-            za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
-            rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
-            one_w = _fast(ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts)).T]),
-                          windows.n)
-            out = ca.horzcat(out, one_w.map(windows.n, "thread", min(2, threads()))(p, _columns(windows.za), _columns(windows.zb),
-                                                                      ca.DM(windows.tw.reshape(1, -1))))
-        return out
-
+    inputs: list[list[ca.DM]] = [[_columns(x), _columns(v), pull, root]]
+    if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
+        za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
+        rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
+        parts.append(_Part(ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts)).T]),
+                           windows.n, kind))
+        inputs.append([_columns(windows.za), _columns(windows.zb), ca.DM(windows.tw.reshape(1, -1))])
     th = ca.MX.sym("theta", n_free)
-    if fixed_head is not None or not layout.rest_at_target:
-        return ResidualJacobian(ca.Function("clfgmr_residual_jacobian", [th], [blocks(th)]))
-    phi = layout.effective(th)
+    rest = fixed_head is None and layout.rest_at_target
+    phi = layout.effective(th) if rest else th
+
+    def jacobian(functions: list[ca.Function]) -> ca.Function:
+        blocks = [f.map(part.rows, "thread", min(2, threads()))(phi, *data)
+                  for f, part, data in zip(functions, parts, inputs)]
+        return ca.Function("clfgmr_residual_jacobian", [th], [ca.horzcat(*blocks)])
+
+    first = [part.first() for part in parts]
+    slow = [part for part, f in zip(parts, first) if f is part.vm]
+    upgrade = None
+    if slow and _jit.enabled():
+        # ski rental: compile once the evaluations made on the virtual machine have cost what
+        # compiling costs (both in proportion to the instructions), i.e. at most twice the best
+        # whatever the number of iterations; the same doubles before and after
+        after = math.ceil(JIT_MIN_EVALUATIONS * sum(p.size for p in slow) / sum(p.size * p.rows for p in slow))
+        upgrade = Upgrade(after, lambda: jacobian([_jit.compiled(p.vm) for p in parts]))
+    jac = jacobian(first)
+    if not rest:
+        return ResidualJacobian(jac, upgrade=upgrade)
     rows = layout.block("offsets")
     chain = ca.Function("clfgmr_rest_chain", [th], [ca.densify(ca.jacobian(phi[rows.tolist()], th))])
-    jac = ca.Function("clfgmr_residual_jacobian", [th], [blocks(phi)])
-    return ResidualJacobian(jac, chain, rows)
+    return ResidualJacobian(jac, chain, rows, upgrade)
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One per-sample Jacobian Function of a stage (samples' or windows'), its rows per evaluation
+    and the stage kind of :data:`EXPECTED_ITERATIONS`."""
+
+    vm: ca.Function
+    rows: int
+    kind: str
+
+    @property
+    def size(self) -> int:
+        return int(self.vm.n_instructions())
+
+    def first(self) -> ca.Function:
+        """The Function to start the stage with (:func:`_fast`)."""
+        return _fast(self.vm, self.rows, self.kind)
 
 
 #: A per-sample Jacobian is compiled (:func:`clfgmr._jit.compiled`; the same doubles, 4-5 times
