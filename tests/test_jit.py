@@ -76,7 +76,7 @@ def test_a_failing_compiler_falls_back_to_the_virtual_machine(monkeypatch, tmp_p
 def test_the_fits_jacobian_is_compiled_for_large_stages_with_the_same_numbers(monkeypatch):
     """The residual Jacobian of a stage with many samples is compiled, and it equals the virtual
     machine's bit for bit (so a fit's path is the same with or without a compiler)."""
-    from clfgmr.fit import _nlp
+    from clfgmr.fit import _jacobian, _nlp
     from clfgmr.fit._layout import Layout
     from clfgmr.model import loop_settings
     from problems import toy
@@ -86,7 +86,7 @@ def test_the_fits_jacobian_is_compiled_for_large_stages_with_the_same_numbers(mo
     monkeypatch.delenv(_jit.JIT_ENV, raising=False)
     rng = np.random.default_rng(4)
     lay = Layout(2, 3, 1, True)
-    n = -(-_nlp.JIT_MIN_EVALUATIONS // _nlp.EXPECTED_ITERATIONS["joint"])  # the fewest rows that compile
+    n = -(-_jacobian.JIT_MIN_EVALUATIONS // _jacobian.EXPECTED_ITERATIONS["joint"])  # the fewest rows that compile
     x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
     settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=5).scaling, None)
     theta = random_theta(lay, rng)
@@ -107,7 +107,7 @@ def test_the_fits_jacobian_is_compiled_for_large_stages_with_the_same_numbers(mo
 def test_a_stage_switches_to_the_compiled_jacobian_once_the_virtual_machine_cost_as_much(monkeypatch):
     """Ski rental: a stage too small to compile up front runs on the virtual machine until its
     evaluations there have cost what compiling would, then switches; the numbers never change."""
-    from clfgmr.fit import _nlp
+    from clfgmr.fit import _jacobian, _nlp
     from clfgmr.fit._layout import Layout
     from clfgmr.model import loop_settings
     from problems import toy
@@ -115,8 +115,8 @@ def test_a_stage_switches_to_the_compiled_jacobian_once_the_virtual_machine_cost
     from helpers import random_theta
 
     monkeypatch.delenv(_jit.JIT_ENV, raising=False)
-    monkeypatch.setattr(_nlp, "JIT_MIN_EVALUATIONS", 400)
-    monkeypatch.setattr(_nlp, "EXPECTED_ITERATIONS", {"joint": 1, "clf": 1})
+    monkeypatch.setattr(_jacobian, "JIT_MIN_EVALUATIONS", 400)
+    monkeypatch.setattr(_jacobian, "EXPECTED_ITERATIONS", {"joint": 1, "clf": 1})
     rng = np.random.default_rng(6)
     lay = Layout(2, 3, 1, True)
     n, nw = 30, 10

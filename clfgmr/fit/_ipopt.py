@@ -20,7 +20,8 @@ import numpy as np
 
 from .._typing import FloatArray, IntArray
 from ..model import StageResult
-from ._nlp import NormalEquations, ResidualJacobian, StageProblem
+from ._jacobian import NormalEquations, ResidualJacobian
+from ._nlp import StageProblem
 from ._options import FitOptions, FitProgress
 
 __all__ = ["solve", "SUCCESS", "LIMIT", "MESSAGES", "MU_MAX"]
@@ -53,7 +54,7 @@ MESSAGES = {
 class _GaussNewtonHessian(ca.Callback):
     """Ipopt ``hess_lag`` for ``J = |r|^2 / (2 N)``: ``sigma (J_r^T J_r / N + damping D)``.
 
-    ``J_r`` comes from :func:`clfgmr.fit._nlp.residual_jacobian` (evaluated straight into numpy memory); the
+    ``J_r`` comes from :func:`clfgmr.fit._jacobian.residual_jacobian` (evaluated straight into numpy memory); the
     product is one BLAS call. With the rest parametrisation ``J_r = J_phi G`` and the matrix is
     ``G^T (J_phi^T J_phi) G`` (the second derivatives of ``phi(theta)`` are left out, as
     Gauss-Newton leaves out those of the residual). The

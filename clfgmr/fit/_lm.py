@@ -33,7 +33,8 @@ import numpy as np
 
 from .._typing import FloatArray
 from ..model import StageResult
-from ._nlp import NormalEquations, StageProblem
+from ._jacobian import NormalEquations
+from ._nlp import StageProblem
 from ._options import FitOptions, FitProgress
 
 __all__ = ["solve", "secant_update"]
