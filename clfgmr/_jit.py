@@ -48,7 +48,12 @@ _FOLDER: list[Path] = []
 
 def enabled() -> bool:
     """Whether compilation is allowed (``$CLFGMR_JIT`` is not ``0``) and a compiler exists."""
-    return os.environ.get(JIT_ENV, "1").strip() != "0" and compiler() is not None
+    return _usable_compiler() is not None
+
+
+def _usable_compiler() -> str | None:
+    """The compiler to use, or None when compilation is off or there is none."""
+    return None if os.environ.get(JIT_ENV, "1").strip() == "0" else compiler()
 
 
 def compiler() -> str | None:
@@ -84,8 +89,8 @@ def _folder() -> Path:
 def lookup(fn: ca.Function) -> ca.Function | None:
     """The compiled form of ``fn`` if this process has compiled the same source already, else None
     (never compiles: for callers to whom compiling would not pay)."""
-    cc = compiler()
-    if os.environ.get(JIT_ENV, "1").strip() == "0" or cc is None:
+    cc = _usable_compiler()
+    if cc is None:
         return None
     with _LOCK:
         return _LIBRARIES.get(_key(_source(fn), cc))
@@ -94,8 +99,8 @@ def lookup(fn: ca.Function) -> ca.Function | None:
 def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to machine code (the same results; see the module), or ``fn`` itself when
     compilation is off, there is no compiler, or the compiler fails (logged once per source)."""
-    cc = compiler()
-    if os.environ.get(JIT_ENV, "1").strip() == "0" or cc is None:
+    cc = _usable_compiler()
+    if cc is None:
         return fn
     source = _source(fn)
     key = _key(source, cc)
@@ -110,10 +115,17 @@ def compiled(fn: ca.Function) -> ca.Function:
         proc = subprocess.run([cc, *FLAGS, str(c_file), "-o", str(library), "-lm"], capture_output=True, text=True,
                               check=False)
         if proc.returncode != 0:
-            _FAILED.add(key)
-            logger.warning("compiling %s failed (%s); CasADi's virtual machine evaluates it: %s", fn.name(), cc,
-                           proc.stderr.strip()[:500])
-            return fn
-        out = ca.external(fn.name(), str(library))
+            return _failed(key, fn, f"compiling failed ({cc}): {proc.stderr.strip()[:500]}")
+        try:
+            out = ca.external(fn.name(), str(library))
+        except RuntimeError as err:  # a library the loader refuses: the compiler's fault, not the fit's
+            return _failed(key, fn, f"loading {library.name} failed ({cc}): {str(err).strip()[:500]}")
         _LIBRARIES[key] = out
         return out
+
+
+def _failed(key: str, fn: ca.Function, why: str) -> ca.Function:
+    """Remember that ``key`` cannot be compiled, say so once, and hand back ``fn``."""
+    _FAILED.add(key)
+    logger.warning("%s: %s; CasADi's virtual machine evaluates it (the same numbers, slower)", fn.name(), why)
+    return fn

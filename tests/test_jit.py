@@ -56,6 +56,20 @@ def test_off_by_environment_returns_the_function_itself(monkeypatch):
     assert not _jit.enabled()
 
 
+def test_a_library_the_loader_refuses_falls_back_to_the_virtual_machine(monkeypatch, tmp_path, caplog):
+    """A "compiler" that exits 0 but writes no shared library: loading it fails, the fit must not."""
+    liar = tmp_path / "liar-cc"
+    liar.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho garbage > "$2"\nexit 0\n')
+    liar.chmod(0o755)
+    monkeypatch.setenv("CC", str(liar))
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    fn = _function("clfgmr_test_jit_liar", scale=1.1)
+    with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
+        assert _jit.compiled(fn) is fn
+    assert "loading" in caplog.text and "clfgmr_test_jit_liar" in caplog.text
+    np.testing.assert_array_equal(np.asarray(fn(np.ones(3), np.ones(4))[0]), np.asarray(_function(scale=1.1)(np.ones(3), np.ones(4))[0]))
+
+
 def test_a_failing_compiler_falls_back_to_the_virtual_machine(monkeypatch, tmp_path, caplog):
     broken = tmp_path / "broken-cc"
     broken.write_text("#!/bin/sh\necho 'broken-cc: cannot compile' >&2\nexit 1\n")
