@@ -13,7 +13,7 @@ import numpy as np
 
 from clfgmr import Demonstrations
 
-__all__ = ["SHAPES", "load_shape", "load_shape_with_heading"]
+__all__ = ["SHAPES", "load_shape", "load_shape_resampled", "load_shape_with_heading"]
 
 #: The 26 single-pattern shapes (the Multi_Models_* sets are left out).
 SHAPES: tuple[str, ...] = (
@@ -56,6 +56,24 @@ def load_shape(name: str, demos: Sequence[int] | None = None, step: int = 1) -> 
         times.append(np.asarray(demo.t, dtype=float).reshape(-1))
     full = Demonstrations.from_arrays(positions, times=times, velocities=velocities, labels=[f"{name}[{i}]" for i in chosen])
     return full.subsample(step) if step > 1 else full
+
+
+def load_shape_resampled(name: str, demos: Sequence[int] | None = None, n_points: int = 1000) -> Demonstrations:
+    """A LASA shape with each demo resampled to ``n_points`` samples (cubic spline in time,
+    velocities its derivative): the same paths at any sample rate, for scaling benchmarks."""
+    from scipy.interpolate import CubicSpline
+
+    if n_points < 2:
+        raise ValueError(f"n_points must be >= 2, got {n_points!r}")
+    base = load_shape(name, demos)
+    positions, velocities, times = [], [], []
+    for p, t in zip(base.positions, base.times):
+        tt = np.linspace(t[0], t[-1], n_points)
+        spline = CubicSpline(t, p, axis=0)
+        positions.append(spline(tt))
+        velocities.append(spline(tt, 1))
+        times.append(tt)
+    return Demonstrations.from_arrays(positions, times=times, velocities=velocities, labels=list(base.labels))
 
 
 def load_shape_with_heading(name: str, demos: Sequence[int] | None = None, n_points: int = 3000) -> Demonstrations:
