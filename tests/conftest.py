@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 import warnings
 
 import pytest
 
-from clfgmr import fit
+from clfgmr import _jit, fit
 from clfgmr.data import example_path
 from problems import toy
 
 from helpers import quick_options
+
+
+def pytest_configure(config):
+    """Compiled functions are kept in a folder of this session (not the user's cache): every
+    run starts from nothing, and the CLI's subprocesses share it as processes would."""
+    folder = tempfile.mkdtemp(prefix="clfgmr-test-jit-")
+    os.environ[_jit.CACHE_ENV] = folder
+    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
 
 
 @pytest.fixture(scope="session")

@@ -157,3 +157,91 @@ def test_a_stage_switches_to_the_compiled_jacobian_once_the_virtual_machine_cost
     assert not normal.upgrade_pending
     # the windows' Jacobian is compiled now (the samples' one may share an earlier test's source)
     assert "clfgmr_window_jacobian" in {_jit._LIBRARIES[k].name() for k in set(_jit._LIBRARIES) - before}
+
+
+@needs_cc
+def test_a_library_compiled_by_one_process_is_loaded_by_the_next_without_compiling(monkeypatch, tmp_path):
+    """The cache folder: a second process gets the compiled function without running the
+    compiler (from the folder), and its numbers."""
+    import subprocess
+    import sys
+
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path / "cache"))
+    fn = _function("clfgmr_test_jit_kept", scale=1.3)
+    fast = _jit.compiled(fn)
+    assert fast is not fn and len(list((tmp_path / "cache").glob("*.so"))) == 1
+    script = (
+        "import numpy as np, subprocess, sys\n"
+        "sys.path.insert(0, sys.argv[1])\n"
+        "from test_jit import _function\n"
+        "from clfgmr import _jit\n"
+        "run = subprocess.run\n"
+        "def no_compiling(args, **kw):\n"
+        "    assert '-shared' not in args, 'compiled again'\n"
+        "    return run(args, **kw)\n"
+        "subprocess.run = no_compiling\n"
+        "fn = _function('clfgmr_test_jit_kept', scale=1.3)\n"
+        "fast = _jit.compiled(fn)\n"
+        "assert fast is not fn, 'not compiled'\n"
+        "print(repr(float(fast(np.arange(3.0), np.ones(4))[0][0])))\n"
+    )
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent)], capture_output=True, text=True,
+                         check=False)
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout) == float(fn(np.arange(3.0), np.ones(4))[0][0])
+
+
+@needs_cc
+def test_a_cached_library_the_loader_refuses_is_compiled_again(monkeypatch, tmp_path, caplog):
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path))
+    fn = _function("clfgmr_test_jit_spoilt", scale=1.7)
+    key = _jit._key(_jit._source(fn), _jit.compiler())
+    (tmp_path / f"{key}.so").write_text("not a library")
+    with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
+        fast = _jit.compiled(fn)
+    assert fast is not fn and "could not be loaded" in caplog.text
+    np.testing.assert_array_equal(np.asarray(fast(np.ones(3), np.ones(4))[0]), np.asarray(fn(np.ones(3), np.ones(4))[0]))
+    assert (tmp_path / f"{key}.so").read_bytes()[:4] == b"\x7fELF"  # replaced by the real one
+
+
+@needs_cc
+def test_a_cache_folder_others_may_write_to_is_not_used(monkeypatch, tmp_path, caplog):
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(shared))
+    with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
+        assert _jit.cache_folder() is None
+        fast = _jit.compiled(_function("clfgmr_test_jit_shared", scale=1.9))
+        assert _jit.cache_folder() is None
+    assert fast.name() == "clfgmr_test_jit_shared" and list(shared.iterdir()) == []
+    assert caplog.text.count("others may write") == 1  # said once
+
+
+def test_the_cache_folder_by_default_and_off(monkeypatch, tmp_path):
+    monkeypatch.delenv(_jit.CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert _jit.cache_folder() == tmp_path / "clfgmr" / "jit"
+    assert (tmp_path / "clfgmr" / "jit").stat().st_mode & 0o077 == 0
+    monkeypatch.setenv(_jit.CACHE_ENV, "0")
+    assert _jit.cache_folder() is None
+
+
+@needs_cc
+def test_the_cache_folder_drops_the_least_recently_used_libraries_beyond_its_size(monkeypatch, tmp_path):
+    import os
+
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path))
+    _jit.compiled(_function("clfgmr_test_jit_old", scale=2.1))
+    (old,) = tmp_path.glob("*.so")
+    os.utime(old, (1, 1))  # used long ago
+    monkeypatch.setattr(_jit, "CACHE_MAX_BYTES", int(1.5 * old.stat().st_size))
+    _jit.compiled(_function("clfgmr_test_jit_new", scale=2.3))
+    (kept,) = tmp_path.glob("*.so")
+    assert kept != old and not list(tmp_path.glob(".*partial"))
