@@ -94,7 +94,7 @@ def _source(fn: ca.Function) -> str:
 
 
 def _key(source: str, cc: str) -> str:
-    text = "\0".join([source, cc, _compiler_version(cc), *FLAGS, ca.__version__, platform.machine()])
+    text = "\0".join([source, cc, _compiler_version(cc), *FLAGS, ca.CasadiMeta.version(), platform.machine()])
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -124,15 +124,14 @@ def cache_folder() -> Path | None:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
         info = folder.stat()
     except OSError as err:
-        return _refuse(folder, f"it cannot be created ({err})")
-    if hasattr(os, "getuid") and info.st_uid != os.getuid():
-        return _refuse(folder, "it belongs to another user")
-    if info.st_mode & 0o022:
-        return _refuse(folder, "others may write to it (the libraries in it are loaded as code)")
-    return folder
-
-
-def _refuse(folder: Path, why: str) -> None:
+        why = f"it cannot be created ({err})"
+    else:
+        if hasattr(os, "getuid") and info.st_uid != os.getuid():
+            why = "it belongs to another user"
+        elif info.st_mode & 0o022:
+            why = "others may write to it (the libraries in it are loaded as code)"
+        else:
+            return folder
     if str(folder) not in _REFUSED:
         _REFUSED.add(str(folder))
         logger.warning("not keeping compiled functions in %s: %s; set $%s to another folder (0: none)", folder, why,
