@@ -346,6 +346,41 @@ def test_rollout_window_jacobian_equals_the_residual_jacobian(rest):
     np.testing.assert_allclose(blocks @ g, reference, atol=1e-12, rtol=1e-10)
 
 
+@pytest.mark.parametrize("rest", [False, True])
+def test_a_large_stages_jacobian_in_pieces_gives_the_same_normal_equations(monkeypatch, rest):
+    """Above PIECE_BYTES the Jacobian is evaluated by pieces of rows (samples', then windows'),
+    the normal equations summed over them: the same rows bit for bit, the same matrix and
+    gradients to rounding (another order of the sums), and no piece above the limit."""
+    from clfgmr.fit import _jacobian, _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+
+    rng = np.random.default_rng(7)
+    lay = Layout(2, 3, 1, rest)
+    n, nw = 50, 9
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    counts = rng.integers(1, 4, n).astype(float)
+    windows = _nlp.Windows(rng.uniform(-1, 1, (nw, 2)), rng.uniform(-1, 1, (nw, 2)), rng.uniform(0.1, 0.5, nw), 2.0, 2)
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 3, 1, seed=4).scaling, None)
+    whole = _nlp.residual_jacobian(lay, x, v, settings, None, windows=windows, counts=counts)
+    limit = 8 * 2 * lay.size * 7  # seven samples' rows
+    monkeypatch.setattr(_jacobian, "PIECE_BYTES", limit)
+    split = _nlp.residual_jacobian(lay, x, v, settings, None, windows=windows, counts=counts)
+    assert len(whole.pieces) == 1 and len(split.pieces) == -(-n // 7) + -(-nw // 7)
+    theta = random_theta(lay, rng)
+    np.testing.assert_array_equal(split.stacked(theta), whole.stacked(theta))
+    a, b = _nlp.NormalEquations(whole, lay.size, n + nw), _nlp.NormalEquations(split, lay.size, n + nw)
+    r = rng.normal(size=2 * (n + nw))
+    (h0, g0), (h1, g1) = a.with_gradient(theta, r), b.with_gradient(theta, r)
+    assert np.abs(h0).max() > 0 and np.abs(g0).max() > 0
+    np.testing.assert_allclose(h1, h0, rtol=1e-12, atol=1e-14 * np.abs(h0).max())
+    np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=1e-14 * np.abs(g0).max())
+    r2 = rng.normal(size=r.size)
+    np.testing.assert_allclose(b.gradient_at_last(r2), a.gradient_at_last(r2), rtol=1e-12,
+                               atol=1e-14 * np.abs(g0).max())
+    assert max(jac.nbytes for jac, _ in b._results.values()) <= limit
+
+
 def test_one_euler_step_window_is_the_mean_velocity_error():
     """With one substep the window residual is (z_b - z_a) / T - f(z_a), in closed form."""
     import casadi as ca

@@ -21,36 +21,64 @@ from .._threads import threads
 from .._typing import FloatArray, IntArray
 from ..field import LoopSettings
 from ._layout import Layout
-from ._residual import Windows, _columns, _pull_at, residuals
+from ._residual import Windows, _pull_at, residuals
 
-__all__ = ["Upgrade", "ResidualJacobian", "NormalEquations", "residual_jacobian", "JIT_MIN_EVALUATIONS",
-           "EXPECTED_ITERATIONS"]
+__all__ = ["Upgrade", "Piece", "ResidualJacobian", "NormalEquations", "residual_jacobian", "JIT_MIN_EVALUATIONS",
+           "EXPECTED_ITERATIONS", "PIECE_BYTES"]
+
+#: The Jacobian is evaluated in pieces of at most about this many bytes (rows x parameters x 8):
+#: a stage below it (every benchmark case: the 3-D case, 27 000 x 279, is 60 MB) has one piece,
+#: its matrix one BLAS product; above it the normal equations are summed over pieces of rows, so
+#: that memory stops growing with the data (a dense CasADi output also stores a row index per
+#: entry: a 3-D fit of 30 000 samples used 1.1 GB to build a one-piece Jacobian).
+PIECE_BYTES = 128 * 2**20
+
+
+@dataclass(frozen=True)
+class Piece:
+    """Rows ``offset ..`` of the stacked residual's Jacobian, evaluated at once:
+    ``function(theta, *data)`` is their ``J_phi^T``, laid out ``(P, rows)`` (sample-major blocks
+    of ``(P, d)``: in column-major memory the C-ordered ``(rows, P)`` matrix). ``data``: its
+    inputs after ``theta``, each a C-ordered ``(m, k)`` array (CasADi's ``(k, m)``, one column per
+    sample or window)."""
+
+    function: ca.Function
+    data: tuple[FloatArray, ...]
+    offset: int
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.function.size2_out(0))
+
+    def evaluate(self, theta: FloatArray) -> FloatArray:
+        """Its ``(rows, P)`` block at ``theta``."""
+        args = [theta, *(ca.DM(np.ascontiguousarray(a.T)) for a in self.data)]
+        return np.asarray(self.function(*args)).T
 
 
 @dataclass(frozen=True)
 class Upgrade:
-    """A compiled form of a :class:`ResidualJacobian`'s ``jacobian`` (the same doubles), to switch to
+    """A compiled form of a :class:`ResidualJacobian`'s pieces (the same doubles), to switch to
     after ``after`` evaluations on the virtual machine; ``build`` compiles what is not yet."""
 
     after: int
-    build: Callable[[], ca.Function]
+    build: Callable[[], tuple[Piece, ...]]
 
 
 @dataclass(frozen=True)
 class ResidualJacobian:
     """The residual Jacobian for the Gauss-Newton Hessian, possibly in two factors.
 
-    ``jacobian``: ``theta -> J_phi^T`` laid out ``(P, d N)`` (sample-major blocks of ``(P, d)``:
-    in column-major memory, the rows of the ``(d N, P)`` matrix ``J_phi``, one per sample and
-    component; :meth:`stacked`), the per-sample Jacobian with respect to the *effective* vector
-    ``phi`` of :meth:`Layout.effective`. ``chain``: None when ``phi = theta``; otherwise ``theta ->
+    ``pieces``: ``J_phi``, the per-sample Jacobian with respect to the *effective* vector ``phi``
+    of :meth:`Layout.effective`, by rows (:class:`Piece`; one piece unless the stage is large,
+    :data:`PIECE_BYTES`). ``chain``: None when ``phi = theta``; otherwise ``theta ->
     d phi[rows] / d theta`` for the entries ``rows`` that differ (the offsets of the rest
     parametrisation), so that ``J_theta = J_phi G`` with ``G`` the identity but for those rows.
     ``upgrade``: its compiled form, to switch to once the evaluations on the virtual machine have
     cost what compiling does (None: nothing left to compile, or compilation is off).
     """
 
-    jacobian: ca.Function
+    pieces: tuple[Piece, ...]
     chain: ca.Function | None = None
     rows: IntArray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     upgrade: Upgrade | None = None
@@ -58,7 +86,7 @@ class ResidualJacobian:
     def stacked(self, theta: FloatArray) -> FloatArray:
         """``J_phi`` at ``theta`` as a ``(d N, P)`` array, row ``d s + c`` for sample ``s``,
         component ``c`` (samples' rows, then windows')."""
-        return np.asarray(self.jacobian(theta)).T
+        return np.vstack([piece.evaluate(theta) for piece in self.pieces])
 
 
 class NormalEquations:
@@ -67,34 +95,40 @@ class NormalEquations:
     the Levenberg-Marquardt loop.
 
     The Jacobian is evaluated straight into numpy memory (``Function.buffer``): converting the
-    returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s). It arrives
-    as the C-ordered ``(d N, P)`` matrix ``A``; the products are ``dot(A^T, A)`` and
+    returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s). A piece
+    arrives as the C-ordered ``(rows, P)`` matrix ``A``; the products are ``dot(A^T, A)`` and
     ``dot(A^T, r)`` with ``A^T`` copied to C order once per evaluation — the BLAS calls (and so
     the rounding) of ``numpy.tensordot``, which made two copies of a differently laid-out array
-    (3-D case: 0.20 of 0.44 s per iteration in those copies). With the
-    rest parametrisation ``J_theta = J_phi G`` and the matrix is ``G^T (J_phi^T J_phi) G`` (the
-    second derivatives of ``phi(theta)`` are left out, as Gauss-Newton leaves out those of the
-    residual).
+    (3-D case: 0.20 of 0.44 s per iteration in those copies); several pieces are summed in order.
+    With the rest parametrisation ``J_theta = J_phi G`` and the matrix is ``G^T (J_phi^T J_phi) G``
+    (the second derivatives of ``phi(theta)`` are left out, as Gauss-Newton leaves out those of
+    the residual).
     """
 
     def __init__(self, factors: ResidualJacobian, n_x: int, n_samples: float) -> None:
-        jacobian = factors.jacobian
         self.n_x = n_x
         self._chain, self._chain_rows = factors.chain, factors.rows
         self.scale = 1.0 / n_samples
         self._x = np.zeros(n_x)
-        self.n_rows = int(jacobian.size2_out(0))  # d N rows: (P, d N) column-major = (d N, P) row-major
-        self._jac = np.zeros((self.n_rows, n_x))
-        self._jac_t = np.zeros((n_x, self.n_rows))  # A^T in C order, filled per evaluation
-        self._bind(jacobian)
+        self.n_rows = sum(piece.n_rows for piece in factors.pieces)
+        self._results: dict[int, tuple[FloatArray, FloatArray]] = {}  # rows -> (A, A^T), shared by equal pieces
+        self._bind(factors.pieces)
         self._upgrade, self.evaluations = factors.upgrade, 0
 
-    def _bind(self, jacobian: ca.Function) -> None:
-        self._jacobian_fn = jacobian  # kept alive with the buffer
-        self._buffer, self._trigger = jacobian.buffer()
-        # CasADi's stubs want a size argument that its Python binding takes from the memoryview
-        self._buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
-        self._buffer.set_res(0, memoryview(self._jac))  # type: ignore[call-arg, arg-type]
+    def _bind(self, pieces: tuple[Piece, ...]) -> None:
+        self._pieces = pieces  # kept alive with the buffers
+        self._calls = []
+        for piece in pieces:
+            if piece.n_rows not in self._results:
+                self._results[piece.n_rows] = (np.zeros((piece.n_rows, self.n_x)), np.zeros((self.n_x, piece.n_rows)))
+            jac, jac_t = self._results[piece.n_rows]
+            buffer, trigger = piece.function.buffer()
+            # CasADi's stubs want a size argument that its Python binding takes from the memoryview
+            buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
+            for i, array in enumerate(piece.data, start=1):
+                buffer.set_arg(i, memoryview(array))  # type: ignore[call-arg, arg-type]
+            buffer.set_res(0, memoryview(jac))  # type: ignore[call-arg, arg-type]
+            self._calls.append((buffer, trigger, jac, jac_t, piece.offset))
 
     @property
     def upgrade_pending(self) -> bool:
@@ -107,8 +141,18 @@ class NormalEquations:
 
     def gradient_at_last(self, r: FloatArray) -> FloatArray:
         """``J_r^T r / N`` with the Jacobian of the point last given to :meth:`with_gradient` and
-        another residual ``r`` (the structured secant's ``J_k^T r_{k+1}``; no new evaluation)."""
-        g = np.dot(self._jac_t, r.reshape(-1)) * self.scale
+        another residual ``r`` (the structured secant's ``J_k^T r_{k+1}``; no new evaluation with
+        one piece, the pieces evaluated again at that point with several)."""
+        r = r.reshape(-1)
+        if len(self._calls) == 1:
+            g = np.dot(self._calls[0][3], r) * self.scale
+        else:  # the pieces' A^T were overwritten by the later pieces: evaluate them again
+            g = np.zeros(self.n_x)
+            for _, trigger, jac, jac_t, offset in self._calls:
+                trigger()
+                jac_t[...] = jac.T
+                g += np.dot(jac_t, r[offset: offset + jac.shape[0]])
+            g *= self.scale
         gm = self._chain_matrix()
         return np.asarray(g if gm is None else gm.T @ g)
 
@@ -127,15 +171,28 @@ class NormalEquations:
         if self._upgrade is not None and self.evaluations >= self._upgrade.after:
             self._bind(self._upgrade.build())  # the same doubles from here on, faster
             self._upgrade = None
-        self._trigger()
         self.evaluations += 1
-        self._jac_t[...] = self._jac.T
-        h = np.dot(self._jac_t, self._jac) * self.scale
-        g = np.zeros(0) if r is None else np.dot(self._jac_t, r.reshape(-1)) * self.scale
+        rv = None if r is None else r.reshape(-1)
+        if len(self._calls) == 1:  # one BLAS product (every stage below PIECE_BYTES)
+            _, trigger, jac, jac_t, _ = self._calls[0]
+            trigger()
+            jac_t[...] = jac.T
+            h = np.dot(jac_t, jac) * self.scale
+            g = np.zeros(0) if rv is None else np.dot(jac_t, rv) * self.scale
+        else:
+            h, gs = np.zeros((self.n_x, self.n_x)), np.zeros(self.n_x)
+            for _, trigger, jac, jac_t, offset in self._calls:
+                trigger()
+                jac_t[...] = jac.T
+                h += np.dot(jac_t, jac)
+                if rv is not None:
+                    gs += np.dot(jac_t, rv[offset: offset + jac.shape[0]])
+            h *= self.scale
+            g = np.zeros(0) if rv is None else gs * self.scale
         gm = self._chain_matrix()
         if gm is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
             h = gm.T @ h @ gm
-            g = g if r is None else gm.T @ g
+            g = g if rv is None else gm.T @ g
         return h, g
 
 
@@ -149,7 +206,9 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     to machine code when the data are large enough (:data:`JIT_MIN_EVALUATIONS`; the same doubles):
     built in 0.5 s and evaluated in 0.36 s for the 3-D case (27000 x 279; today 0.13 s on the
     virtual machine, 0.03 s compiled), where the Jacobian of the MX
-    graph of all samples took 13.5 s to build and 0.42 s to evaluate. The per-sample function
+    graph of all samples took 13.5 s to build and 0.42 s to evaluate. The data are inputs of the
+    mapped Function (not constants in it), so that a large stage's pieces of rows share one
+    Function (:data:`PIECE_BYTES`). The per-sample function
     is always that of the plain field: the rest parametrisation's correction, which depends on
     every gating parameter, is differentiated once per iteration (``chain``) instead of once per
     sample (measured on the held-out xyh log, 13908 samples: 0.31 s per evaluation with the
@@ -173,27 +232,38 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     if counts is not None:
         r = ni * r
     kind = "joint" if fixed_head is None else "clf"
-    parts = [_Part(ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts)).T]),
-                   x.shape[0], kind)]
     pull = _pull_at(settings, x)
-    if pull is None:
-        pull = ca.DM.zeros(d, x.shape[0])
-    root = ca.DM(np.ones((1, x.shape[0])) if counts is None else np.sqrt(counts).reshape(1, -1))
-    inputs: list[list[ca.DM]] = [[_columns(x), _columns(v), pull, root]]
+    root = np.ones((x.shape[0], 1)) if counts is None else np.sqrt(counts).reshape(-1, 1)
+    parts = [_Part(ca.Function("clfgmr_sample_jacobian", [ts, xi, vi, ci, ni], [ca.densify(ca.jacobian(r, ts)).T]),
+                   x.shape[0], kind,
+                   (_rows(x), _rows(v), np.zeros_like(_rows(x)) if pull is None else _rows(np.asarray(pull).T), root))]
     if windows is not None:  # the windows' blocks after the samples' (the Gauss-Newton sum does not mind)
         za, zb, tw = ca.SX.sym("za", d), ca.SX.sym("zb", d), ca.SX.sym("tw")
         rw = windows.scaled(plain.field_parameters(full), za, zb, tw, settings, weights)
         parts.append(_Part(ca.Function("clfgmr_window_jacobian", [ts, za, zb, tw], [ca.densify(ca.jacobian(rw, ts)).T]),
-                           windows.n, kind))
-        inputs.append([_columns(windows.za), _columns(windows.zb), ca.DM(windows.tw.reshape(1, -1))])
+                           windows.n, kind, (_rows(windows.za), _rows(windows.zb), windows.tw.reshape(-1, 1).astype(float))))
     th = ca.MX.sym("theta", n_free)
     rest = fixed_head is None and layout.rest_at_target
     phi = layout.effective(th) if rest else th
+    groups = _groups(parts, n_free)
 
-    def jacobian(functions: list[ca.Function]) -> ca.Function:
-        blocks = [f.map(part.rows, "thread", min(2, threads()))(phi, *data)
-                  for f, part, data in zip(functions, parts, inputs)]
-        return ca.Function("clfgmr_residual_jacobian", [th], [ca.horzcat(*blocks)])
+    def pieces(functions: list[ca.Function]) -> tuple[Piece, ...]:
+        built: dict[tuple[tuple[int, int], ...], ca.Function] = {}
+        out, offset = [], 0
+        for group in groups:  # one Function per shape: pieces of equal rows share it
+            shape = tuple((i, stop - start) for i, start, stop in group)
+            if shape not in built:
+                syms, blocks = [], []
+                for i, m in shape:
+                    f = functions[i]
+                    ins = [ca.MX.sym(f.name_in(j), f.size1_in(j), m) for j in range(1, f.n_in())]
+                    blocks.append(f.map(m, "thread", min(2, threads()))(phi, *ins))
+                    syms += ins
+                built[shape] = ca.Function("clfgmr_residual_jacobian", [th, *syms], [ca.horzcat(*blocks)])
+            data = tuple(np.ascontiguousarray(a[start:stop]) for i, start, stop in group for a in parts[i].data)
+            out.append(Piece(built[shape], data, offset))
+            offset += sum(parts[i].width * (stop - start) for i, start, stop in group)
+        return tuple(out)
 
     first = [part.first() for part in parts]
     slow = [part for part, f in zip(parts, first) if f is part.vm]
@@ -203,8 +273,8 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
         # compiling costs (both in proportion to the instructions), i.e. at most twice the best
         # whatever the number of iterations; the same doubles before and after
         after = math.ceil(JIT_MIN_EVALUATIONS * sum(p.size for p in slow) / sum(p.size * p.rows for p in slow))
-        upgrade = Upgrade(after, lambda: jacobian([_jit.compiled(p.vm) for p in parts]))
-    jac = jacobian(first)
+        upgrade = Upgrade(after, lambda: pieces([_jit.compiled(p.vm) for p in parts]))
+    jac = pieces(first)
     if not rest:
         return ResidualJacobian(jac, upgrade=upgrade)
     rows = layout.block("offsets")
@@ -212,18 +282,43 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
     return ResidualJacobian(jac, chain, rows, upgrade)
 
 
+def _rows(a: FloatArray) -> FloatArray:
+    """(n, k) data as a C-ordered float array: CasADi's (k, n), one column per sample."""
+    return np.ascontiguousarray(a, dtype=float)
+
+
+def _groups(parts: list[_Part], n_free: int) -> list[list[tuple[int, int, int]]]:
+    """The pieces as lists of ``(part, start, stop)``: every part in one piece when the whole
+    Jacobian is below :data:`PIECE_BYTES`, else each part in pieces of at most that size."""
+    total = sum(p.width * p.rows for p in parts) * n_free * 8
+    if total <= PIECE_BYTES:
+        return [[(i, 0, p.rows) for i, p in enumerate(parts) if p.rows > 0]]
+    out = []
+    for i, p in enumerate(parts):
+        step = max(1, PIECE_BYTES // (p.width * n_free * 8))
+        out += [[(i, start, min(start + step, p.rows))] for start in range(0, p.rows, step)]
+    return out
+
+
 @dataclass(frozen=True)
 class _Part:
-    """One per-sample Jacobian Function of a stage (samples' or windows'), its rows per evaluation
-    and the stage kind of :data:`EXPECTED_ITERATIONS`."""
+    """One per-sample Jacobian Function of a stage (samples' or windows'), its rows per evaluation,
+    the stage kind of :data:`EXPECTED_ITERATIONS` and its data (the inputs after ``theta``, each
+    a C-ordered ``(rows, k)`` array)."""
 
     vm: ca.Function
     rows: int
     kind: str
+    data: tuple[FloatArray, ...] = ()
 
     @property
     def size(self) -> int:
         return int(self.vm.n_instructions())
+
+    @property
+    def width(self) -> int:
+        """Residual rows per sample or window (the one-sample Jacobian's columns)."""
+        return int(self.vm.size2_out(0))
 
     def first(self) -> ca.Function:
         """The Function to start the stage with (:func:`_fast`)."""
