@@ -41,7 +41,7 @@ from clfgmr.data import example_path
 
 FIT_2D = ("import warnings, sys; sys.path.insert(0, sys.argv[1]); warnings.simplefilter('ignore');"
           "from clfgmr import fit, save_model; from problems.lasa import load_shape;"
-          "save_model(fit(load_shape('Angle', [0, 1, 2]), n_gaussians=5, n_asym=1, rho0=0.1, random_state=0), sys.argv[2])")
+          "save_model(fit(load_shape('Angle', [0, 1, 2]), n_gaussians=5, n_asym=1, rho0=0.1, random_state=0), sys.argv[2], force=True)")
 
 
 def model_numbers(path: Path) -> bytes:
@@ -65,7 +65,9 @@ def without_times(text: str) -> object:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--states", nargs="+", default=["xy", "xyh"])
+    ap.add_argument("--states", nargs="*", default=["xy", "xyh"])
+    ap.add_argument("--commands", nargs="+", choices=["fit", "evaluate", "simulate", "fit-2d"],
+                    default=["fit", "evaluate", "simulate", "fit-2d"])
     args = ap.parse_args()
     log = example_path("entry")
     py = sys.executable
@@ -74,7 +76,7 @@ def main() -> None:
         tmp = Path(tmp_name)
         cache = tmp / "cache"
         models = {}
-        for state in args.states:  # the models evaluate and simulate use, fitted once
+        for state in args.states if {"evaluate", "simulate"} & set(args.commands) else []:  # fitted once
             models[state] = tmp / f"model_{state}.json"
             subprocess.run([py, "-m", "clfgmr", "fit", str(log), "--state", state, "-o", str(models[state]), "--quiet"],
                            check=True, env={**os.environ, "CLFGMR_JIT_CACHE": "0"})
@@ -82,11 +84,14 @@ def main() -> None:
         for state in args.states:
             commands[f"fit {state}"] = ([py, "-m", "clfgmr", "fit", str(log), "--state", state, "--quiet", "--force", "-o"],
                                         tmp / f"fit_{state}.json", "model")
+            if state not in models:
+                continue
             commands[f"evaluate {state}"] = ([py, "-m", "clfgmr", "evaluate", str(models[state]), str(log), "--json"],
                                              tmp / f"evaluate_{state}.out", "json")
             commands[f"simulate {state}"] = ([py, "-m", "clfgmr", "simulate", str(models[state]), "--from-demos", str(log),
                                               "--quiet", "--force", "-o"], tmp / f"simulate_{state}.csv", "bytes")
-        commands["fit 2-D (LASA)"] = ([py, "-c", FIT_2D, root], tmp / "fit_2d.json", "model")
+        commands["fit-2d LASA"] = ([py, "-c", FIT_2D, root], tmp / "fit_2d.json", "model")
+        commands = {name: c for name, c in commands.items() if name.split()[0] in args.commands}
         print(f"{args.repeat} rounds of (empty cache folder, cold, warm), each a fresh process", flush=True)
         rows = []
         for name, (cmd, out, kind) in commands.items():

@@ -149,8 +149,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", choices=sorted(CASES), default="2d")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--hessian", default="gauss-newton", choices=["gauss-newton", "exact", "limited-memory"])
+    ap.add_argument("--hessian", default="gauss-newton", choices=["gauss-newton", "exact", "limited-memory", "secant"])
     ap.add_argument("--subsample", type=int, default=None, help="FitOptions.subsample (default: the library's)")
+    ap.add_argument("--subsample-size", type=int, default=None, help="FitOptions.subsample_size (default: the library's)")
+    ap.add_argument("--solver", choices=["ipopt", "lm"], default=None, help="FitOptions.solver (default: the library's)")
     ap.add_argument("--max-iter", type=int, default=None)
     ap.add_argument("--stall-tol", type=float, default=None)
     ap.add_argument("--no-prefit", action="store_true")
@@ -170,6 +172,10 @@ def main() -> None:
     kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], rho0=0.1, random_state=0, hessian=args.hessian)
     if args.subsample is not None:
         kw["subsample"] = args.subsample
+    if args.subsample_size is not None:
+        kw["subsample_size"] = args.subsample_size
+    if args.solver is not None:
+        kw["solver"] = args.solver
     if args.max_iter is not None:
         kw["max_iter"] = args.max_iter
     if args.stall_tol is not None:

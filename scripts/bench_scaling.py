@@ -25,6 +25,8 @@ Usage::
     python scripts/bench_scaling.py --sizes 1000 3000 --ks 5 --repeat 1     # a quick look
     python scripts/bench_scaling.py --plot docs/scaling.png
     python scripts/bench_scaling.py --day                 # one day of a 10 Hz log (864 000 samples), core set
+    python scripts/bench_scaling.py --configs defaults --sizes --ks --sizes-3d 30000 90000 --max-iter 15 \
+        --repeat 1 --baseline /tmp/base                   # peak memory beside another checkout
 """
 
 from __future__ import annotations
@@ -47,8 +49,13 @@ N_DEMOS = 3
 
 
 def child(spec: dict) -> None:
-    """One fit described by ``spec`` (dims, n per demo, K, config); prints one JSON line."""
+    """One fit described by ``spec`` (dims, n per demo, K, config, the checkout's root, an
+    iteration limit or None); prints one JSON line."""
     import resource
+
+    sys.path.insert(0, spec["root"])
+    for name in [m for m in sys.modules if m == "clfgmr" or m.startswith(("clfgmr.", "problems"))]:
+        del sys.modules[name]
 
     import sklearn.mixture  # noqa: F401  - a one-time import, kept out of the timings
 
@@ -63,7 +70,8 @@ def child(spec: dict) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t0 = time.perf_counter()
-        model = fit(demos, n_gaussians=spec["k"], n_asym=1, rho0=0.1, random_state=0, **CONFIGS[spec["config"]])
+        limit = {} if spec.get("max_iter") is None else {"max_iter": spec["max_iter"]}
+        model = fit(demos, n_gaussians=spec["k"], n_asym=1, rho0=0.1, random_state=0, **CONFIGS[spec["config"]], **limit)
         wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     r = model.fit_result
@@ -157,13 +165,16 @@ def main() -> None:
         child(json.loads(sys.argv[2]))
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1000, 3000, 10000, 30000], help="N*M values (2-D)")
-    ap.add_argument("--sizes-3d", nargs="+", type=int, default=[1000, 3000, 9000, 30000], help="N*M values (3-D, K=12)")
-    ap.add_argument("--ks", nargs="+", type=int, default=[2, 5, 8, 12, 16], help="K values (2-D, N*M = 3000)")
+    ap.add_argument("--sizes", nargs="*", type=int, default=[1000, 3000, 10000, 30000], help="N*M values (2-D)")
+    ap.add_argument("--sizes-3d", nargs="*", type=int, default=[1000, 3000, 9000, 30000], help="N*M values (3-D, K=12)")
+    ap.add_argument("--ks", nargs="*", type=int, default=[2, 5, 8, 12, 16], help="K values (2-D, N*M = 3000)")
     ap.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=sorted(CONFIGS))
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--day", action="store_true", help="only: one day of a 10 Hz log, 864 000 samples, 2-D K=5, core set")
     ap.add_argument("--plot", type=Path, default=None, help="write the figure here (PNG)")
+    ap.add_argument("--max-iter", type=int, default=None, help="FitOptions.max_iter (peak memory needs few iterations)")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout: every fit there too, alternating, printed side by side")
     args = ap.parse_args()
     specs = []
     if args.day:
@@ -173,18 +184,27 @@ def main() -> None:
             specs += [{"sweep": "n", "dims": 2, "n": s // N_DEMOS, "k": 5, "config": config} for s in args.sizes]
             specs += [{"sweep": "n", "dims": 3, "n": s // N_DEMOS, "k": 12, "config": config} for s in args.sizes_3d]
             specs += [{"sweep": "k", "dims": 2, "n": 3000 // N_DEMOS, "k": k, "config": config} for k in args.ks]
+    here = str(Path(__file__).resolve().parents[1])
+    roots = [here] if args.baseline is None else [str(args.baseline.resolve()), here]
+    specs = [{**spec, "max_iter": args.max_iter, "root": root} for spec in specs for root in roots]
     print(f"{len(specs)} fits x {args.repeat} runs, each a fresh process; medians", flush=True)
     rows, done = [], {}
     for spec in specs:
-        key = (spec["dims"], spec["n"], spec["k"], spec["config"])
+        key = (spec["dims"], spec["n"], spec["k"], spec["config"], spec["root"])
         if key not in done:  # a fit in both sweeps runs once
             done[key] = run(spec, 1 if args.day else args.repeat)
             r = done[key]
-            print(f"  {r['dims']}-D {r['config']:8s} K={r['k']:2d} N·M={r['samples']:6d}: wall {r['wall']:7.2f} s "
+            print(f"  {'' if len(roots) == 1 else ('baseline ' if r['root'] != here else 'current  ')}"
+                  f"{r['dims']}-D {r['config']:8s} K={r['k']:2d} N·M={r['samples']:6d}: wall {r['wall']:7.2f} s "
                   f"(stages {r['stages_time']:.2f}) {1e3 * r['per_iteration']:.1f} ms/iteration at the end, "
                   f"iterations {r['iterations']}, Vrms {r['vrms']:.4g}, peak {r['rss_peak']:.0f} MiB "
                   f"(before fit {r['rss_before']:.0f})", flush=True)
         rows.append({**done[key], "sweep": spec["sweep"]})
+    if args.baseline is not None:
+        print("\nbaseline:")
+        table([r for r in rows if r["root"] != here])
+        print("\ncurrent:")
+        rows = [r for r in rows if r["root"] == here]
     table(rows)
     for dims in (2, 3):
         for config in args.configs:
