@@ -143,7 +143,7 @@ def test_the_fit_derivatives_are_finite_at_the_target_with_rate_and_envelope():
     v = rng.normal(size=(5, 2))
     settings = LoopSettings(0.1, decay=0.5, envelope=Envelope(((0, 1),), (2.0, 2.0)))
     factors = residual_jacobian(layout, x, v, settings, None)
-    jac, chain = np.array(factors.jacobian(theta)), np.array(factors.chain(theta))
+    jac, chain = factors.stacked(theta), np.array(factors.chain(theta))
     assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
     assert np.all(np.isfinite(chain))
 

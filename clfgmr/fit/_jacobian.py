@@ -29,7 +29,7 @@ __all__ = ["Upgrade", "Piece", "ResidualJacobian", "NormalEquations", "residual_
 #: The Jacobian is evaluated in pieces of at most about this many bytes (rows x parameters x 8):
 #: a stage below it (every benchmark case: the 3-D case, 27 000 x 279, is 60 MB) has one piece,
 #: its matrix one BLAS product; above it the normal equations are summed over pieces of rows, so
-#: that memory stops growing with the data (a dense CasADi output also stores a row index per
+#: that the Jacobian's memory stops growing with the data (a dense CasADi output also stores a row index per
 #: entry: a 3-D fit of 30 000 samples used 1.1 GB to build a one-piece Jacobian).
 PIECE_BYTES = 128 * 2**20
 
