@@ -8,6 +8,7 @@ it) is in physical units too. Model files: :mod:`clfgmr.modelfile`.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -319,6 +320,28 @@ class GuidanceModel:
     def velocity(self, states: ArrayLike) -> FloatArray:
         """Closed-loop guidance ``f = v_gmr + u``. states (n, d) -> (n, d), physical units."""
         return self.evaluate(states)["v"]
+
+    def velocity_one(self, state: ArrayLike) -> FloatArray:
+        """The guidance at one state, (d,) -> (d,): the same doubles as :meth:`velocity` (the same
+        expression), through a CasADi buffer bound once instead of a batch call and four DM
+        conversions (for a stepping simulator: :func:`clfgmr.simulate.simulate`)."""
+        x = np.asarray(state, dtype=float).reshape(-1)
+        if x.size != self.n_dims:
+            raise ValueError(f"state must have {self.n_dims} entries, got shape {np.shape(state)}")
+        slot = self.__dict__.get("_one")
+        if slot is None:
+            fn = self._function  # its first output is v
+            arg, res = np.zeros(self.n_dims), np.zeros(self.n_dims)
+            buffer, trigger = fn.buffer()
+            # CasADi's stubs want a size argument that its Python binding takes from the memoryview
+            buffer.set_arg(0, memoryview(arg))  # type: ignore[call-arg, arg-type]
+            buffer.set_res(0, memoryview(res))  # type: ignore[call-arg, arg-type]
+            slot = self.__dict__["_one"] = (buffer, trigger, arg, res, threading.Lock())
+        _, trigger, arg, res, lock = slot
+        with lock:  # one buffer per model: calls from several threads take turns
+            arg[:] = x
+            trigger()
+            return res.copy()
 
     def gmr_velocity(self, states: ArrayLike) -> FloatArray:
         """The learned GMR field alone, (n, d) -> (n, d)."""

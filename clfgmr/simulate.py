@@ -155,9 +155,8 @@ def simulate(
     n_steps = int(math.ceil(duration / dt - 1e-9))
 
     def rhs(t: float, s: FloatArray, on: bool) -> FloatArray:
-        out = model.velocity(s) if on else np.zeros_like(s)
+        out = model.velocity_one(s) if on else np.zeros_like(s)  # a fresh array: ours to change
         if pos is not None and not (on and dist_fn.compensated):
-            out = out.copy()
             out[pos] += dist_fn.current_at(t)
         return out
 

@@ -384,3 +384,22 @@ def test_a_model_that_rests_at_the_target_rests_there_whatever_its_covariances(t
     (tmp_path / "bad.json").write_text(json.dumps(rehash(doc)))
     with pytest.raises(ModelFileError, match="'rest_at_target' must be true or false"):
         load_model(tmp_path / "bad.json")
+
+
+def test_velocity_at_one_state_is_the_batch_velocity_bit_for_bit():
+    """velocity_one (one buffer, no DM) computes the same doubles as velocity, at the target,
+    near it and far out, for a model whose field has every term off and for a fitted one;
+    a wrong shape is refused and a caller may change what it returns."""
+    rng = np.random.default_rng(3)
+    for model in (toy.random_model(3, 12, 1, seed=2), toy.random_model(2, 5, 1, seed=4)):
+        d = model.n_dims
+        states = np.vstack([np.zeros(d), 1e-12 * np.ones(d), rng.uniform(-2, 2, (200, d)) * model.scaling.position_scale,
+                            1e3 * model.scaling.position_scale])
+        batch = model.velocity(states)
+        one = np.array([model.velocity_one(s) for s in states])
+        np.testing.assert_array_equal(one, batch)
+        out = model.velocity_one(states[5])
+        out[:] = 0.0  # a fresh array each call
+        np.testing.assert_array_equal(model.velocity_one(states[5]), batch[5])
+        with pytest.raises(ValueError, match=f"{d} entries"):
+            model.velocity_one(np.zeros(d + 1))
