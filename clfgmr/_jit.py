@@ -38,6 +38,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 import casadi as ca
@@ -59,6 +60,8 @@ FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
 CACHE_ENV = "CLFGMR_JIT_CACHE"
 #: The cache folder keeps at most this many bytes of libraries (least recently used go first).
 CACHE_MAX_BYTES = 512 * 2**20
+#: A partial copy older than this (seconds) was left by a process that died while writing it.
+STALE_PARTIAL_S = 3600.0
 
 _LOCK = threading.Lock()
 _LIBRARIES: dict[str, ca.Function] = {}  # source hash -> loaded Function
@@ -161,7 +164,13 @@ def _from_cache(key: str, name: str) -> ca.Function | None:
 
 def _prune(folder: Path) -> None:
     """Drop the least recently used libraries while the folder holds more than :data:`CACHE_MAX_BYTES`
-    (down to three quarters of it; another process may be doing the same: missing files are fine)."""
+    (down to three quarters of it; another process may be doing the same: missing files are fine),
+    and the partial copies a process left when it died more than :data:`STALE_PARTIAL_S` ago."""
+    now = time.time()
+    for path in folder.glob(".*.partial"):
+        with contextlib.suppress(OSError):
+            if now - path.stat().st_mtime > STALE_PARTIAL_S:
+                path.unlink()
     entries = []
     for path in folder.glob("*.so"):
         with contextlib.suppress(OSError):
@@ -195,12 +204,18 @@ def lookup(fn: ca.Function) -> ca.Function | None:
         return None
     key = _key(_source(fn), cc)
     with _LOCK:
-        if key not in _LIBRARIES:
-            cached = _from_cache(key, fn.name())
-            if cached is None:
-                return None
-            _LIBRARIES[key] = cached
-        return _LIBRARIES[key]
+        return _known(key, fn.name())
+
+
+def _known(key: str, name: str) -> ca.Function | None:
+    """The library ``key`` loaded by this process, or loaded now from the cache folder, or None
+    (call with :data:`_LOCK` held)."""
+    if key not in _LIBRARIES:
+        cached = _from_cache(key, name)
+        if cached is None:
+            return None
+        _LIBRARIES[key] = cached
+    return _LIBRARIES[key]
 
 
 def compiled(fn: ca.Function) -> ca.Function:
@@ -212,14 +227,11 @@ def compiled(fn: ca.Function) -> ca.Function:
     source = _source(fn)
     key = _key(source, cc)
     with _LOCK:
-        if key in _LIBRARIES:
-            return _LIBRARIES[key]
         if key in _FAILED:
             return fn
-        cached = _from_cache(key, fn.name())
-        if cached is not None:
-            _LIBRARIES[key] = cached
-            return cached
+        known = _known(key, fn.name())
+        if known is not None:
+            return known
         folder = _folder()
         c_file, library = folder / f"{key}.c", folder / f"{key}.so"
         c_file.write_text(source)

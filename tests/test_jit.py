@@ -56,13 +56,18 @@ def test_off_by_environment_returns_the_function_itself(monkeypatch):
     assert not _jit.enabled()
 
 
+def _fake_compiler(monkeypatch, tmp_path, name: str, script: str) -> None:
+    """``$CC`` is a shell script ``script`` (compilation on, by the environment)."""
+    cc = tmp_path / name
+    cc.write_text("#!/bin/sh\n" + script)
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+
+
 def test_a_library_the_loader_refuses_falls_back_to_the_virtual_machine(monkeypatch, tmp_path, caplog):
     """A "compiler" that exits 0 but writes no shared library: loading it fails, the fit must not."""
-    liar = tmp_path / "liar-cc"
-    liar.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho garbage > "$2"\nexit 0\n')
-    liar.chmod(0o755)
-    monkeypatch.setenv("CC", str(liar))
-    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    _fake_compiler(monkeypatch, tmp_path, "liar-cc", 'while [ "$1" != "-o" ]; do shift; done\necho garbage > "$2"\nexit 0\n')
     fn = _function("clfgmr_test_jit_liar", scale=1.1)
     with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
         assert _jit.compiled(fn) is fn
@@ -71,11 +76,7 @@ def test_a_library_the_loader_refuses_falls_back_to_the_virtual_machine(monkeypa
 
 
 def test_a_failing_compiler_falls_back_to_the_virtual_machine(monkeypatch, tmp_path, caplog):
-    broken = tmp_path / "broken-cc"
-    broken.write_text("#!/bin/sh\necho 'broken-cc: cannot compile' >&2\nexit 1\n")
-    broken.chmod(0o755)
-    monkeypatch.setenv("CC", str(broken))
-    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    _fake_compiler(monkeypatch, tmp_path, "broken-cc", "echo 'broken-cc: cannot compile' >&2\nexit 1\n")
     fn = _function("clfgmr_test_jit_broken", scale=0.9)
     with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
         assert _jit.compiled(fn) is fn
@@ -242,6 +243,11 @@ def test_the_cache_folder_drops_the_least_recently_used_libraries_beyond_its_siz
     (old,) = tmp_path.glob("*.so")
     os.utime(old, (1, 1))  # used long ago
     monkeypatch.setattr(_jit, "CACHE_MAX_BYTES", int(1.5 * old.stat().st_size))
+    dead, writing = tmp_path / ".dead.1.2.partial", tmp_path / ".busy.3.4.partial"  # a dead and a live writer's
+    dead.write_text("half")
+    writing.write_text("half")
+    os.utime(dead, (1, 1))
     _jit.compiled(_function("clfgmr_test_jit_new", scale=2.3))
     (kept,) = tmp_path.glob("*.so")
-    assert kept != old and not list(tmp_path.glob(".*partial"))
+    assert kept != old
+    assert sorted(tmp_path.glob(".*partial")) == [writing]
