@@ -8,8 +8,11 @@ from clfgmr import FitOptions
 
 
 def quick_options(**overrides):
-    """Small, fast fits for tests: the structure (stability) holds whatever the fit quality."""
-    base = dict(n_gaussians=5, n_asym=1, rho0=0.1, max_iter=150, stall_tol=1e-3, stall_iter=15, random_state=0)
+    """Small, fast fits for tests: the structure (stability) holds whatever the fit quality. The
+    field is pinned to the paper's (a constant gain 0.1, no control step: the planted models are of
+    that family, so a fit can reproduce them) whatever ``fit()``'s defaults become."""
+    base = dict(n_gaussians=5, n_asym=1, rho0=0.1, rho0_data=None, control_period=None, max_iter=150, stall_tol=1e-3,
+                stall_iter=15, random_state=0)
     base.update(overrides)
     return FitOptions(**base)
 

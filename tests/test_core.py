@@ -200,7 +200,7 @@ def test_the_subsampled_stage_fits_block_means_with_a_core_set(built_stages):
     np.testing.assert_allclose(sub.x, xb, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(sub.v, vb, rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(sub.counts, nb)
-    _, plain = first_joint(quick_options(n_gaussians=3, subsample=10))
+    _, plain = first_joint(quick_options(n_gaussians=3, subsample=10, core_spacing=None))
     xs, _ = demos.subsample(10).stacked()
     assert plain.counts is None
     np.testing.assert_allclose(plain.x, xs / sc.position_scale, rtol=1e-12)

@@ -460,7 +460,7 @@ def test_the_control_step_travels_in_the_model_file_and_the_fit(tmp_path):
     with pytest.raises(ValueError, match="control_period"):
         FitOptions(control_period="sometimes")
     with pytest.raises(ValueError, match="control_gain=2.0 applies to the control step: give control_period"):
-        FitOptions(control_gain=2.0)  # a gain alone would be ignored silently
+        FitOptions(control_period=None, control_gain=2.0)  # a gain alone would be ignored silently
     assert FitOptions(control_period=0.1, control_gain=2.0).control_gain == 2.0
     demos = toy.planted_demos()
     fitted = fit(demos, quick_options(n_gaussians=3, control_period="auto"))

@@ -131,7 +131,7 @@ def test_lasa_rollouts_reach_the_target_where_gmr_alone_does_not(lasa_fits):
 def test_iteration_limit_returns_model_with_warning():
     demos = toy.planted_demos()
     with pytest.warns(FitWarning, match="limit"):
-        model = fit(demos, quick_options(n_gaussians=3, max_iter=3, stall_tol=0.0))
+        model = fit(demos, quick_options(n_gaussians=3, max_iter=3, stall_tol=0.0, solver="ipopt"))
     assert model.fit_result.status == "Maximum_Iterations_Exceeded"
     assert not model.fit_result.success
     assert model.fit_result.objective < model.fit_result.objective_warm_start
@@ -140,7 +140,7 @@ def test_iteration_limit_returns_model_with_warning():
 def test_solver_failure_raises_fit_error_with_status():
     demos = toy.planted_demos()
     with pytest.raises(FitError) as info:
-        fit(demos, quick_options(n_gaussians=3, clf_prefit=False, ipopt_options={"max_cpu_time": 1e-12}))
+        fit(demos, quick_options(n_gaussians=3, clf_prefit=False, solver="ipopt", ipopt_options={"max_cpu_time": 1e-12}))
     assert info.value.status == "Maximum_CpuTime_Exceeded"
     assert info.value.result is not None
 
@@ -525,7 +525,7 @@ def test_the_levenberg_marquardt_loop_fits_a_planted_model_and_keeps_the_constra
     from clfgmr.fit._nlp import MAX_ASYM_CHOL, MIN_DIAG
 
     demos = toy.planted_demos()
-    lm = fit(demos, quick_options(solver="lm"))
+    lm = fit(demos, quick_options(solver="lm", core_spacing=None))  # every sample: J can go to ~0
     r = lm.fit_result
     assert r.objective < 1e-3 * r.objective_warm_start
     assert lm.metadata["fit_options"]["solver"] == "lm"
@@ -605,6 +605,32 @@ def test_the_secant_option_is_used_by_the_loop_and_checked_against_the_solver():
     j_model = 0.5 * float(np.mean(np.sum(((v - sec.velocity(x)) / sec.scaling.velocity_scale) ** 2, axis=1)))
     assert sec.fit_result.objective == pytest.approx(j_model, rel=1e-9)  # the J of the parameters it returns
     with pytest.raises(ValueError, match="Levenberg-Marquardt loop's"):
-        quick_options(hessian="secant")
+        quick_options(solver="ipopt", hessian="secant")
     with pytest.raises(ValueError, match="one of Ipopt's"):
         quick_options(solver="lm", hessian="exact")
+
+
+
+def test_the_gain_on_data_auto_follows_rho0_and_the_paper_is_pinned():
+    """rho0_data="auto" is rho0 / 10 of whatever rho0 is (also after dataclasses.replace) and
+    reaches the model; FitOptions.paper() is the paper's fit whatever the defaults; an Ipopt-only
+    Hessian with the loop names the fix."""
+    from clfgmr.fit import PAPER
+
+    opts = FitOptions(rho0_data="auto")
+    assert opts.gain_on_data == pytest.approx(opts.rho0 / 10, rel=1e-15)
+    assert dataclasses.replace(opts, rho0=0.5).gain_on_data == pytest.approx(0.05, rel=1e-15)
+    assert FitOptions().gain_on_data is None and FitOptions(rho0_data=0.07).gain_on_data == 0.07
+    with pytest.raises(ValueError, match="rho0_data must be at most rho0"):
+        FitOptions(rho0=0.1, rho0_data=0.2)
+    with pytest.raises(ValueError, match="give solver='ipopt'"):
+        FitOptions(solver="lm", hessian="limited-memory")
+    paper = FitOptions.paper(n_gaussians=3)
+    assert paper.n_gaussians == 3 and all(getattr(paper, k) == v for k, v in PAPER.items()) and paper.gain_on_data is None
+
+    demos = toy.planted_demos(n_samples=200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, quick_options(n_gaussians=3, max_iter=40, rho0=0.3, rho0_data="auto"))
+    assert model.rho0 == 0.3 and model.rho0_data == pytest.approx(0.03, rel=1e-15)
+    assert model.metadata["fit_options"]["rho0_data"] == model.rho0_data

@@ -29,13 +29,14 @@ from ..errors import FitError, FitWarning
 from ..model import FitResult, StageResult
 from ._layout import Layout
 from ._nlp import objective_function
-from ._options import GMM_SEEDINGS, SOLVERS, FitOptions, FitProgress
+from ._options import GMM_SEEDINGS, PAPER, SOLVERS, FitOptions, FitProgress
 from ._procedure import fit
 from ._warm_start import phase_mixture
 
 __all__ = [
     "fit",
     "FitOptions",
+    "PAPER",
     "FitProgress",
     "FitResult",
     "StageResult",

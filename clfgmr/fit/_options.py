@@ -12,7 +12,7 @@ import casadi as ca
 
 from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
 
-__all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS"]
+__all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
 
 HessianMode = Literal["gauss-newton", "exact", "limited-memory", "secant"]
 HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory", "secant")
@@ -22,6 +22,11 @@ AXIS_WEIGHTS: tuple[str, ...] = ("uniform", "balanced")
 GMM_SEEDINGS: tuple[str, ...] = ("kmeans", "phase", "time")
 #: Who solves each stage: Ipopt (interior point) or clfgmr's projected Levenberg-Marquardt loop.
 SOLVERS: tuple[str, ...] = ("ipopt", "lm")
+
+#: The paper's fit (:meth:`FitOptions.paper`), pinned for benchmarks whatever the defaults
+#: become (docs/benchmarks.md, "Candidate defaults").
+PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "solver": "ipopt", "core_spacing": None,
+                                             "control_period": None})
 
 #: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
 _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
@@ -38,7 +43,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "subsample_size": (Interval(int, 1, None),),
     "core_spacing": (Interval(float, 0, None, closed="neither"), None),
     "rho0": (Interval(float, 0, 1, closed="neither"),),
-    "rho0_data": (Interval(float, 0, 1, closed="neither"), None),
+    "rho0_data": (Interval(float, 0, 1, closed="neither"), Options(("auto",)), None),
     "tol": (Interval(float, 0, None, closed="neither"),),
     "stall_tol": (Interval(float, 0, None),),
     "hessian": (Options(HESSIAN_MODES),),
@@ -79,7 +84,7 @@ class FitOptions:
         L, the number of asymmetric quadratic terms in V (0 gives a pure quadratic).
     rho0 : float
         Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
-    rho0_data : float or None
+    rho0_data : float, "auto" or None
         Sontag's gain on the data, in ``(0, rho0]``: the gain becomes ``rho0 - (rho0 -
         rho0_data) psi(x) w(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
         (:func:`clfgmr.gmr.coverage`; 1 at a centre, 0.01 at three standard deviations from
@@ -88,8 +93,11 @@ class FitOptions:
         is the demonstrations' field and descends, and keeps ``rho0`` away from the data, where
         the GMR extrapolates, and where it climbs V, where Sontag's term decides the motion (with
         the weak gain there the closed loop crept: LASA's Leaf_1). Any positive gain keeps
-        ``dV/dt < 0``. None (default): ``rho0`` everywhere, the paper's. On LASA (docs/benchmarks.md,
-        "Sontag's gain on the data") ``rho0=0.3, rho0_data=0.03`` halved the mean SEA.
+        ``dV/dt < 0``. ``"auto"``: ``rho0 / 10`` (:attr:`gain_on_data`; the ratio every LASA
+        measurement used). None (default): ``rho0`` everywhere, the paper's. On LASA
+        (docs/benchmarks.md, "Sontag's gain on the data") ``rho0=0.3, rho0_data=0.03`` halved the
+        mean SEA; with the core set, the loop and the control step as well it is the best
+        configuration measured without rollout windows ("Candidate defaults").
     max_iter : int
         Ipopt iteration limit of each joint stage (the CLF pre-fit has its own limit of 200).
     tol : float
@@ -122,7 +130,8 @@ class FitOptions:
         Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
         one port model, slower and worse on another, so not the default of ``fit()``; with
         ``core_spacing`` it is the vessel default for every state ("A core set and the
-        Levenberg-Marquardt loop").
+        Levenberg-Marquardt loop"). Ipopt's own Hessians (``"exact"``, ``"limited-memory"``)
+        need ``solver="ipopt"``.
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
@@ -262,7 +271,7 @@ class FitOptions:
     n_gaussians: int = 5
     n_asym: int = 1
     rho0: float = 0.1
-    rho0_data: float | None = None
+    rho0_data: float | str | None = None
     max_iter: int = 1000
     tol: float = 1e-8
     stall_tol: float = 1e-3
@@ -314,12 +323,12 @@ class FitOptions:
                 raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
             object.__setattr__(self, "axis_weights", weights)
         validate_fields(self, _CONSTRAINTS)
-        if self.rho0_data is not None and self.rho0_data > self.rho0:
+        if self.rho0_data not in (None, "auto") and float(self.rho0_data) > self.rho0:
             raise ValueError(f"rho0_data must be at most rho0 = {self.rho0:g} (the gain on the data is the weaker one), "
                              f"got {self.rho0_data!r}")
         if self.solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
-            raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's; the Levenberg-Marquardt loop (solver='lm') "
-                             "takes 'gauss-newton' or 'secant'")
+            raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's: give solver='ipopt' with it (the "
+                             "Levenberg-Marquardt loop, solver='lm', takes 'gauss-newton' or 'secant')")
         if self.solver != "lm" and self.hessian == "secant":
             raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
                              "'gauss-newton', 'exact' or 'limited-memory'")
@@ -350,13 +359,27 @@ class FitOptions:
         _check_ipopt_options(self.ipopt_options)
         object.__setattr__(self, "ipopt_options", MappingProxyType(dict(self.ipopt_options)))
 
+    @property
+    def gain_on_data(self) -> float | None:
+        """``rho0_data`` as a number: ``rho0 / 10`` for ``"auto"``, None for none."""
+        if self.rho0_data == "auto":
+            return self.rho0 / 10
+        return None if self.rho0_data is None else float(self.rho0_data)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> FitOptions:
+        """The paper's fit whatever the defaults: Ipopt on every sample, ``rho0 = 0.1``
+        everywhere, no control step (today's defaults; benchmarks compare candidates against it,
+        docs/benchmarks.md "Candidate defaults"); ``overrides`` are further options."""
+        return cls(**{**PAPER, **overrides})
+
     def provenance(self) -> dict[str, Any]:
         """The options a model records about its fit (its metadata's ``fit_options``)."""
         return {
             "n_gaussians": self.n_gaussians,
             "n_asym": self.n_asym,
             "rho0": self.rho0,
-            "rho0_data": self.rho0_data,
+            "rho0_data": self.gain_on_data,
             "random_state": self.random_state,
             "gmm_seeding": self.gmm_seeding,
             "hessian": self.hessian,

@@ -121,7 +121,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         margin = DisturbanceMargin(comps, options.disturbance_margin, options.margin_radius)
     pull = _pull(demos, options)
     control = _control_step(demos, options)
-    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.rho0_data, pull,
+    settings = loop_settings(options.rho0, decay_rate, envelope, warm.scaling, margin, options.gain_on_data, pull,
                              step=control)
     objective = _nlp.objective_function(layout, xs, vs, settings, weights)
     datasets: list[tuple[FloatArray, FloatArray, FloatArray | None]] = [(xs, vs, None)]
@@ -361,5 +361,5 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
     return GuidanceModel(reg.to_joint(), layout.p0(r0), p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
-                         margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.rho0_data,
+                         margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.gain_on_data,
                          pull=pull, control_step=step)
