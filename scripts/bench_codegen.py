@@ -184,7 +184,7 @@ def fitted_model(d: int, k: int):
     if d == 2:
         return fit(load_shape("Angle", demos=[0, 1, 2]), n_gaussians=k)
     return fit(load_shape_with_heading("Angle", demos=[0, 1, 2], n_points=1000), n_gaussians=k,
-               hessian="limited-memory", max_iter=200)
+               solver="ipopt", hessian="limited-memory", max_iter=200)
 
 
 if __name__ == "__main__":

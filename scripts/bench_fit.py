@@ -3,8 +3,11 @@
 
 Cases
 -----
-2d   LASA 'Angle', demos 0-2 x 1000 points, K=5, L=1, rho0=0.1
-3d   LASA 'Angle' + heading-like angle, demos 0-2 x 3000 points, K=12, L=1, rho0=0.1
+2d   LASA 'Angle', demos 0-2 x 1000 points, K=5, L=1, fit()'s defaults
+3d   LASA 'Angle' + heading-like angle, demos 0-2 x 3000 points, K=12, L=1, fit()'s defaults
+
+``--paper`` fits with ``FitOptions.paper()`` (the paper's fit, whatever the defaults are) and
+``--seed`` sets ``random_state``; ``--solver`` etc. apply on top.
 
 The criterion is the time at which J (on all the data, internal units) first comes within 1 % of
 the best J known for the case; that best J comes from a long reference run (``--reference``:
@@ -22,7 +25,8 @@ Usage::
 
     python scripts/bench_fit.py --case 2d --repeat 5
     python scripts/bench_fit.py --case 2d --reference --max-iter 3000
-    python scripts/bench_fit.py --case 2d --hessian exact --repeat 3      # compare configurations
+    python scripts/bench_fit.py --case 2d --solver ipopt --hessian exact --repeat 3   # compare configurations
+    python scripts/bench_fit.py --case 3d --seed 1 --paper
     git worktree add /tmp/base HEAD~1
     python scripts/bench_fit.py --baseline /tmp/base --cases 2d 3d entry-xy entry-xyh basin-xy basin-xyh --repeat 3
 """
@@ -43,6 +47,7 @@ import time
 import warnings
 
 from clfgmr import FitOptions, FitWarning, fit
+from clfgmr.fit import PAPER
 from problems.lasa import load_shape, load_shape_with_heading
 
 CASES = {
@@ -109,8 +114,7 @@ def child(root: str, case: str) -> None:
             from problems.lasa import load_shape_with_heading as load3
 
             demos = load("Angle", [0, 1, 2]) if case == "2d" else load3("Angle", [0, 1, 2], 3000)
-            model = fit_(demos, n_gaussians=CASES[case]["n_gaussians"], n_asym=CASES[case]["n_asym"], rho0=0.1,
-                         random_state=0)
+            model = fit_(demos, n_gaussians=CASES[case]["n_gaussians"], n_asym=CASES[case]["n_asym"], random_state=0)
     r = model.fit_result
     digest = hashlib.sha256(np.ascontiguousarray(model.gmm.means).tobytes() + np.asarray(model.p0).tobytes()).hexdigest()
     print(json.dumps({"wall": r.wall_time, "J": r.objective, "digest": digest[:16],
@@ -153,6 +157,10 @@ def main() -> None:
     ap.add_argument("--subsample", type=int, default=None, help="FitOptions.subsample (default: the library's)")
     ap.add_argument("--subsample-size", type=int, default=None, help="FitOptions.subsample_size (default: the library's)")
     ap.add_argument("--solver", choices=["ipopt", "lm"], default=None, help="FitOptions.solver (default: the library's)")
+    ap.add_argument("--paper", action="store_true",
+                    help="the paper's fit (FitOptions.paper(): Ipopt on every sample, rho0 0.1, no gain on the data, no "
+                         "control step) instead of the library's defaults; --solver etc. still apply on top")
+    ap.add_argument("--seed", type=int, default=0, help="FitOptions.random_state (default 0)")
     ap.add_argument("--max-iter", type=int, default=None)
     ap.add_argument("--stall-tol", type=float, default=None)
     ap.add_argument("--no-prefit", action="store_true")
@@ -169,7 +177,9 @@ def main() -> None:
         return
 
     spec = CASES[args.case]
-    kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], rho0=0.1, random_state=0, hessian=args.hessian)
+    kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], random_state=args.seed, hessian=args.hessian)
+    if args.paper:
+        kw.update(PAPER)
     if args.subsample is not None:
         kw["subsample"] = args.subsample
     if args.subsample_size is not None:

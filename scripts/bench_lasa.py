@@ -19,8 +19,8 @@ Protocol (stated in docs/benchmarks.md, generated from here):
 * training: demos 0, 1, 2, every 10th sample (300 samples); evaluation: all 7 demos at full
   resolution (demos 3-6 unseen);
 * both methods: K = 5 Gaussians, scikit-learn EM seeded 0 on [x, v] (internal scaling as in
-  clfgmr). "GMR alone" is that EM GMR; "clfgmr" is the joint fit (L = 1, rho0 = 0.1, library
-  defaults) and its closed loop;
+  clfgmr). "GMR alone" is that EM GMR; "clfgmr" is the joint fit (L = 1, the library's
+  defaults; ``--variant paper:paper`` adds the paper's fit beside it) and its closed loop;
 * per shape (means over the 7 demos): SEA (mm^2, reproduction from the demo's first point with
   its dt for its number of steps), Vrms (mm/s, at the demo samples), DTW per point (mm), the
   number of demos whose reproduction diverged (non-finite), the fraction of 1000 random starts
@@ -100,7 +100,7 @@ def run(shapes):
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            model = fit(train, n_gaussians=K, n_asym=1, rho0=0.1, random_state=0)
+            model = fit(train, n_gaussians=K, n_asym=1, random_state=0)
         t_fit = time.perf_counter() - t0
         g = score(base, evaluation, "gmr")
         c = score(model, evaluation, "closed-loop")
@@ -122,6 +122,8 @@ def _value(text):
     low = text.lower()
     if low in ("true", "false"):
         return low == "true"
+    if low == "none":
+        return None
     for kind in (int, float):
         try:
             return kind(text)
@@ -131,11 +133,17 @@ def _value(text):
 
 
 def variant(spec):
-    """``NAME:KEY=VAL,KEY=VAL`` -> (NAME, fit options)."""
+    """``NAME:KEY=VAL,KEY=VAL`` -> (NAME, fit options); ``paper`` as a key (no value) starts from the
+    paper's fit (``clfgmr.fit.PAPER``), ``none`` as a value is None."""
+    from clfgmr.fit import PAPER
+
     name, _, rest = spec.partition(":")
     opts = {}
     for item in filter(None, rest.split(",")):
         key, _, val = item.partition("=")
+        if key.strip() == "paper" and not val:
+            opts.update(PAPER)
+            continue
         opts[key.strip()] = _value(val.strip())
     return name, opts
 
@@ -159,7 +167,7 @@ def run_all_demos(shapes, variants):
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                model = fit(data, **{"n_gaussians": k, "n_asym": 1, "rho0": 0.1, "random_state": 0, **opts})
+                model = fit(data, **{"n_gaussians": k, "n_asym": 1, "random_state": 0, **opts})
             row[label] = {**score(model, data, "closed-loop", "euler"), "fit_time": time.perf_counter() - t0}
         results.append(row)
         print(f"{name:8s} " + "  ".join(f"{lab} SEA {r['sea']:7.1f} conv {100 * r['convergence']:5.1f} %"
