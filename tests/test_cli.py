@@ -339,6 +339,19 @@ def test_fit_knows_its_control_period(small_log, tmp_path):
     assert code == 2 and "--control-period: 'often' is not a period in s, 'auto' or 'off'" in err
 
 
+def test_fit_takes_the_gain_on_the_data_as_a_fraction_of_rho0(small_log, tmp_path):
+    """--rho0-data auto is a tenth of the rho0 in force (--rho0 0.3: 0.03) and reaches the model; a
+    word that is not a gain is a usage error naming the flag."""
+    code, out, err = run_cli("fit", small_log, "-o", tmp_path / "m.json", "--max-iter", "10", "--rho0", "0.3",
+                             "--rho0-data", "auto", "--json")
+    assert code == 0, err
+    model = load_model(tmp_path / "m.json")
+    assert model.rho0 == 0.3 and model.rho0_data == pytest.approx(0.03, rel=1e-15)
+    assert strict_json(out)["rho0_data"] == pytest.approx(0.03, rel=1e-15)
+    code, out, err = run_cli("fit", small_log, "-o", tmp_path / "n.json", "--rho0-data", "weak")
+    assert code == 2 and "--rho0-data: 'weak' is not a gain in (0, 1), 'auto' or 'off'" in err
+
+
 def test_no_go_zones_in_evaluate_simulate_and_plot(small_model, small_log, tmp_path):
     """The bundled harbour's land: evaluate counts the random starts that run into it, simulate
     reports where a run enters it, plot draws it; bad flags and bad files are clear errors."""

@@ -81,10 +81,10 @@ def add_common_arguments(p: Any) -> None:
                         f"{g.get('control_period') or 'off'})")
     p.add_argument("--margin", default=None, metavar="M_S|off",
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
-    p.add_argument("--rho0-data", default=None, metavar="RHO|off",
+    p.add_argument("--rho0-data", default=None, metavar="RHO|auto|off",
                    help="Sontag's gain on the data, at most rho0: the correction bends the learned field less near "
-                        "the demos where it goes down V, and keeps rho0 away from them and where it climbs V "
-                        "(default: off, rho0 everywhere)")
+                        "the demos where it goes down V, and keeps rho0 away from them and where it climbs V; "
+                        "auto: rho0 / 10 (default: off, rho0 everywhere)")
     p.add_argument("--corridor", default=None, metavar="METRES|off",
                    help="corrective samples this far beside the demos, returning within --corridor-time "
                         f"(default: {g['corridor_offset']:g}; xy and xyh states)")
@@ -178,7 +178,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
                            corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),
                            corridor_pull=_number_or_off(args.pull, "--pull", "a time in s"), p0_floor=args.p0_floor,
-                           rho0_data=_number_or_off(args.rho0_data, "--rho0-data", "a gain in (0, 1)"))
+                           rho0_data=_number_or_off(args.rho0_data, "--rho0-data", "a gain in (0, 1)", ("auto",)))
 
 
 def _degrees(text: str | None) -> float | str | None:
