@@ -65,7 +65,7 @@ class GuidanceEstimator(BaseEstimator):  # type: ignore[misc]  # scikit-learn sh
 
     def __init__(self, n_gaussians: int = 5, n_asym: int = 1, rho0: float = 0.1, rest_at_target: bool = False,
                  decay_rate: float | str | None = None, random_state: int | None = 0,
-                 options: Mapping[str, Any] | None = None, rho0_data: float | None = None) -> None:
+                 options: Mapping[str, Any] | None = None, rho0_data: float | str | None = None) -> None:
         self.n_gaussians = n_gaussians
         self.n_asym = n_asym
         self.rho0 = rho0

@@ -20,7 +20,7 @@ Protocol (stated in docs/benchmarks.md, generated from here):
   resolution (demos 3-6 unseen);
 * both methods: K = 5 Gaussians, scikit-learn EM seeded 0 on [x, v] (internal scaling as in
   clfgmr). "GMR alone" is that EM GMR; "clfgmr" is the joint fit (L = 1, the library's
-  defaults; ``--variant paper:paper`` adds the paper's fit beside it) and its closed loop;
+  defaults, today the paper's fit) and its closed loop (this protocol takes no ``--variant``);
 * per shape (means over the 7 demos): SEA (mm^2, reproduction from the demo's first point with
   its dt for its number of steps), Vrms (mm/s, at the demo samples), DTW per point (mm), the
   number of demos whose reproduction diverged (non-finite), the fraction of 1000 random starts
@@ -133,19 +133,20 @@ def _value(text):
 
 
 def variant(spec):
-    """``NAME:KEY=VAL,KEY=VAL`` -> (NAME, fit options); ``paper`` as a key (no value) starts from the
-    paper's fit (``clfgmr.fit.PAPER``), ``none`` as a value is None."""
+    """``NAME:KEY=VAL,KEY=VAL`` -> (NAME, fit options); ``paper`` as a key (no value, anywhere in the
+    list) starts from the paper's fit (``clfgmr.fit.PAPER``) and the other keys apply on top,
+    ``none`` as a value is None."""
     from clfgmr.fit import PAPER
 
     name, _, rest = spec.partition(":")
-    opts = {}
+    base, opts = {}, {}
     for item in filter(None, rest.split(",")):
         key, _, val = item.partition("=")
         if key.strip() == "paper" and not val:
-            opts.update(PAPER)
+            base = dict(PAPER)
             continue
         opts[key.strip()] = _value(val.strip())
-    return name, opts
+    return name, {**base, **opts}
 
 
 def run_all_demos(shapes, variants):

@@ -610,7 +610,6 @@ def test_the_secant_option_is_used_by_the_loop_and_checked_against_the_solver():
         quick_options(solver="lm", hessian="exact")
 
 
-
 def test_the_gain_on_data_auto_follows_rho0_and_the_paper_is_pinned():
     """rho0_data="auto" is rho0 / 10 of whatever rho0 is (also after dataclasses.replace) and
     reaches the model; FitOptions.paper() is the paper's fit whatever the defaults; an Ipopt-only
