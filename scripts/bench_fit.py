@@ -46,6 +46,8 @@ import subprocess
 import time
 import warnings
 
+from bench_lasa import _value as option_value  # scripts/ is the script's own directory on sys.path
+
 from clfgmr import FitOptions, FitWarning, fit
 from clfgmr.fit import PAPER
 from problems.lasa import load_shape, load_shape_with_heading
@@ -166,6 +168,9 @@ def main() -> None:
     ap.add_argument("--no-prefit", action="store_true")
     ap.add_argument("--axis-weights", choices=["uniform", "balanced"], default="uniform",
                     help="FitOptions.axis_weights (J of 'balanced' runs is weighted: compare their Vrms)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="any other FitOptions field, repeatable (numbers, true/false, none; e.g. --set "
+                         "core_spacing=0.005 --set lm_acceleration=geodesic)")
     ap.add_argument("--reference", action="store_true", help="one long run (stall rule off) to get the best J")
     ap.add_argument("--best", type=float, default=None, help="best known J for the 1 %% criterion")
     ap.add_argument("--baseline", default=None, help="a checkout of the previous state: run side by side with it")
@@ -193,6 +198,11 @@ def main() -> None:
     if args.no_prefit:
         kw["clf_prefit"] = False
     kw["axis_weights"] = args.axis_weights
+    for item in args.set:
+        key, sep, val = item.partition("=")
+        if not sep or not key.strip():
+            ap.error(f"--set {item!r}: give KEY=VALUE")
+        kw[key.strip()] = option_value(val.strip())
     if args.reference:
         kw["stall_tol"] = 0.0
         kw.setdefault("max_iter", 3000)

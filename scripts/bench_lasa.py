@@ -4,6 +4,11 @@
     python scripts/bench_lasa.py --quick         # 4 shapes, a couple of minutes, writes nothing
     python scripts/bench_lasa.py --shapes Angle Sshape --csv out.csv
     python scripts/bench_lasa.py --protocol all-demos [--variant NAME:KEY=VAL,KEY=VAL ...]
+    python scripts/bench_lasa.py --variant NAME:KEY=VAL,... [--no-defaults] [--perturb]   # split protocol, side by side
+
+``--perturb`` adds item 8 of the convergence issue: every variant refitted with seed 1, with every
+100th training sample dropped and with the data moved by 0.01 mm, each scored against the
+unperturbed evaluation data; a second table gives the SEAs and the largest relative change.
 
 Protocol ``all-demos`` (the convergence issue's): 6 shapes (Angle, CShape, GShape, Sshape, Worm,
 Snake), trained on all 7 demos at full resolution, K = 8, L = 1; each demo reproduced by explicit
@@ -20,7 +25,9 @@ Protocol (stated in docs/benchmarks.md, generated from here):
   resolution (demos 3-6 unseen);
 * both methods: K = 5 Gaussians, scikit-learn EM seeded 0 on [x, v] (internal scaling as in
   clfgmr). "GMR alone" is that EM GMR; "clfgmr" is the joint fit (L = 1, the library's
-  defaults, today the paper's fit) and its closed loop (this protocol takes no ``--variant``);
+  defaults, today the paper's fit) and its closed loop; with ``--variant`` the run fits those too
+  and prints a side-by-side table (SEA, random starts home, fit time) instead of writing the CSV
+  and the doc table;
 * per shape (means over the 7 demos): SEA (mm^2, reproduction from the demo's first point with
   its dt for its number of steps), Vrms (mm/s, at the demo samples), DTW per point (mm), the
   number of demos whose reproduction diverged (non-finite), the fraction of 1000 random starts
@@ -149,30 +156,83 @@ def variant(spec):
     return name, {**base, **opts}
 
 
-def run_all_demos(shapes, variants):
-    """The all-demos protocol: one table row per shape, GMR alone and each variant side by side."""
-    from clfgmr import fit
+#: Item 8 of the convergence issue on LASA (``--perturb``): each variant refitted with these
+#: changes of its training data or options, and scored against the unperturbed evaluation data.
+PERTURBATIONS = ("seed 1", "every 100th sample dropped", "data +0.01 mm")
+
+
+def protocol_data(name, protocol):
+    """(training data, evaluation data, K, integrator of the scores) of a protocol."""
     from problems.lasa import load_shape
 
-    k = 8
-    results = []
+    if protocol == "split":
+        return load_shape(name, demos=[0, 1, 2], step=10), load_shape(name), K, "rk4"
+    data = load_shape(name)
+    return data, data, 8, "euler"
+
+
+def perturbed(train, kind):
+    """The training data and extra fit options of one of :data:`PERTURBATIONS`."""
+    from clfgmr import Demonstrations
+
+    if kind == "seed 1":
+        return train, {"random_state": 1}
+    if kind == "every 100th sample dropped":
+        keeps = [np.arange(len(p)) % 100 != 99 for p in train.positions]
+        return Demonstrations.from_arrays([p[k] for p, k in zip(train.positions, keeps)],
+                                          times=[t[k] for t, k in zip(train.times, keeps)],
+                                          velocities=[v[k] for v, k in zip(train.velocities, keeps)],
+                                          labels=train.labels), {}
+    if kind == "data +0.01 mm":  # the target moved by 0.01 mm the other way
+        shift = np.zeros(train.n_dims)
+        shift[0] = 0.01
+        return Demonstrations.from_arrays([p + shift for p in train.positions], times=list(train.times),
+                                          velocities=list(train.velocities), labels=train.labels), {}
+    raise ValueError(f"unknown perturbation {kind!r}")
+
+
+def _fit_options(opts, data, k):
+    """A variant's fit options for one shape (the keys relative to the shape's demos resolved)."""
+    opts = dict(opts)
+    if "rollout_window_fraction" in opts:  # a window relative to this shape's demos
+        opts["rollout_window"] = opts.pop("rollout_window_fraction") * min(float(t[-1] - t[0]) for t in data.times)
+    if "decay_rate_per_longest" in opts:  # a rate relative to this shape's longest demo
+        opts["decay_rate"] = opts.pop("decay_rate_per_longest") / max(float(t[-1] - t[0]) for t in data.times)
+    return {"n_gaussians": k, "n_asym": 1, "random_state": 0, **opts}
+
+
+def run_variants(shapes, variants, protocol="all-demos", perturb=False):
+    """One table row per shape, GMR alone and each variant side by side (with ``perturb``, a
+    second table of item 8: each variant's SEA after the :data:`PERTURBATIONS`)."""
+    from clfgmr import fit
+
+    results, changes = [], []
     for name in shapes:
-        data = load_shape(name)
-        row = {"shape": name, "gmr": score(gmr_alone(data, k), data, "gmr", "euler")}
+        train, evaluation, k, method = protocol_data(name, protocol)
+        row = {"shape": name, "gmr": score(gmr_alone(train, k), evaluation, "gmr", method)}
+        moved = {"shape": name}
         for label, opts in variants:
-            opts = dict(opts)
-            if "rollout_window_fraction" in opts:  # a window relative to this shape's demos
-                opts["rollout_window"] = opts.pop("rollout_window_fraction") * min(float(t[-1] - t[0]) for t in data.times)
-            if "decay_rate_per_longest" in opts:  # a rate relative to this shape's longest demo
-                opts["decay_rate"] = opts.pop("decay_rate_per_longest") / max(float(t[-1] - t[0]) for t in data.times)
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                model = fit(data, **{"n_gaussians": k, "n_asym": 1, "random_state": 0, **opts})
-            row[label] = {**score(model, data, "closed-loop", "euler"), "fit_time": time.perf_counter() - t0}
+                model = fit(train, **_fit_options(opts, train, k))
+            row[label] = {**score(model, evaluation, "closed-loop", method), "fit_time": time.perf_counter() - t0}
+            if perturb:
+                refits = []
+                for kind in PERTURBATIONS:
+                    data, over = perturbed(train, kind)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        refit = fit(data, **{**_fit_options(opts, data, k), **over})
+                    refits.append(score(refit, evaluation, "closed-loop", method))
+                moved[label] = refits
         results.append(row)
+        changes.append(moved)
         print(f"{name:8s} " + "  ".join(f"{lab} SEA {r['sea']:7.1f} conv {100 * r['convergence']:5.1f} %"
                                         for lab, r in row.items() if lab != "shape"), flush=True)
+        if perturb:
+            print(f"{'':8s} " + "  ".join(f"{lab} refits SEA " + " / ".join(f"{r['sea']:.0f}" for r in refits)
+                                           for lab, refits in moved.items() if lab != "shape"), flush=True)
     labels = ["gmr"] + [lab for lab, _ in variants]
     head = "| shape | " + " | ".join(f"SEA {lab} [mm²] | conv. {lab}" for lab in labels) + " | " + \
         " | ".join(f"fit {lab}" for lab, _ in variants) + " |"
@@ -181,10 +241,39 @@ def run_all_demos(shapes, variants):
         cells = [r["shape"]] + [f"{r[lab]['sea']:.0f} | {100 * r[lab]['convergence']:.1f} %" for lab in labels]
         cells += [f"{r[lab]['fit_time']:.1f} s" for lab, _ in variants]
         lines.append("| " + " | ".join(cells) + " |")
-    mean = ["**mean**"] + [f"{statistics.fmean(r[lab]['sea'] for r in results):.0f} | "
-                           f"{100 * statistics.fmean(r[lab]['convergence'] for r in results):.1f} %" for lab in labels]
-    mean += [f"{statistics.fmean(r[lab]['fit_time'] for r in results):.1f} s" for lab, _ in variants]
-    lines.append("| " + " | ".join(mean) + " |")
+    for agg_name, agg in (("mean", statistics.fmean), ("median", statistics.median)):
+        cells = [f"**{agg_name}**"] + [f"{agg(r[lab]['sea'] for r in results):.0f} | "
+                                       f"{100 * agg(r[lab]['convergence'] for r in results):.1f} %" for lab in labels]
+        cells += [f"{agg(r[lab]['fit_time'] for r in results):.1f} s" for lab, _ in variants]
+        lines.append("| " + " | ".join(cells) + " |")
+    if perturb:
+        lines += ["", perturbation_table(results, changes, [lab for lab, _ in variants])]
+    return "\n".join(lines)
+
+
+def perturbation_table(results, changes, labels):
+    """Item 8: per shape and variant, the SEA of the base fit and of each refit (in brackets the
+    random starts home where fewer than all) and the largest relative change of SEA."""
+    def cell(r):
+        return f"{r['sea']:.0f}" + (f" ({100 * r['convergence']:.1f} %)" if r["convergence"] < 1 else "")
+
+    head = "| shape | " + " | ".join(f"{lab}: base / {' / '.join(PERTURBATIONS)} | largest change" for lab in labels) + " |"
+    lines = [head, "|" + "---|" * (1 + 2 * len(labels))]
+    largest = {lab: [] for lab in labels}
+    lost = {lab: 0 for lab in labels}
+    for r, moved in zip(results, changes):
+        cells = [r["shape"]]
+        for lab in labels:
+            base = r[lab]
+            worst = max(abs(x["sea"] - base["sea"]) / base["sea"] for x in moved[lab])
+            largest[lab].append(worst)
+            lost[lab] += sum(x["convergence"] < 1 for x in moved[lab])
+            cells += [" / ".join(cell(x) for x in [base, *moved[lab]]), f"{100 * worst:.0f} %"]
+        lines.append("| " + " | ".join(cells) + " |")
+    cells = ["**median largest change; refits with fewer than all random starts home**"]
+    for lab in labels:
+        cells += ["", f"{100 * statistics.median(largest[lab]):.0f} %; {lost[lab]} of {len(PERTURBATIONS) * len(results)}"]
+    lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -231,17 +320,27 @@ def main() -> None:
     parser.add_argument("--protocol", choices=("split", "all-demos"), default="split",
                         help="split: train on 3 demos, evaluate on 7 (the table in docs/benchmarks.md); all-demos: see above")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VAL,...",
-                        help="all-demos: fit options of a variant beside the library defaults (repeatable)")
+                        help="fit options of a variant beside the library defaults (repeatable); with the split "
+                             "protocol the run prints a side-by-side table and writes nothing")
+    parser.add_argument("--no-defaults", action="store_true",
+                        help="with --variant: leave out the library defaults' column (half the fits)")
+    parser.add_argument("--perturb", action="store_true",
+                        help="with --variant or all-demos: also refit each variant with seed 1, every 100th training "
+                             "sample dropped and the data moved by 0.01 mm (item 8; 4x the fits)")
     args = parser.parse_args()
-    if args.protocol == "all-demos":
-        shapes = args.shapes or list(ALL_DEMOS_SHAPES)
-        variants = [("clfgmr", {})] + [variant(v) for v in args.variant]
-        cmd = "python scripts/bench_lasa.py --protocol all-demos" + "".join(f" --variant {v}" for v in args.variant)
+    if args.protocol == "all-demos" or args.variant:
+        shapes = args.shapes or (list(ALL_DEMOS_SHAPES) if args.protocol == "all-demos" else
+                                 list(QUICK) if args.quick else list(SHAPES))
+        variants = ([] if args.no_defaults and args.variant else [("clfgmr", {})]) + [variant(v) for v in args.variant]
+        cmd = (f"python scripts/bench_lasa.py --protocol {args.protocol}" + "".join(f" --variant {v}" for v in args.variant)
+               + (" --no-defaults" if args.no_defaults else "") + (" --perturb" if args.perturb else ""))
         t0 = time.perf_counter()
-        md = run_all_demos(shapes, variants)
+        md = run_variants(shapes, variants, args.protocol, args.perturb)
         print(f"{cmd}  ({time.perf_counter() - t0:.0f} s)")
         print(md)
         return
+    if args.perturb or args.no_defaults:
+        parser.error("--perturb and --no-defaults need --variant (or --protocol all-demos)")
     shapes = list(QUICK) if args.quick else (args.shapes or list(SHAPES))
     full = shapes == list(SHAPES)
     t0 = time.perf_counter()

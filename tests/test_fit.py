@@ -610,6 +610,81 @@ def test_the_secant_option_is_used_by_the_loop_and_checked_against_the_solver():
         quick_options(solver="lm", hessian="exact")
 
 
+@pytest.mark.parametrize("rest", [False, True])
+def test_the_geodesic_acceleration_is_transtrum_and_sethnas_against_exact_derivatives(rest):
+    """_lm._acceleration: delta_2 = -(H + mu D)^{-1} J^T r'' / (2 N) with r'' the second
+    directional derivative of the residuals along the velocity delta_1, here against CasADi's
+    exact second derivative (jtimes twice) and MX Jacobian of the whole residual, on the free
+    set and in the tangent space of |R_0|^2 = d (the loop's); at a velocity 1 % of theta the central
+    difference's truncation and rounding are below 1e-4 of delta_2."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.fit._lm import _acceleration
+    from clfgmr.model import loop_settings
+
+    rng = np.random.default_rng(4)
+    lay = Layout(2, 4, 1, rest)
+    n = 40
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=3).scaling, None)
+    theta = random_theta(lay, rng)
+    t, d = ca.MX.sym("t", lay.size), ca.MX.sym("d", lay.size)
+    resid = _nlp.residual(lay, t, x, v, settings, None)
+    r_fn = ca.Function("r", [t], [resid])
+    second = ca.Function("r2", [t, d], [ca.jtimes(ca.jtimes(resid, t, d), t, d)])
+    jac = np.asarray(ca.Function("J", [t], [ca.jacobian(resid, t)])(theta))
+    normal = _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
+    r_k = np.asarray(r_fn(theta)).reshape(-1)
+    h, g = normal.with_gradient(theta, r_k)
+
+    def residual(z):
+        r = np.asarray(r_fn(z)).reshape(-1)
+        return r, float(r @ r) / (2 * n)
+
+    free = np.ones(lay.size, dtype=bool)
+    free[[1, 5]] = False  # two parameters held at a bound
+    axis = np.zeros(lay.size)
+    rows = lay.block("p0_chol")
+    axis[rows] = theta[rows]
+    mu = 0.3
+    damp = np.diag(h) + 1e-6 * np.mean(np.diag(h))
+    hf = h[np.ix_(free, free)] + mu * np.diag(damp[free])
+    velocity = np.zeros(lay.size)
+    velocity[free] = -1e-2 * np.abs(theta).mean() * rng.normal(size=int(free.sum()))
+    velocity -= axis * float(axis @ velocity) / float(axis @ axis)
+    got = _acceleration(residual, normal, theta, r_k, velocity, free, np.linalg.cholesky(hf), axis)
+
+    r2 = np.asarray(second(theta, velocity)).reshape(-1)
+    want = np.zeros(lay.size)
+    want[free] = -0.5 * np.linalg.solve(hf, (jac.T @ r2 / n)[free])
+    want -= axis * float(axis @ want) / float(axis @ axis)
+    assert np.abs(want).max() > 0  # not vacuous: the residuals curve along the velocity
+    error = float(np.linalg.norm(got - want) / np.linalg.norm(want))
+    assert error < 1e-4, error  # the central difference's truncation and rounding
+    assert np.all(got[~free] == 0) and abs(float(axis @ got)) <= 1e-12 * np.linalg.norm(axis) * np.linalg.norm(got)
+
+
+def test_the_geodesic_option_is_used_by_the_loop_and_checked_against_the_solver():
+    """lm_acceleration="geodesic" changes the loop's iterates (not ignored), the model keeps the
+    equalities, reports the J of its own parameters and records the option; with Ipopt it is an
+    error that names the fix."""
+    demos = toy.planted_demos()
+    gn = fit(demos, quick_options(solver="lm", max_iter=40))
+    geo = fit(demos, quick_options(solver="lm", lm_acceleration="geodesic", max_iter=40))
+    assert geo.fit_result.objective != gn.fit_result.objective
+    assert geo.fit_result.objective < 1e-2 * geo.fit_result.objective_warm_start
+    assert np.trace(geo.p0) == pytest.approx(geo.n_dims, rel=1e-12)
+    assert geo.gmm.priors.sum() == pytest.approx(1.0, rel=1e-12)
+    assert geo.metadata["fit_options"]["lm_acceleration"] == "geodesic"
+    x, v = demos.stacked()
+    j_model = 0.5 * float(np.mean(np.sum(((v - geo.velocity(x)) / geo.scaling.velocity_scale) ** 2, axis=1)))
+    assert geo.fit_result.objective == pytest.approx(j_model, rel=1e-9)
+    with pytest.raises(ValueError, match="give solver='lm'"):
+        quick_options(solver="ipopt", lm_acceleration="geodesic")
+    with pytest.raises(ValueError, match="lm_acceleration"):
+        quick_options(solver="lm", lm_acceleration="newton")
+
+
 def test_the_gain_on_data_auto_follows_rho0_and_the_paper_is_pinned():
     """rho0_data="auto" is rho0 / 10 of whatever rho0 is (also after dataclasses.replace) and
     reaches the model; FitOptions.paper() is the paper's fit whatever the defaults; an Ipopt-only

@@ -20,6 +20,16 @@ exact Hessian has negative eigenvalues), so along the steps the true curvature w
 times ``s^T H s`` (27 at the start of the full-data stage), ``mu`` settled where its damping stood in for the missing curvature (gain ratio
 ~0.5 at every step) and the loop crept. ``H + S`` may be indefinite: a trial whose damped
 matrix has no Cholesky factor counts as a rejected step (``mu`` grows).
+
+``lm_acceleration="geodesic"`` adds Transtrum and Sethna's geodesic acceleration (2012,
+"Improvements to the Levenberg-Marquardt algorithm for nonlinear least-squares minimization"):
+with the velocity ``delta_1`` above, the second directional derivative of the residuals along
+it, ``r'' ~ (r(x + t delta_1) - 2 r(x) + r(x - t delta_1)) / t^2`` (``t`` = 0.1, two residual
+evaluations), gives the acceleration ``delta_2 = -(H + mu D)^{-1} J_r^T r'' / (2 N)`` (the same
+factor, the same free set and tangent space) and the trial step ``delta_1 + delta_2``: the second-order
+path along a curved valley, where ``delta_1`` alone leaves it. A trial with
+``2 |delta_2|_D / |delta_1|_D > 0.75`` (the path's curvature too large for the model to be trusted)
+counts as rejected; the gain ratio uses ``delta_1``'s predicted decrease.
 """
 
 from __future__ import annotations
@@ -30,14 +40,44 @@ from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import cho_solve
 
-from .._typing import FloatArray
+from .._typing import BoolArray, FloatArray
 from ..model import StageResult
 from ._jacobian import NormalEquations
 from ._nlp import StageProblem
 from ._options import FitOptions, FitProgress
 
-__all__ = ["solve", "secant_update"]
+__all__ = ["solve", "secant_update", "GEODESIC_RATIO", "GEODESIC_STEP"]
+
+#: Geodesic acceleration: the largest ``2 |delta_2|_D / |delta_1|_D`` of a kept step (Transtrum
+#: and Sethna's alpha) and the finite-difference step ``t`` along ``delta_1``.
+GEODESIC_RATIO = 0.75
+GEODESIC_STEP = 0.1
+
+
+def _cho_solve(factor: FloatArray, b: FloatArray) -> FloatArray:
+    """``A^{-1} b`` from the lower Cholesky factor of ``A``."""
+    return np.asarray(cho_solve((factor, True), b))
+
+
+def _acceleration(residual: Callable[[FloatArray], tuple[FloatArray, float]], normal: NormalEquations,
+                  x: FloatArray, r: FloatArray, velocity: FloatArray, free: BoolArray, factor: FloatArray,
+                  axis: FloatArray | None) -> FloatArray | None:
+    """Transtrum and Sethna's geodesic acceleration ``delta_2`` for the velocity ``delta_1``
+    (module docstring); None where the residuals along ``delta_1`` are not finite."""
+    t = GEODESIC_STEP
+    r_plus, f_plus = residual(x + t * velocity)
+    r_minus, f_minus = residual(x - t * velocity)
+    if not (math.isfinite(f_plus) and math.isfinite(f_minus)):
+        return None
+    curvature = (r_plus - 2.0 * r + r_minus) / (t * t)
+    rhs = normal.gradient_at_last(curvature)  # J_r^T r'' / N
+    accel = np.zeros_like(x)
+    accel[free] = -0.5 * _cho_solve(factor, rhs[free])
+    if axis is not None:
+        accel -= axis * float(axis @ accel) / float(axis @ axis)
+    return accel
 
 
 def secant_update(s_mat: FloatArray, step: FloatArray, y: FloatArray, y_sharp: FloatArray) -> FloatArray:
@@ -89,6 +129,7 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
     secant = options.hessian == "secant"
     s_mat = np.zeros((x.size, x.size))
     mu, nu = 1e-3, 2.0
+    geodesic = options.lm_acceleration == "geodesic"
     status = "LM_Maximum_Iterations"
     it = 0
     h, g = normal.with_gradient(x, r)
@@ -103,21 +144,36 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
         model = h + s_mat if secant else h
         try:
             hf = model[np.ix_(free, free)] + mu * np.diag(damp[free])
-            if secant:
-                np.linalg.cholesky(hf)  # H + S may be indefinite: no descent model at this mu
-            step[free] = np.linalg.solve(hf, -g[free])
+            if secant or geodesic:
+                factor = np.asarray(np.linalg.cholesky(hf), dtype=float)  # H + S may be indefinite: no descent model at this mu
+            if geodesic:
+                step[free] = _cho_solve(factor, -g[free])  # the factor serves the acceleration too
+            else:
+                step[free] = np.linalg.solve(hf, -g[free])
         except np.linalg.LinAlgError:
             mu *= nu
             nu *= 2.0
             continue
+        axis = np.zeros_like(x)
         if rows.size:  # the tangent space of |R_0|^2 = d
-            axis = np.zeros_like(x)
             axis[rows] = x[rows]
             step -= axis * float(axis @ step) / float(axis @ axis)
-        trial = feasible(x + step)
-        r_trial, f_trial = residual(trial)
         predicted = -float(g @ step) - 0.5 * float(step @ (model @ step))
-        if math.isfinite(f_trial) and f_trial < f:
+        accepted_path = True
+        if geodesic:
+            accel = _acceleration(residual, normal, x, r, step, free, factor, axis if rows.size else None)
+            if accel is None:
+                accepted_path = False
+            else:
+                ratio = 2.0 * math.sqrt(float(accel @ (damp * accel)) / max(float(step @ (damp * step)), 1e-300))
+                accepted_path = ratio <= GEODESIC_RATIO
+                step = step + accel
+        if accepted_path:
+            trial = feasible(x + step)
+            r_trial, f_trial = residual(trial)
+        else:
+            f_trial = math.inf
+        if accepted_path and math.isfinite(f_trial) and f_trial < f:
             gain = (f - f_trial) / predicted if predicted > 0 else 1.0
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3)
             nu = 2.0

@@ -48,6 +48,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "stall_tol": (Interval(float, 0, None),),
     "hessian": (Options(HESSIAN_MODES),),
     "solver": (Options(SOLVERS),),
+    "lm_acceleration": (Options(("geodesic",)), None),
     "gn_damping": (Interval(float, 0, None, closed="neither"),),
     "clf_prefit": (bool,),
     "refit_experts": (bool,),
@@ -132,6 +133,11 @@ class FitOptions:
         ``core_spacing`` it is the vessel default for every state ("A core set and the
         Levenberg-Marquardt loop"). Ipopt's own Hessians (``"exact"``, ``"limited-memory"``)
         need ``solver="ipopt"``.
+    lm_acceleration : None or "geodesic"
+        With ``solver="lm"``: ``"geodesic"`` adds Transtrum and Sethna's geodesic acceleration to
+        each step (the second-order path along a curved valley, from two more residual
+        evaluations per iteration; :mod:`clfgmr.fit._lm`). None (default): the plain
+        Levenberg-Marquardt step. Measured in docs/benchmarks.md ("Geodesic acceleration").
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
@@ -278,6 +284,7 @@ class FitOptions:
     stall_iter: int = 20
     hessian: HessianMode = "gauss-newton"
     solver: str = "ipopt"
+    lm_acceleration: str | None = None
     gn_damping: float = 1e-2
     clf_prefit: bool = True
     refit_experts: bool = True
@@ -329,6 +336,9 @@ class FitOptions:
         if self.solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
             raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's: give solver='ipopt' with it (the "
                              "Levenberg-Marquardt loop, solver='lm', takes 'gauss-newton' or 'secant')")
+        if self.solver != "lm" and self.lm_acceleration is not None:
+            raise ValueError(f"lm_acceleration={self.lm_acceleration!r} is the Levenberg-Marquardt loop's: give "
+                             "solver='lm' with it")
         if self.solver != "lm" and self.hessian == "secant":
             raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
                              "'gauss-newton', 'exact' or 'limited-memory'")
@@ -384,6 +394,7 @@ class FitOptions:
             "gmm_seeding": self.gmm_seeding,
             "hessian": self.hessian,
             "solver": self.solver,
+            "lm_acceleration": self.lm_acceleration,
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,
             "decay_rate": self.decay_rate,
