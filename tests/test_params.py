@@ -60,3 +60,23 @@ def test_rest_at_target_parametrisation_rests_for_any_parameters(d, k, seed):
     projected = project(rest, theta)
     np.testing.assert_allclose(np.array(field(plain)(projected)), with_rest, rtol=1e-12, atol=1e-14 * scale)
     np.testing.assert_allclose(project(rest, projected), projected, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize(("d", "k"), [(1, 3), (2, 5), (3, 12), (2, 1)])
+def test_the_projections_gating_at_the_target_is_the_dm_formula_bit_for_bit(d, k):
+    """project() takes gamma(0) from one cached MX Function of theta (_gating_at_target); the
+    fitted numbers depend on it, so it must give the doubles of the formula evaluated on DM
+    numbers (what the projection did before), exactly, on random valid parameters."""
+    from clfgmr.fit._nlp import _gating_at_target
+    from clfgmr.gmr import responsibilities
+
+    lay = Layout(d, k, 1, rest_at_target=True)
+    rng = np.random.default_rng(10 * d + k)
+    for _ in range(50):
+        theta = rng.normal(size=lay.size) * rng.choice([0.1, 1.0, 10.0])
+        theta[lay.diagonal_mask()] = np.abs(theta[lay.diagonal_mask()]) + 1e-3
+        theta[lay.slices()["priors"]] = rng.uniform(0.01, 1.0, k)
+        p = lay.unpack(theta)
+        want = np.array(responsibilities(ca.DM.zeros(d, 1), ca.DM(p["priors"]), [ca.DM(m) for m in p["mu_x"]],
+                                         [ca.DM(w) for w in p["precision_chol"]])).reshape(-1)
+        np.testing.assert_array_equal(np.array(_gating_at_target(lay)(theta)).reshape(-1), want)
