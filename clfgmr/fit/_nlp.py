@@ -97,9 +97,8 @@ def project(layout: Layout, theta: FloatArray) -> FloatArray:
     r0 = out[sl["p0_chol"]]
     out[sl["p0_chol"]] = r0 * np.sqrt(layout.n_dims / float(r0 @ r0))
     if layout.rest_at_target:
-        p = layout.unpack(out)
         gamma = np.array(_gating_at_target(layout)(out)).reshape(-1)
-        offsets = p["offsets"]
+        offsets = out[sl["offsets"]].reshape(layout.n_gaussians, layout.n_dims)
         residual_at_zero = gamma @ offsets
         offsets = offsets - np.outer(gamma, residual_at_zero) / float(gamma @ gamma)
         out[sl["offsets"]] = offsets.reshape(-1)
