@@ -59,13 +59,13 @@ def from_samples(x: ArrayLike) -> Demonstrations:
 class GuidanceEstimator(BaseEstimator):  # type: ignore[misc]  # scikit-learn ships no type information
     """A scikit-learn estimator of :func:`clfgmr.fit` (see the module docstring).
 
-    Parameters are those of :class:`clfgmr.FitOptions` that model selection varies; ``options``
-    holds any other FitOptions fields. After ``fit``: ``model_`` (the :class:`GuidanceModel`).
+    Parameters are those of :class:`clfgmr.FitOptions` that model selection varies, with its
+    defaults; ``options`` holds any other FitOptions fields. After ``fit``: ``model_`` (the :class:`GuidanceModel`).
     """
 
-    def __init__(self, n_gaussians: int = 5, n_asym: int = 1, rho0: float = 0.1, rest_at_target: bool = False,
+    def __init__(self, n_gaussians: int = 5, n_asym: int = 1, rho0: float = 0.2, rest_at_target: bool = True,
                  decay_rate: float | str | None = None, random_state: int | None = 0,
-                 options: Mapping[str, Any] | None = None, rho0_data: float | str | None = None) -> None:
+                 options: Mapping[str, Any] | None = None, rho0_data: float | str | None = "auto") -> None:
         self.n_gaussians = n_gaussians
         self.n_asym = n_asym
         self.rho0 = rho0

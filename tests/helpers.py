@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from clfgmr import FitOptions
+from clfgmr.fit import PAPER
 
 
 def quick_options(**overrides):
     """Small, fast fits for tests: the structure (stability) holds whatever the fit quality. The
-    field is pinned to the paper's (a constant gain 0.1, no control step: the planted models are of
-    that family, so a fit can reproduce them) whatever ``fit()``'s defaults become."""
-    base = dict(n_gaussians=5, n_asym=1, rho0=0.1, rho0_data=None, control_period=None, max_iter=150, stall_tol=1e-3,
-                stall_iter=15, random_state=0)
+    fit is pinned to the paper's (:data:`clfgmr.fit.PAPER`: Ipopt on every sample, a constant gain
+    0.1, no rest constraint, no control step: the planted models are of that family, so a fit can
+    reproduce them) whatever ``fit()``'s defaults are; the tests of the defaults say so."""
+    base = dict(n_gaussians=5, n_asym=1, **PAPER, max_iter=150, stall_tol=1e-3, stall_iter=15, random_state=0)
     base.update(overrides)
     return FitOptions(**base)
 

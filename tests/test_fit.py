@@ -685,6 +685,43 @@ def test_the_geodesic_option_is_used_by_the_loop_and_checked_against_the_solver(
         quick_options(solver="lm", lm_acceleration="newton")
 
 
+def test_the_defaults_rest_at_the_target_and_the_vessel_states_keep_their_own_field():
+    """fit()'s defaults (docs/benchmarks.md, "The defaults of fit()"): the model rests at the
+    target (f(0) = 0 and |f| <= c|x| near it), with Sontag's gain 0.2 and a tenth of it on the data,
+    the control step of twice the data's period, the core set and the loop; the vessel states
+    keep the paper's gain and no step (their tables were measured so), and GuidanceEstimator's
+    own defaults are FitOptions'."""
+    from clfgmr.estimator import GuidanceEstimator
+    from clfgmr.vessel.defaults import fit_options_for
+
+    opts = FitOptions()
+    assert (opts.rho0, opts.gain_on_data, opts.rest_at_target, opts.control_period, opts.core_spacing,
+            opts.solver) == (0.2, pytest.approx(0.02, rel=1e-15), True, "auto", 0.005, "lm")
+    est = GuidanceEstimator().fit_options()
+    for key in ("n_gaussians", "n_asym", "rho0", "rho0_data", "rest_at_target", "decay_rate", "random_state"):
+        assert getattr(est, key) == getattr(opts, key), key
+    for state in ("xy", "xyh", "polar"):
+        vessel = fit_options_for(state)
+        assert (vessel.rho0, vessel.rho0_data, vessel.control_period, vessel.rest_at_target) == (0.1, None, None, True)
+
+    demos = toy.planted_demos(n_samples=200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, FitOptions(n_gaussians=3, max_iter=60, random_state=0))
+    assert model.rest_at_target and model.rho0 == 0.2 and model.rho0_data == pytest.approx(0.02, rel=1e-15)
+    assert model.control_step is not None
+    assert model.control_step.period == pytest.approx(2 * demos.shortest_period(), rel=1e-12)
+    assert model.metadata["fit_options"]["solver"] == "lm"
+    d = model.n_dims
+    scale = float(np.max(np.abs(demos.stacked()[1])))
+    np.testing.assert_allclose(model.velocity(np.zeros((1, d))), 0.0, atol=1e-9 * scale)
+    rng = np.random.default_rng(0)
+    for r in (1e-2, 1e-4, 1e-6):  # |f(x)| / |x| bounded as x -> 0 (continuous at rest)
+        x = r * rng.normal(size=(20, d))
+        ratio = np.linalg.norm(model.velocity(x), axis=1) / np.linalg.norm(x, axis=1)
+        assert np.all(np.isfinite(ratio)) and ratio.max() < 1e3 * scale / np.abs(demos.stacked()[0]).max()
+
+
 def test_the_gain_on_data_auto_follows_rho0_and_the_paper_is_pinned():
     """rho0_data="auto" is rho0 / 10 of whatever rho0 is (also after dataclasses.replace) and
     reaches the model; FitOptions.paper() is the paper's fit whatever the defaults; an Ipopt-only
@@ -694,7 +731,7 @@ def test_the_gain_on_data_auto_follows_rho0_and_the_paper_is_pinned():
     opts = FitOptions(rho0_data="auto")
     assert opts.gain_on_data == pytest.approx(opts.rho0 / 10, rel=1e-15)
     assert dataclasses.replace(opts, rho0=0.5).gain_on_data == pytest.approx(0.05, rel=1e-15)
-    assert FitOptions().gain_on_data is None and FitOptions(rho0_data=0.07).gain_on_data == 0.07
+    assert FitOptions(rho0_data=None).gain_on_data is None and FitOptions(rho0_data=0.07).gain_on_data == 0.07
     with pytest.raises(ValueError, match="rho0_data must be at most rho0"):
         FitOptions(rho0=0.1, rho0_data=0.2)
     with pytest.raises(ValueError, match="give solver='ipopt'"):

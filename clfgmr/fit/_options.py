@@ -26,7 +26,7 @@ SOLVERS: tuple[str, ...] = ("ipopt", "lm")
 #: The paper's fit (:meth:`FitOptions.paper`), pinned for benchmarks whatever the defaults
 #: become (docs/benchmarks.md, "Candidate defaults").
 PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "solver": "ipopt", "core_spacing": None,
-                                             "control_period": None})
+                                             "control_period": None, "rest_at_target": False})
 
 #: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
 _RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
@@ -77,6 +77,12 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
 class FitOptions:
     """Hyperparameters of :func:`fit` (validated on construction).
 
+    The defaults are the library's measured best on LASA (docs/benchmarks.md, "The defaults of
+    ``fit()``"): ``rho0=0.2`` with a tenth of it on the data, the rest at the target, the control
+    step of the data's rate, a core set and the Levenberg-Marquardt loop. :meth:`paper` (and
+    :data:`PAPER`) is the paper's fit: Ipopt on every sample, ``rho0=0.1`` everywhere, no rest
+    constraint, no control step. The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
+
     Parameters
     ----------
     n_gaussians : int
@@ -84,7 +90,8 @@ class FitOptions:
     n_asym : int
         L, the number of asymmetric quadratic terms in V (0 gives a pure quadratic).
     rho0 : float
-        Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity.
+        Sontag's gain rho_0 in (0, 1): larger forces convergence harder at the cost of fidelity
+        (default 0.2; the paper's 0.1).
     rho0_data : float, "auto" or None
         Sontag's gain on the data, in ``(0, rho0]``: the gain becomes ``rho0 - (rho0 -
         rho0_data) psi(x) w(x)`` with ``psi`` in [0, 1] the coverage of the GMR's Gaussians
@@ -95,7 +102,7 @@ class FitOptions:
         the GMR extrapolates, and where it climbs V, where Sontag's term decides the motion (with
         the weak gain there the closed loop crept: LASA's Leaf_1). Any positive gain keeps
         ``dV/dt < 0``. ``"auto"``: ``rho0 / 10`` (:attr:`gain_on_data`; the ratio every LASA
-        measurement used). None (default): ``rho0`` everywhere, the paper's. On LASA
+        measurement used; default). None: ``rho0`` everywhere, the paper's. On LASA
         (docs/benchmarks.md, "Sontag's gain on the data") ``rho0=0.3, rho0_data=0.03`` halved the
         mean SEA; with the core set, the loop and the control step as well it is the best
         configuration measured without rollout windows ("Candidate defaults").
@@ -122,16 +129,16 @@ class FitOptions:
     gn_damping : float
         Relative Levenberg-Marquardt damping of the Gauss-Newton Hessian (> 0).
     solver : {"ipopt", "lm"}
-        Who solves the joint stages: Ipopt (default) or a projected Levenberg-Marquardt loop on
+        Who solves the joint stages: Ipopt (the paper's) or a projected Levenberg-Marquardt loop (default) on
         the same Gauss-Newton matrix (:mod:`clfgmr.fit._lm`: steps in the tangent space of the
         scale constraint, projected onto the equalities and clipped to the bounds; same stall
         rule; ``gn_damping`` does not apply there, ``hessian`` is ``"gauss-newton"`` or
         ``"secant"``). The CLF pre-fit stays with
         Ipopt (the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
         Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
-        one port model, slower and worse on another, so not the default of ``fit()``; with
-        ``core_spacing`` it is the vessel default for every state ("A core set and the
-        Levenberg-Marquardt loop"). Ipopt's own Hessians (``"exact"``, ``"limited-memory"``)
+        one port model, slower and worse on another alone; with ``core_spacing`` it is the
+        vessel default for every state ("A core set and the Levenberg-Marquardt loop") and, with
+        the other defaults, ``fit()``'s. Ipopt's own Hessians (``"exact"``, ``"limited-memory"``)
         need ``solver="ipopt"``.
     lm_acceleration : None or "geodesic"
         With ``solver="lm"``: ``"geodesic"`` adds Transtrum and Sethna's geodesic acceleration to
@@ -150,7 +157,10 @@ class FitOptions:
         is continuous there (``|f(x)| <= c |x|``) for any parameters; the Gauss-Newton Hessian
         sees the correction. The demonstrations end at rest there; without it GMR usually keeps
         a residual velocity at the target that Sontag's term must cancel, which makes the closed
-        loop discontinuous at the target and the final approach slow and step-dependent.
+        loop discontinuous at the target and the final approach slow and step-dependent (LASA
+        Sharpc, split protocol: without it the candidate defaults orbited 1.3 mm from the target
+        at 27 mm/s in RK4 at the check's step, 0.7 % of random starts home; with it 100 %).
+        Default True (the paper's: False).
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
         means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
@@ -171,8 +181,7 @@ class FitOptions:
         moving the target by a centimetre changes its rows by as little, where a subsample keeps
         other samples (on the port logs, with the vessel defaults, the largest change of a demo's
         SEA under such perturbations went from 10-356 % to at most 15 %; docs/benchmarks.md).
-        None (default): every sample. The vessel default is 0.005 (4-6 m
-        on the port logs).
+        None: every sample (the paper's). Default 0.005 (4-6 m on the port logs).
     decay_rate : None, "auto" or float
         Ask Sontag's switch for an exponential rate, ``dV/dt < -lambda V`` (1/s): ``"auto"``
         takes ``lambda = 1 / T`` with ``T`` the longest demonstration's duration (a decrease the
@@ -185,8 +194,8 @@ class FitOptions:
         the discrete iteration goes down V where the continuous one barely does (a field that
         circles the target cycled there at a fixed step although ``dV/dt < 0``; docs/benchmarks.md,
         "A fit that knows its step"). ``"auto"``: twice the demonstrations' shortest sample period
-        (the step of :func:`clfgmr.metrics.convergence_from_random_starts`). None (default): no such
-        term. ``dV/dt`` only gets more negative with it.
+        (the step of :func:`clfgmr.metrics.convergence_from_random_starts`; default). None: no such
+        term (the paper's; the vessel states' default). ``dV/dt`` only gets more negative with it.
     speed_envelope : float or None
         Bound the guidance's speed by ``speed_envelope`` times the demonstrations' largest
         speed, per group of components (``speed_groups``), with a smooth positive factor that
@@ -276,25 +285,25 @@ class FitOptions:
 
     n_gaussians: int = 5
     n_asym: int = 1
-    rho0: float = 0.1
-    rho0_data: float | str | None = None
+    rho0: float = 0.2
+    rho0_data: float | str | None = "auto"
     max_iter: int = 1000
     tol: float = 1e-8
     stall_tol: float = 1e-3
     stall_iter: int = 20
     hessian: HessianMode = "gauss-newton"
-    solver: str = "ipopt"
+    solver: str = "lm"
     lm_acceleration: str | None = None
     gn_damping: float = 1e-2
     clf_prefit: bool = True
     refit_experts: bool = True
-    rest_at_target: bool = False
+    rest_at_target: bool = True
     p0_floor: float = 0.0
     subsample: int | None = None
     subsample_size: int = 300
-    core_spacing: float | None = None
+    core_spacing: float | None = 0.005
     decay_rate: float | str | None = None
-    control_period: float | str | None = None
+    control_period: float | str | None = "auto"
     control_gain: float = 4.0
     speed_envelope: float | None = None
     speed_groups: tuple[tuple[int, ...], ...] | None = None

@@ -71,6 +71,12 @@ STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
 #: the berth, and the pull and the floor what brings a boat started 30 m aside back to the path;
 #: for polar, the floor is what keeps its field smooth enough for RK4 at the log's period.
 GUIDANCE_DEFAULTS: Mapping[str, Any] = {
+    # Sontag's gain and the control step as the vessel tables were measured with (the paper's;
+    # fit()'s own defaults since 2026-12 are rho0 0.2, a tenth of it on the data and the step of
+    # twice the data's period, measured on LASA, not on the port logs)
+    "rho0": 0.1,
+    "rho0_data": None,
+    "control_period": None,
     "rest_at_target": True,
     "decay_rate": "auto",
     "speed_envelope": 1.25,
