@@ -129,6 +129,24 @@ def test_python_dash_m_and_console_script_agree():
         assert cmd in proc.stdout
 
 
+def test_fit_help_states_the_vessel_defaults_not_the_librarys():
+    """clfgmr fit fits with the vessel defaults (Sontag's rho0 0.1, no gain on the data, no control
+    step), which differ from fit()'s since fit()'s changed: its help says the ones it uses."""
+    import re
+
+    from clfgmr.fit import FitOptions
+    from clfgmr.vessel.defaults import fit_options_for
+
+    code, out, _ = run_cli("fit", "--help")
+    assert code == 0
+    text = " ".join(out.split())
+    assert fit_options_for("xy").rho0 != FitOptions().rho0  # not vacuous: the two differ
+    assert re.search(r"--rho0 RHO0 Sontag's rho0 in \(0, 1\) \(default: ([0-9.]+)\)", text).group(1) == \
+        f"{fit_options_for('xy').rho0:g}"
+    assert "auto: rho0 / 10 (default: off" in text
+    assert re.search(r"twice the log's sample period \(default: off\)", text)
+
+
 @pytest.mark.parametrize("state", ["xy", "xyh"])
 def test_full_size_log_rollouts_end_near_the_target(state, tmp_path):
     """The acceptance case: the bundled log (lat/lon + heading, 3 runs of ~3600-4000 points,

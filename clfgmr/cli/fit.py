@@ -49,7 +49,7 @@ def add(sub: Any) -> None:
                         "of one process per core)")
     p.add_argument("--asym", type=int, default=None, metavar="L",
                    help=f"asymmetric terms of the Lyapunov function (default: {fit_defaults.n_asym})")
-    p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {fit_defaults.rho0:g})")
+    p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {_default_by_state('rho0')})")
     p.add_argument("--gmm-init", type=int, default=None, metavar="N",
                    help="EM runs of the GMM warm start, the most likely kept (default: 1; the best N is data-dependent: "
                         "compare with clfgmr sweep --gmm-init 1,10)")
@@ -119,7 +119,7 @@ def add_common_arguments(p: Any) -> None:
                         "sample, and every n-th for the subsampled stage (default: "
                         f"{_default_by_state('core_spacing')})")
     p.add_argument("--max-iter", type=int, default=None,
-                   help=f"Ipopt iteration limit per stage (default: {fit_defaults.max_iter})")
+                   help=f"iteration limit per stage (Ipopt's or the loop's; default: {fit_defaults.max_iter})")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
                    help="loss weights of the state components (default: balanced with a heading, else uniform)")
     p.add_argument("--target", metavar="LAT,LON[,HEADING]", help="target (default: mean of the demos' end points)")
