@@ -239,26 +239,33 @@ def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
     np.testing.assert_allclose(stacked @ g, np.asarray(reference(theta)), atol=1e-12, rtol=1e-10)
 
 
+def _toy_stage(rest, rng, n, model_seed):
+    """A 2-D, K 4, L 1 layout with random data and parameters: (layout, theta, the MX symbol, the
+    MX residual of the whole stage, its NormalEquations)."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+
+    lay = Layout(2, 4, 1, rest)
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=model_seed).scaling, None)
+    theta = random_theta(lay, rng)
+    t = ca.MX.sym("t", lay.size)
+    resid = _nlp.residual(lay, t, x, v, settings, None)
+    return lay, theta, t, resid, _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
+
+
 @pytest.mark.parametrize("rest", [False, True])
 def test_the_old_jacobian_times_a_new_residual_is_the_secants_product(rest):
     """NormalEquations.gradient_at_last(r) is J_r(theta_k)^T r / N for the point last evaluated and
     any other residual (the structured secant's J_k^T r_{k+1}), with the rest parametrisation's
     chain: against CasADi's MX Jacobian of the whole residual at theta_k, after a move to theta_{k+1}
     was only proposed (its residual computed, its Jacobian not)."""
-    from clfgmr.fit import _nlp
-    from clfgmr.fit._layout import Layout
-    from clfgmr.model import loop_settings
 
     rng = np.random.default_rng(1)
-    lay = Layout(2, 4, 1, rest)
     n = 30
-    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
-    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)
-    theta = random_theta(lay, rng)
-    t = ca.MX.sym("t", lay.size)
-    resid = _nlp.residual(lay, t, x, v, settings, None)
+    lay, theta, t, resid, normal = _toy_stage(rest, rng, n, model_seed=2)
     r_fn, j_fn = ca.Function("r", [t], [resid]), ca.Function("J", [t], [ca.jacobian(resid, t)])
-    normal = _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
     r_k = np.asarray(r_fn(theta)).reshape(-1)
     _, g_k = normal.with_gradient(theta, r_k)
     r_next = np.asarray(r_fn(theta + 0.05 * rng.normal(size=lay.size))).reshape(-1)
@@ -589,25 +596,31 @@ def test_the_structured_secant_update_meets_the_secant_equation_on_quadratic_res
     np.testing.assert_array_equal(secant_update(np.eye(n), s, -s, y_sharp), np.eye(n))  # s^T y < 0: unchanged
 
 
-def test_the_secant_option_is_used_by_the_loop_and_checked_against_the_solver():
-    """hessian="secant" changes the LM loop's iterates (it is not ignored), the model it returns keeps the
-    equalities and reports its own J, and a curvature model of the other solver is an error (it was
-    silently ignored before)."""
+@pytest.mark.parametrize(("key", "value", "errors"), [
+    ("hessian", "secant", [({"solver": "ipopt", "hessian": "secant"}, "Levenberg-Marquardt loop's"),
+                           ({"solver": "lm", "hessian": "exact"}, "one of Ipopt's")]),
+    ("lm_acceleration", "geodesic", [({"solver": "ipopt", "lm_acceleration": "geodesic"}, "give solver='lm'"),
+                                     ({"solver": "lm", "lm_acceleration": "newton"}, "lm_acceleration")]),
+])
+def test_the_loops_options_are_used_and_checked_against_the_solver(key, value, errors):
+    """hessian="secant" and lm_acceleration="geodesic" change the LM loop's iterates (they are not
+    ignored), the model returned keeps the equalities, reports its own J and records the option, and
+    an option of the other solver is an error that names the fix (a curvature model was silently
+    ignored before)."""
     demos = toy.planted_demos()
     gn = fit(demos, quick_options(solver="lm", max_iter=40))
-    sec = fit(demos, quick_options(solver="lm", hessian="secant", max_iter=40))
-    assert sec.fit_result.objective != gn.fit_result.objective
-    assert sec.fit_result.objective < 1e-2 * sec.fit_result.objective_warm_start
-    assert np.trace(sec.p0) == pytest.approx(sec.n_dims, rel=1e-12)
-    assert sec.gmm.priors.sum() == pytest.approx(1.0, rel=1e-12)
-    assert sec.metadata["fit_options"]["hessian"] == "secant"
+    other = fit(demos, quick_options(solver="lm", max_iter=40, **{key: value}))
+    assert other.fit_result.objective != gn.fit_result.objective
+    assert other.fit_result.objective < 1e-2 * other.fit_result.objective_warm_start
+    assert np.trace(other.p0) == pytest.approx(other.n_dims, rel=1e-12)
+    assert other.gmm.priors.sum() == pytest.approx(1.0, rel=1e-12)
+    assert other.metadata["fit_options"][key] == value
     x, v = demos.stacked()
-    j_model = 0.5 * float(np.mean(np.sum(((v - sec.velocity(x)) / sec.scaling.velocity_scale) ** 2, axis=1)))
-    assert sec.fit_result.objective == pytest.approx(j_model, rel=1e-9)  # the J of the parameters it returns
-    with pytest.raises(ValueError, match="Levenberg-Marquardt loop's"):
-        quick_options(solver="ipopt", hessian="secant")
-    with pytest.raises(ValueError, match="one of Ipopt's"):
-        quick_options(solver="lm", hessian="exact")
+    j_model = 0.5 * float(np.mean(np.sum(((v - other.velocity(x)) / other.scaling.velocity_scale) ** 2, axis=1)))
+    assert other.fit_result.objective == pytest.approx(j_model, rel=1e-9)  # the J of the parameters it returns
+    for overrides, message in errors:
+        with pytest.raises(ValueError, match=message):
+            quick_options(**overrides)
 
 
 @pytest.mark.parametrize("rest", [False, True])
@@ -617,23 +630,15 @@ def test_the_geodesic_acceleration_is_transtrum_and_sethnas_against_exact_deriva
     exact second derivative (jtimes twice) and MX Jacobian of the whole residual, on the free
     set and in the tangent space of |R_0|^2 = d (the loop's); at a velocity 1 % of theta the central
     difference's truncation and rounding are below 1e-4 of delta_2."""
-    from clfgmr.fit import _nlp
-    from clfgmr.fit._layout import Layout
     from clfgmr.fit._lm import _acceleration
-    from clfgmr.model import loop_settings
 
     rng = np.random.default_rng(4)
-    lay = Layout(2, 4, 1, rest)
     n = 40
-    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
-    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=3).scaling, None)
-    theta = random_theta(lay, rng)
-    t, d = ca.MX.sym("t", lay.size), ca.MX.sym("d", lay.size)
-    resid = _nlp.residual(lay, t, x, v, settings, None)
+    lay, theta, t, resid, normal = _toy_stage(rest, rng, n, model_seed=3)
+    d = ca.MX.sym("d", lay.size)
     r_fn = ca.Function("r", [t], [resid])
     second = ca.Function("r2", [t, d], [ca.jtimes(ca.jtimes(resid, t, d), t, d)])
     jac = np.asarray(ca.Function("J", [t], [ca.jacobian(resid, t)])(theta))
-    normal = _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
     r_k = np.asarray(r_fn(theta)).reshape(-1)
     h, g = normal.with_gradient(theta, r_k)
 
@@ -662,27 +667,6 @@ def test_the_geodesic_acceleration_is_transtrum_and_sethnas_against_exact_deriva
     error = float(np.linalg.norm(got - want) / np.linalg.norm(want))
     assert error < 1e-4, error  # the central difference's truncation and rounding
     assert np.all(got[~free] == 0) and abs(float(axis @ got)) <= 1e-12 * np.linalg.norm(axis) * np.linalg.norm(got)
-
-
-def test_the_geodesic_option_is_used_by_the_loop_and_checked_against_the_solver():
-    """lm_acceleration="geodesic" changes the loop's iterates (not ignored), the model keeps the
-    equalities, reports the J of its own parameters and records the option; with Ipopt it is an
-    error that names the fix."""
-    demos = toy.planted_demos()
-    gn = fit(demos, quick_options(solver="lm", max_iter=40))
-    geo = fit(demos, quick_options(solver="lm", lm_acceleration="geodesic", max_iter=40))
-    assert geo.fit_result.objective != gn.fit_result.objective
-    assert geo.fit_result.objective < 1e-2 * geo.fit_result.objective_warm_start
-    assert np.trace(geo.p0) == pytest.approx(geo.n_dims, rel=1e-12)
-    assert geo.gmm.priors.sum() == pytest.approx(1.0, rel=1e-12)
-    assert geo.metadata["fit_options"]["lm_acceleration"] == "geodesic"
-    x, v = demos.stacked()
-    j_model = 0.5 * float(np.mean(np.sum(((v - geo.velocity(x)) / geo.scaling.velocity_scale) ** 2, axis=1)))
-    assert geo.fit_result.objective == pytest.approx(j_model, rel=1e-9)
-    with pytest.raises(ValueError, match="give solver='lm'"):
-        quick_options(solver="ipopt", lm_acceleration="geodesic")
-    with pytest.raises(ValueError, match="lm_acceleration"):
-        quick_options(solver="lm", lm_acceleration="newton")
 
 
 def test_the_defaults_rest_at_the_target_and_the_vessel_states_keep_their_own_field():
