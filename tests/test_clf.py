@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from clfgmr.clf import energy, energy_gradient, sontag_control
@@ -88,6 +88,8 @@ def control_fn(d, n, rho0):
     st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3),
     st.floats(0.01, 0.99),
 )
+@example([0.0, 0.0, 0.0], [0.0, 0.0, 5.489276555573242e-162], 0.0625)  # |b|^2 subnormal: dV/dt rounds to 0
+@example([0.0, 0.0, 0.0], [0.0, 0.0, 1.5e-154], 0.01)  # |b|^2 just normal: dV/dt < 0 still representable
 def test_sontag_identity(v, b, rho0):
     v, b = np.array(v), np.array(b)
     u = np.array(control_fn(3, 1, rho0)(v, b)).ravel()
@@ -98,7 +100,7 @@ def test_sontag_identity(v, b, rho0):
     expected = min(a, -rho)
     assert np.isfinite(vdot)
     assert vdot == pytest.approx(expected, rel=1e-9, abs=1e-9 * (1 + abs(a) + nb2**2))
-    if nb2 > 0:
+    if nb2 >= np.finfo(float).tiny:  # |b|^2 a normal double: below it -rho0 |b|^2 is not representable
         assert vdot < 0
 
 
