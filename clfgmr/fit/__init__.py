@@ -29,8 +29,9 @@ from ..errors import FitError, FitWarning
 from ..model import FitResult, StageResult
 from ._layout import Layout
 from ._nlp import objective_function
-from ._options import GMM_SEEDINGS, PAPER, SOLVERS, FitOptions, FitProgress
+from ._options import GMM_SEEDINGS, PAPER, SOLVERS, FitOptions
 from ._procedure import fit
+from ._progress import FitProgress
 from ._warm_start import phase_mixture
 
 __all__ = [

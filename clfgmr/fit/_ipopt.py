@@ -22,7 +22,8 @@ from .._typing import FloatArray, IntArray
 from ..model import StageResult
 from ._jacobian import NormalEquations, ResidualJacobian
 from ._nlp import StageProblem
-from ._options import FitOptions, FitProgress
+from ._options import FitOptions
+from ._progress import FitProgress
 
 __all__ = ["solve", "SUCCESS", "LIMIT", "MESSAGES", "MU_MAX"]
 

@@ -25,7 +25,8 @@ matrix has no Cholesky factor counts as a rejected step (``mu`` grows).
 "Improvements to the Levenberg-Marquardt algorithm for nonlinear least-squares minimization"):
 with the velocity ``delta_1`` above, the second directional derivative of the residuals along
 it, ``r'' ~ (r(x + t delta_1) - 2 r(x) + r(x - t delta_1)) / t^2`` (``t`` = 0.1, two residual
-evaluations), gives the acceleration ``delta_2 = -(H + mu D)^{-1} J_r^T r'' / (2 N)`` (the same
+evaluations; a stage whose Jacobian comes in several pieces evaluates them once more for
+``J_r^T r''``), gives the acceleration ``delta_2 = -(H + mu D)^{-1} J_r^T r'' / (2 N)`` (the same
 factor, the same free set and tangent space) and the trial step ``delta_1 + delta_2``: the second-order
 path along a curved valley, where ``delta_1`` alone leaves it. A trial with
 ``2 |delta_2|_D / |delta_1|_D > 0.75`` (the path's curvature too large for the model to be trusted)
@@ -46,7 +47,8 @@ from .._typing import BoolArray, FloatArray
 from ..model import StageResult
 from ._jacobian import NormalEquations
 from ._nlp import StageProblem
-from ._options import FitOptions, FitProgress
+from ._options import FitOptions
+from ._progress import FitProgress
 
 __all__ = ["solve", "secant_update", "GEODESIC_RATIO", "GEODESIC_STEP"]
 

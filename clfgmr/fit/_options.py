@@ -12,7 +12,7 @@ import casadi as ca
 
 from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
 
-__all__ = ["FitOptions", "FitProgress", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
+__all__ = ["FitOptions", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
 
 HessianMode = Literal["gauss-newton", "exact", "limited-memory", "secant"]
 HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory", "secant")
@@ -426,17 +426,6 @@ class FitOptions:
             "p0_floor": self.p0_floor,
             "core_spacing": self.core_spacing,
         }
-
-
-@dataclass(frozen=True)
-class FitProgress:
-    """One progress report: stage ('clf', 'joint_subsampled' or 'joint'), Ipopt iteration, J (of
-    that stage's data), seconds since the fit started."""
-
-    stage: str
-    iteration: int
-    objective: float
-    elapsed: float
 
 
 def _check_ipopt_options(extra: Mapping[str, Any]) -> None:

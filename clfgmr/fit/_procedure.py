@@ -22,7 +22,8 @@ from . import _ipopt, _lm, _nlp
 from ._core import block_means
 from ._corridor import corridor_samples, heading_samples, pull_pieces
 from ._layout import Layout
-from ._options import FitOptions, FitProgress
+from ._options import FitOptions
+from ._progress import FitProgress
 from ._warm_start import WarmStart, initial_theta, refit_experts, warm_start
 from ._windows import rollout_windows
 
