@@ -161,7 +161,7 @@ def main() -> None:
     ap.add_argument("--solver", choices=["ipopt", "lm"], default=None, help="FitOptions.solver (default: the library's)")
     ap.add_argument("--paper", action="store_true",
                     help="the paper's fit (FitOptions.paper(): Ipopt on every sample, rho0 0.1, no gain on the data, no "
-                         "control step) instead of the library's defaults; --solver etc. still apply on top")
+                         "rest constraint, no control step) instead of the library's defaults; --solver etc. still apply on top")
     ap.add_argument("--seed", type=int, default=0, help="FitOptions.random_state (default 0)")
     ap.add_argument("--max-iter", type=int, default=None)
     ap.add_argument("--stall-tol", type=float, default=None)

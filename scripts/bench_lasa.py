@@ -25,7 +25,7 @@ Protocol (stated in docs/benchmarks.md, generated from here):
   resolution (demos 3-6 unseen);
 * both methods: K = 5 Gaussians, scikit-learn EM seeded 0 on [x, v] (internal scaling as in
   clfgmr). "GMR alone" is that EM GMR; "clfgmr" is the joint fit (L = 1, the library's
-  defaults, today the paper's fit) and its closed loop; with ``--variant`` the run fits those too
+  defaults: docs/benchmarks.md, "The defaults of fit()") and its closed loop; with ``--variant`` the run fits those too
   and prints a side-by-side table (SEA, random starts home, fit time) instead of writing the CSV
   and the doc table;
 * per shape (means over the 7 demos): SEA (mm^2, reproduction from the demo's first point with
