@@ -729,3 +729,54 @@ def test_the_gain_on_data_auto_follows_rho0_and_the_paper_is_pinned():
         model = fit(demos, quick_options(n_gaussians=3, max_iter=40, rho0=0.3, rho0_data="auto"))
     assert model.rho0 == 0.3 and model.rho0_data == pytest.approx(0.03, rel=1e-15)
     assert model.metadata["fit_options"]["rho0_data"] == model.rho0_data
+
+
+@pytest.mark.parametrize("rest", [False, True])
+def test_the_proximal_metric_is_the_gauss_newton_diagonal_at_the_anchor(rest):
+    """_nlp.proximal_scale: ``weight * D`` with ``D = diag(J_r^T J_r / N) + 1e-6 mean`` at the
+    anchor (not at the stage's start), against CasADi's MX Jacobian of the whole residual, with
+    the rest parametrisation's chain; a CLF pre-fit stage (free_from > 0) refuses the term."""
+    from clfgmr.fit import _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+
+    rng = np.random.default_rng(5)
+    n = 30
+    lay = Layout(2, 4, 1, rest)
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)
+    start, anchor = random_theta(lay, rng), random_theta(lay, rng)
+    stage = _nlp.Stage("joint", x, v, 10, proximal=_nlp.Proximal(anchor, 0.3))
+    problem = _nlp.build(lay, stage, start, settings, None)
+    got = _nlp.proximal_scale(problem, _nlp.NormalEquations(problem.jacobian(), lay.size, n))
+    jac = np.asarray(ca.Function("J", [problem.theta], [ca.jacobian(problem.residual, problem.theta)])(anchor))
+    diag = np.sum(jac**2, axis=0) / n
+    np.testing.assert_allclose(got, 0.3 * (diag + 1e-6 * diag.mean()), rtol=1e-10)
+    at_start = np.sum(np.asarray(ca.Function("J", [problem.theta], [ca.jacobian(problem.residual, problem.theta)])(
+        start)) ** 2, axis=0) / n
+    assert not np.allclose(got, 0.3 * (at_start + 1e-6 * at_start.mean()), rtol=1e-3)  # where it is taken matters
+    assert _nlp.proximal_scale(_nlp.build(lay, _nlp.Stage("joint", x, v, 10), start, settings, None), None) is None
+    with pytest.raises(ValueError, match="joint stage"):
+        _nlp.Stage("clf", x, v, 10, free_from=lay.gmr_size, proximal=_nlp.Proximal(anchor, 0.3))
+
+
+@pytest.mark.filterwarnings("ignore::clfgmr.FitWarning")
+@pytest.mark.parametrize("solver", ["lm", "ipopt"])
+def test_a_proximal_term_holds_the_joint_fit_near_where_it_left_from(solver):
+    """proximal_weight: the joint stages minimise J + (w/2)|theta - theta_0|_D^2 from theta_0 (after
+    the CLF pre-fit). A huge weight returns J(theta_0) (the stages cannot move), a moderate one
+    lands between it and the unregularised fit; the model records the weight, and a weight that is
+    not positive is refused."""
+    demos = toy.planted_demos()
+    base = quick_options(solver=solver, max_iter=40)
+    free = fit(demos, base).fit_result
+    held = fit(demos, dataclasses.replace(base, proximal_weight=1e8))
+    some = fit(demos, dataclasses.replace(base, proximal_weight=1.0)).fit_result
+    r = held.fit_result
+    assert free.objective < 0.5 * free.objective_after_clf_prefit  # the joint stages do move without the term
+    assert r.objective == pytest.approx(r.objective_after_clf_prefit, rel=1e-4)
+    assert free.objective < some.objective < r.objective
+    assert held.metadata["fit_options"]["proximal_weight"] == 1e8
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="proximal_weight"):
+            quick_options(proximal_weight=bad)

@@ -118,6 +118,10 @@ def add_common_arguments(p: Any) -> None:
                         "subsampled stage on means over coarser blocks; J is reported on every sample; off: every "
                         "sample, and every n-th for the subsampled stage (default: "
                         f"{_default_by_state('core_spacing')})")
+    p.add_argument("--proximal", default=None, metavar="WEIGHT|off",
+                   help="keep the joint fit near where it leaves from (the warm start's GMR and the pre-fitted V): adds "
+                        "WEIGHT/2 times the squared step, in the loop's damping metric, to J; a small change of the data "
+                        f"then moves the fit less (default: {_default_by_state('proximal_weight')})")
     p.add_argument("--max-iter", type=int, default=None,
                    help=f"iteration limit per stage (Ipopt's or the loop's; default: {fit_defaults.max_iter})")
     p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
@@ -170,6 +174,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            max_iter=args.max_iter, solver=args.solver,
                            core_spacing=_number_or_off(args.core, "--core", "a block length"),
+                           proximal_weight=_number_or_off(args.proximal, "--proximal", "a weight"),
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
                            control_period=_number_or_off(args.control_period, "--control-period", "a period in s",

@@ -21,7 +21,7 @@ import numpy as np
 from .._typing import FloatArray, IntArray
 from ..model import StageResult
 from ._jacobian import NormalEquations, ResidualJacobian
-from ._nlp import StageProblem
+from ._nlp import StageProblem, proximal_scale
 from ._options import FitOptions
 from ._progress import FitProgress
 
@@ -75,6 +75,7 @@ class _GaussNewtonHessian(ca.Callback):
         self.n_x, self.n_g, self.damping = n_x, n_g, damping
         self.trace_rows = trace_rows  # entries of R_0: the constraint |R_0|_F^2 = d has Hessian 2 I there
         self.trace_index = trace_index
+        self.proximal: FloatArray | None = None  # weight * D of a proximal term: its exact Hessian, on the diagonal
         self.construct("clfgmr_gauss_newton", {})
 
     def get_n_in(self) -> int:
@@ -99,6 +100,8 @@ class _GaussNewtonHessian(ca.Callback):
         h = self.normal.matrix(np.asarray(arg[0]).reshape(-1))
         diag = np.diag(h).copy()
         h[np.diag_indices_from(h)] += self.damping * (diag + 1e-6 * max(float(diag.mean()), 1e-300))
+        if self.proximal is not None:
+            h[np.diag_indices_from(h)] += self.proximal
         h *= float(arg[2])
         lam_trace = float(np.asarray(arg[3]).reshape(-1)[self.trace_index])
         h[self.trace_rows, self.trace_rows] += 2.0 * lam_trace
@@ -201,6 +204,18 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
     theta, g = problem.theta, problem.constraints
     n_g = int(g.shape[0])
     objective = ca.sumsqr(problem.residual) / (2 * problem.n_samples)
+    hessian = None  # the Callback must stay referenced until the solve returns
+    if options.hessian in ("gauss-newton", "secant"):  # "secant" is the LM loop's; its CLF pre-fit is Ipopt's, Gauss-Newton
+        hessian = _GaussNewtonHessian(problem.jacobian(), theta.shape[0], n_g, problem.n_samples, options.gn_damping,
+                                      problem.trace_rows, problem.trace_index)
+    if problem.stage.proximal is not None:
+        normal = hessian.normal if hessian is not None else NormalEquations(problem.jacobian(), theta.shape[0],
+                                                                            problem.n_samples)
+        scale = proximal_scale(problem, normal)
+        assert scale is not None
+        objective = objective + 0.5 * ca.sumsqr(ca.DM(np.sqrt(scale)) * (theta - ca.DM(problem.stage.proximal.anchor)))
+        if hessian is not None:
+            hessian.proximal = scale
     j_fn = ca.Function(f"clfgmr_objective_{name}", [theta], [objective])
 
     def score(x: FloatArray) -> tuple[float, FloatArray]:
@@ -217,10 +232,7 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
         "ipopt.max_iter": problem.stage.max_iter,
         "ipopt.tol": options.tol,
     }
-    hessian = None  # the Callback must stay referenced until the solve returns
-    if options.hessian in ("gauss-newton", "secant"):  # "secant" is the LM loop's; its CLF pre-fit is Ipopt's, Gauss-Newton
-        hessian = _GaussNewtonHessian(problem.jacobian(), theta.shape[0], n_g, problem.n_samples, options.gn_damping,
-                                      problem.trace_rows, problem.trace_index)
+    if hessian is not None:
         opts["hess_lag"] = hessian
         opts["ipopt.mu_strategy"] = "adaptive"
         # J is O(1e-2) at a warm start; Ipopt's adaptive barrier starts near mu = 1, where the

@@ -46,7 +46,7 @@ from scipy.linalg import cho_solve
 from .._typing import BoolArray, FloatArray
 from ..model import StageResult
 from ._jacobian import NormalEquations
-from ._nlp import StageProblem
+from ._nlp import StageProblem, proximal_scale
 from ._options import FitOptions
 from ._progress import FitProgress
 
@@ -112,9 +112,27 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
     r_fn = ca.Function("clfgmr_lm_residual", [problem.theta], [problem.residual])
     normal = NormalEquations(problem.jacobian(), int(problem.theta.shape[0]), problem.n_samples)
 
+    scale = proximal_scale(problem, normal)  # None, or weight * D of the proximal term
+    anchor = problem.stage.proximal.anchor if problem.stage.proximal is not None else problem.x0
+
     def residual(x: FloatArray) -> tuple[FloatArray, float]:
         r = np.asarray(r_fn(x)).reshape(-1)
-        return r, float(r @ r) / (2 * problem.n_samples)
+        f = float(r @ r) / (2 * problem.n_samples)
+        if scale is not None:
+            f += 0.5 * float((x - anchor) @ (scale * (x - anchor)))
+        return r, f
+
+    def proximal_gradient(x: FloatArray) -> FloatArray | float:
+        return 0.0 if scale is None else scale * (x - anchor)
+
+    def normal_equations(x: FloatArray, r: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The Gauss-Newton matrix and the gradient of the stage's objective (the proximal
+        term's are exact: it is quadratic)."""
+        h, g = normal.with_gradient(x, r)
+        if scale is not None:
+            h[np.diag_indices_from(h)] += scale
+            g = g + proximal_gradient(x)
+        return h, g
 
     lbx, ubx = problem.lbx, problem.ubx
     rows = problem.trace_rows
@@ -134,7 +152,7 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
     geodesic = options.lm_acceleration == "geodesic"
     status = "LM_Maximum_Iterations"
     it = 0
-    h, g = normal.with_gradient(x, r)
+    h, g = normal_equations(x, r)
     while it < problem.stage.max_iter:
         it += 1
         diag = np.diag(h).copy()
@@ -179,10 +197,10 @@ def solve(problem: StageProblem, options: FitOptions, start: float,
             gain = (f - f_trial) / predicted if predicted > 0 else 1.0
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3)
             nu = 2.0
-            old_jacobian_times_new = normal.gradient_at_last(r_trial) if secant else None
+            old_jacobian_times_new = normal.gradient_at_last(r_trial) + proximal_gradient(trial) if secant else None
             moved, g_old = trial - x, g
             x, r, f = trial, r_trial, f_trial
-            h, g = normal.with_gradient(x, r)
+            h, g = normal_equations(x, r)
             if old_jacobian_times_new is not None:
                 s_mat = secant_update(s_mat, moved, g - g_old, g - old_jacobian_times_new)
         else:

@@ -23,7 +23,8 @@ from ._jacobian import NormalEquations, ResidualJacobian, residual_jacobian
 from ._layout import Layout
 from ._residual import Windows, axis_weights, objective_function, residual, residuals, window_residuals
 
-__all__ = ["Stage", "StageProblem", "ResidualJacobian", "NormalEquations", "Windows", "build", "residuals", "window_residuals",
+__all__ = ["Stage", "StageProblem", "Proximal", "proximal_scale",
+           "ResidualJacobian", "NormalEquations", "Windows", "build", "residuals", "window_residuals",
            "objective_function", "axis_weights", "project", "bounds", "residual", "residual_jacobian"]
 
 #: Lower bound of every diagonal entry of a triangular factor (W_k, R_0, R_l): SPD by construction.
@@ -109,13 +110,37 @@ def project(layout: Layout, theta: FloatArray) -> FloatArray:
 
 
 @dataclass(frozen=True)
+class Proximal:
+    """A proximal term of a joint stage: ``(weight / 2) sum_i D_i (theta_i - anchor_i)^2`` added
+    to its objective, ``D`` the diagonal of the stage's Gauss-Newton matrix ``J_r^T J_r / N`` at
+    ``anchor`` (plus ``1e-6`` of its mean: the metric the Levenberg-Marquardt loop damps in,
+    unchanged when a parameter is rescaled). ``anchor``: the full parameter vector the joint
+    stages leave from (after the CLF pre-fit, projected)."""
+
+    anchor: FloatArray
+    weight: float
+
+
+def proximal_scale(problem: StageProblem, normal: NormalEquations) -> FloatArray | None:
+    """``weight * D`` of ``problem``'s :class:`Proximal` (None without one), evaluated with the
+    stage's own normal equations at the anchor."""
+    prox = problem.stage.proximal
+    if prox is None:
+        return None
+    diag = np.diag(normal.matrix(prox.anchor)).copy()
+    out: FloatArray = prox.weight * (diag + 1e-6 * max(float(diag.mean()), 1e-300))
+    return out
+
+
+@dataclass(frozen=True)
 class Stage:
     """What one solver stage solves.
 
     ``name``: 'clf', 'joint_subsampled' or 'joint'; ``x``, ``v``: its data (n, d), internal
     units; ``free_from``: the first free parameter (0: all are free; ``layout.gmr_size``: the
     Lyapunov parameters alone, the GMR held fixed); ``counts`` (n,): how many samples each row
-    stands for when the rows are block means (:mod:`._core`; None: one each).
+    stands for when the rows are block means (:mod:`._core`; None: one each); ``proximal``: a
+    :class:`Proximal` term (joint stages only, ``free_from = 0``).
     """
 
     name: str
@@ -125,6 +150,11 @@ class Stage:
     free_from: int = 0
     windows: Windows | None = None
     counts: FloatArray | None = None
+    proximal: Proximal | None = None
+
+    def __post_init__(self) -> None:
+        if self.proximal is not None and self.free_from:
+            raise ValueError("a proximal term is a joint stage's (free_from = 0)")
 
     @property
     def n_samples(self) -> float:

@@ -46,6 +46,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "rho0_data": (Interval(float, 0, 1, closed="neither"), Options(("auto",)), None),
     "tol": (Interval(float, 0, None, closed="neither"),),
     "stall_tol": (Interval(float, 0, None),),
+    "proximal_weight": (Interval(float, 0, None, closed="neither"), None),
     "hessian": (Options(HESSIAN_MODES),),
     "solver": (Options(SOLVERS),),
     "lm_acceleration": (Options(("geodesic",)), None),
@@ -145,6 +146,18 @@ class FitOptions:
         each step (the second-order path along a curved valley, from two more residual
         evaluations per iteration; :mod:`clfgmr.fit._lm`). None (default): the plain
         Levenberg-Marquardt step. Measured in docs/benchmarks.md ("Geodesic acceleration").
+    proximal_weight : float or None
+        Add ``(proximal_weight / 2) sum_i D_i (theta_i - theta0_i)^2`` to each joint stage's
+        objective: a proximal term that keeps the joint fit near ``theta0``, the parameters after
+        the CLF pre-fit (the GMR of the warm start and its fitted V, which a small change of the
+        data hardly moves), in the metric ``D`` = the diagonal of the stage's Gauss-Newton matrix
+        at ``theta0`` (the loop's damping metric: unchanged when a parameter is rescaled). The
+        joint stages otherwise end in one of several near-equal local minima, and which one a
+        1 % change of the data decides (docs/benchmarks.md, "Item 8: where the fragility is").
+        Both solvers; its gradient and Hessian are exact. A stage's record
+        (``FitResult.stages``) reports the objective it minimised, J plus this term;
+        ``FitResult.objective`` stays J. None (default): none. The field's structure, and so
+        ``dV/dt < 0``, does not depend on it.
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
@@ -294,6 +307,7 @@ class FitOptions:
     hessian: HessianMode = "gauss-newton"
     solver: str = "lm"
     lm_acceleration: str | None = None
+    proximal_weight: float | None = None
     gn_damping: float = 1e-2
     clf_prefit: bool = True
     refit_experts: bool = True
@@ -404,6 +418,7 @@ class FitOptions:
             "hessian": self.hessian,
             "solver": self.solver,
             "lm_acceleration": self.lm_acceleration,
+            "proximal_weight": self.proximal_weight,
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,
             "decay_rate": self.decay_rate,

@@ -145,10 +145,13 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         za, zb, tw = rollout_windows(demos, options.rollout_window, warm.scaling)
         windows = _nlp.Windows(za, zb, tw, float(options.rollout_weight), options.rollout_substeps)
 
-    def joint(i: int, theta: FloatArray) -> tuple[StageResult, FloatArray]:
+    def joint(i: int, theta: FloatArray, anchor: FloatArray) -> tuple[StageResult, FloatArray]:
+        """Joint stage ``i`` from ``theta``; ``anchor``: where the joint stages left from (the
+        proximal term's centre)."""
         xd, vd, counts = datasets[i]
         name = "joint" if i == len(datasets) - 1 else "joint_subsampled"
-        stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows, counts=counts)
+        proximal = None if options.proximal_weight is None else _nlp.Proximal(anchor, float(options.proximal_weight))
+        stage = _nlp.Stage(name, xd, vd, options.max_iter, windows=windows, counts=counts, proximal=proximal)
         record, theta = _solver(options)(_nlp.build(layout, stage, theta, settings, weights), options, start, progress)
         return record, _nlp.project(layout, theta)
 
@@ -175,11 +178,12 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         theta = _nlp.project(layout, theta)
         j_prefit = float(objective(theta)[0])
         done = 0
+        anchor = theta
         if options.warm_starts > 1 and len(datasets) > 1:
-            record, theta = joint(0, theta)
+            record, theta = joint(0, theta, anchor)
             records.append(record)
             done = 1
-        return _Candidate(gmm, warm_reg, theta, records, j_warm, j_gmr, j_prefit, done)
+        return _Candidate(gmm, warm_reg, theta, records, j_warm, j_gmr, j_prefit, done, anchor)
 
     if options.warm_starts == 1:
         best = begin(warm.gmm)
@@ -196,7 +200,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     warm_reg, theta, records = best.warm_reg, best.theta, best.records
     j_warm, j_gmr, j_prefit = best.j_warm, best.j_gmr, best.j_prefit
     for i in range(best.stages_done, len(datasets)):
-        record, theta = joint(i, theta)
+        record, theta = joint(i, theta, best.anchor)
         records.append(record)
 
     j_final = float(objective(theta)[0])
@@ -261,6 +265,7 @@ class _Candidate:
     j_gmr: float
     j_prefit: float
     stages_done: int
+    anchor: FloatArray  # the parameters the joint stages leave from (after the CLF pre-fit)
     score: float = math.inf
 
 
