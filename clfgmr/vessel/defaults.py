@@ -55,9 +55,19 @@ FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
 #: floor missed item 1 on both (arrival 1.5-1.7x the demos' radial speed) and item 3 on the basin,
 #: and the loop without the floor left a refit stuck 163 m out in a stiff field that RK4 at the
 #: log's period cannot cross (docs/benchmarks.md, "The polar state").
+#: The planar states' joint stages keep near where they leave from (a proximal term of weight 0.01
+#: in the loop's damping metric, :attr:`clfgmr.FitOptions.proximal_weight`): on both port scenes
+#: moving the target 1 cm, dropping every 100th sample or changing the seed then changes a demo's
+#: SEA by at most 6 % (was up to 15 %) with items 1-5 kept under every perturbation, and the
+#: held-out basin's models gain the items they missed (xy item 5, xyh item 4), for a SEA within
+#: 0.0006 km² of before (the basin's heading model: 0.0103 km² for one demo, item 6 asks 0.010;
+#: docs/benchmarks.md, "A proximal term for the joint stages"). Not measured on polar.
+PROXIMAL: Mapping[str, Any] = {"proximal_weight": 0.01}
+
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
-    "xy": {"axis_weights": "uniform", "gmm_seeding": "time", **FAST_FIT},
-    "xyh": {"axis_weights": "balanced", "gmm_seeding": "time", "corridor_heading": math.radians(20.0), **FAST_FIT},
+    "xy": {"axis_weights": "uniform", "gmm_seeding": "time", **FAST_FIT, **PROXIMAL},
+    "xyh": {"axis_weights": "balanced", "gmm_seeding": "time", "corridor_heading": math.radians(20.0), **FAST_FIT,
+            **PROXIMAL},
     "polar": {"axis_weights": "balanced", "gmm_seeding": "time", **FAST_FIT},
 }
 
