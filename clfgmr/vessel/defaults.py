@@ -58,7 +58,7 @@ FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
 #: The planar states' joint stages keep near where they leave from (a proximal term of weight 0.01
 #: in the loop's damping metric, :attr:`clfgmr.FitOptions.proximal_weight`): on both port scenes
 #: moving the target 1 cm, dropping every 100th sample or changing the seed then changes a demo's
-#: SEA by at most 6 % (was up to 15 %) with items 1-5 kept under every perturbation, and the
+#: SEA by at most 7 % (was up to 15 %) with items 1-5 kept under every perturbation, and the
 #: held-out basin's models gain the items they missed (xy item 5, xyh item 4), for a SEA within
 #: 0.0006 km² of before (the basin's heading model: 0.0103 km² for one demo, item 6 asks 0.010;
 #: docs/benchmarks.md, "A proximal term for the joint stages"). Not measured on polar.
