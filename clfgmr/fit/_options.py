@@ -147,17 +147,11 @@ class FitOptions:
         evaluations per iteration; :mod:`clfgmr.fit._lm`). None (default): the plain
         Levenberg-Marquardt step. Measured in docs/benchmarks.md ("Geodesic acceleration").
     proximal_weight : float or None
-        Add ``(proximal_weight / 2) sum_i D_i (theta_i - theta0_i)^2`` to each joint stage's
-        objective: a proximal term that keeps the joint fit near ``theta0``, the parameters after
-        the CLF pre-fit (the GMR of the warm start and its fitted V, which a small change of the
-        data hardly moves), in the metric ``D`` = the diagonal of the stage's Gauss-Newton matrix
-        at ``theta0`` (the loop's damping metric: unchanged when a parameter is rescaled). The
-        joint stages otherwise end in one of several near-equal local minima, and which one a
-        1 % change of the data decides (docs/benchmarks.md, "Item 8: where the fragility is").
-        Both solvers; its gradient and Hessian are exact. A stage's record
-        (``FitResult.stages``) reports the objective it minimised, J plus this term;
-        ``FitResult.objective`` stays J. None (default): none. The field's structure, and so
-        ``dV/dt < 0``, does not depend on it.
+        Add ``(w/2) sum_i D_i (theta_i - theta0_i)^2`` to each joint stage's objective: ``theta0``
+        the parameters after the CLF pre-fit, ``D`` the diagonal of the stage's Gauss-Newton matrix
+        there (docs/guide.md, "The fit"), so that a small change of the data no longer picks another
+        of several near-equal minima. Stage records report J plus the term, ``FitResult.objective``
+        J. None (default): none; 0.01 for the vessel's planar states.
     clf_prefit : bool
         Fit the Lyapunov function first with the GMR fixed (recommended).
     refit_experts : bool
