@@ -8,9 +8,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Literal
 
-import casadi as ca
-
 from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
+from ._ipopt_options import check_ipopt_options
 
 __all__ = ["FitOptions", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
 
@@ -27,9 +26,6 @@ SOLVERS: tuple[str, ...] = ("ipopt", "lm")
 #: become (docs/benchmarks.md, "Candidate defaults").
 PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "solver": "ipopt", "core_spacing": None,
                                              "control_period": None, "rest_at_target": False})
-
-#: Ipopt options that the fit sets itself (passing them through ``ipopt_options`` is refused).
-_RESERVED_IPOPT = frozenset({"max_iter", "tol", "hessian_approximation", "print_level", "sb"})
 
 _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "n_gaussians": (Interval(int, 1, None),),
@@ -376,14 +372,7 @@ class FitOptions:
             if len(comps) != 2:
                 raise ValueError(f"corridor_components must be two components (a plane), got {comps!r}")
             object.__setattr__(self, "corridor_components", comps)
-        if not isinstance(self.ipopt_options, Mapping):
-            raise ValueError(f"ipopt_options must be a mapping, got {type(self.ipopt_options).__name__}")
-        for key in self.ipopt_options:
-            if not isinstance(key, str):
-                raise ValueError(f"Ipopt option names must be strings, got {key!r}")
-            if key in _RESERVED_IPOPT:
-                raise ValueError(f"Ipopt option {key!r} is set by FitOptions; use the matching field instead")
-        _check_ipopt_options(self.ipopt_options)
+        check_ipopt_options(self.ipopt_options)
         object.__setattr__(self, "ipopt_options", MappingProxyType(dict(self.ipopt_options)))
 
     @property
@@ -436,16 +425,3 @@ class FitOptions:
             "core_spacing": self.core_spacing,
         }
 
-
-def _check_ipopt_options(extra: Mapping[str, Any]) -> None:
-    """Let Ipopt itself vet names and values on a one-variable probe problem."""
-    if not extra:
-        return
-    x = ca.MX.sym("x")
-    opts = {f"ipopt.{k}": v for k, v in extra.items()}
-    opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False})
-    try:
-        ca.nlpsol("clfgmr_probe", "ipopt", {"x": x, "f": x**2}, opts)
-    except RuntimeError as err:
-        text = str(err).strip().splitlines()[-1]
-        raise ValueError(f"invalid Ipopt option in {dict(extra)!r}: {text}") from err
