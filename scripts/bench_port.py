@@ -56,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives 
 import argparse
 import dataclasses
 import math
+import os
 import re
 import statistics
 import tempfile
@@ -668,6 +669,19 @@ def run_no_go(scene: str, state: str, n_starts: int, echo: bool = False, referen
     return printed, lines
 
 
+def _exit_with_parent(parent: int) -> None:
+    """Pool initializer: a worker ends within a second of the run that started it (killed or
+    not), instead of fitting its case to the end on cores that nobody reads from."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", choices=sorted(SCENES), default=["entry", "basin"])
@@ -700,7 +714,8 @@ def main(argv: list[str] | None = None) -> int:
         import concurrent.futures
         import multiprocessing
 
-        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
+                                                    initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(run_no_go, scene, state, args.starts, False, not args.no_reference) if args.no_go else
                        pool.submit(run_case, scene, state, args.set, args.starts, args.perturb) for scene, state in cases]
             results = []
