@@ -60,9 +60,9 @@ FAST_FIT: Mapping[str, Any] = {"core_spacing": 0.005, "solver": "lm"}
 #: moving the target 1 cm, dropping every 100th sample or changing the seed then changes a demo's
 #: SEA by at most 7 % (was up to 15 %) with items 1-5 kept under every perturbation, and the
 #: held-out basin's models gain the items they missed (xy item 5, xyh item 4), for a SEA within
-#: 0.0006 km² of before (the basin's heading model: 0.0103 km² for one demo, item 6 asks 0.010;
-#: docs/benchmarks.md, "A proximal term for the joint stages"). On polar it makes the refits
-#: move more (item 8 at 96-220 % against 46 %): off there.
+#: 0.0006 km² of before (the basin's heading model: 0.0104 km² for one demo in the generated
+#: table, item 6 asks 0.010; docs/benchmarks.md, "A proximal term for the joint stages"). On
+#: polar it makes the refits move more (item 8 at 96-220 % against 46 %): off there.
 PROXIMAL: Mapping[str, Any] = {"proximal_weight": 0.01}
 
 STATE_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
