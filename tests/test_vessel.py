@@ -179,7 +179,7 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--p0-floor", "1"]), "xy")
     with pytest.raises(UsageError, match="rho0_data must be at most rho0"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0-data", "0.5"]), "xy")
-    # the proximal term: on for the planar states, off for polar (not measured there), a weight or off
+    # the proximal term: on for the planar states, off for polar (measured worse there), a weight or off
     assert [fit_options_of(args, s).proximal_weight for s in ("xy", "xyh", "polar")] == [0.01, 0.01, None]
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "off"]), "xyh").proximal_weight is None
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "0.1"]), "polar").proximal_weight == 0.1
