@@ -87,9 +87,10 @@ def time_to(trace: list[tuple[str, float, float]], final_stage: str, target: flo
 VESSEL_CASES = ("entry-xy", "entry-xyh", "basin-xy", "basin-xyh")
 
 
-def child(root: str, case: str) -> None:
+def child(root: str, case: str, seed: int = 0) -> None:
     """One fit of ``case`` with the checkout at ``root`` (its own package, problems/ and scripts/);
-    prints one JSON line: the fit's wall time, J and a digest of the fitted numbers."""
+    prints one JSON line: the fit's wall time, J and a digest of the fitted numbers. ``seed``: the
+    LASA cases' ``random_state`` (the vessel cases fit with the vessel defaults' own)."""
     import hashlib
     import tempfile
 
@@ -116,15 +117,16 @@ def child(root: str, case: str) -> None:
             from problems.lasa import load_shape_with_heading as load3
 
             demos = load("Angle", [0, 1, 2]) if case == "2d" else load3("Angle", [0, 1, 2], 3000)
-            model = fit_(demos, n_gaussians=CASES[case]["n_gaussians"], n_asym=CASES[case]["n_asym"], random_state=0)
+            model = fit_(demos, n_gaussians=CASES[case]["n_gaussians"], n_asym=CASES[case]["n_asym"], random_state=seed)
     r = model.fit_result
     digest = hashlib.sha256(np.ascontiguousarray(model.gmm.means).tobytes() + np.asarray(model.p0).tobytes()).hexdigest()
     print(json.dumps({"wall": r.wall_time, "J": r.objective, "digest": digest[:16],
                       "stages": [(s.stage, s.iterations, round(s.time, 2)) for s in r.stages]}))
 
 
-def compare(baseline: str, cases: list[str], repeat: int) -> None:
-    """``--baseline``: each case ``repeat`` times with each checkout, alternating, medians side by side."""
+def compare(baseline: str, cases: list[str], repeat: int, seed: int = 0) -> None:
+    """``--baseline``: each case ``repeat`` times with each checkout, alternating, medians side by
+    side (``seed``: the LASA cases' ``random_state``)."""
     here = str(Path(__file__).resolve().parents[1])
     roots = {"baseline": str(Path(baseline).resolve()), "current": here}
     print(f"baseline {roots['baseline']} against current {here}; {repeat} rounds, each run a fresh process")
@@ -133,7 +135,7 @@ def compare(baseline: str, cases: list[str], repeat: int) -> None:
         runs: dict[str, list[dict]] = {"baseline": [], "current": []}
         for _ in range(repeat):
             for which, root in roots.items():
-                out = subprocess.run([sys.executable, __file__, "--child", root, case], capture_output=True, text=True,
+                out = subprocess.run([sys.executable, __file__, "--child", root, case, str(seed)], capture_output=True, text=True,
                                      check=True, env={**os.environ, "PYTHONHASHSEED": "0"})
                 runs[which].append(json.loads(out.stdout.strip().splitlines()[-1]))
                 print(f"  {case:10s} {which:8s} wall {runs[which][-1]['wall']:7.2f} s  J {runs[which][-1]['J']:.6g}  "
@@ -149,8 +151,8 @@ def compare(baseline: str, cases: list[str], repeat: int) -> None:
 
 
 def main() -> None:
-    if len(sys.argv) == 4 and sys.argv[1] == "--child":
-        child(sys.argv[2], sys.argv[3])
+    if len(sys.argv) == 5 and sys.argv[1] == "--child":
+        child(sys.argv[2], sys.argv[3], int(sys.argv[4]))
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", choices=sorted(CASES), default="2d")
@@ -178,7 +180,7 @@ def main() -> None:
                     help="with --baseline: the cases to compare (default: --case)")
     args = ap.parse_args()
     if args.baseline is not None:
-        compare(args.baseline, args.cases or [args.case], args.repeat)
+        compare(args.baseline, args.cases or [args.case], args.repeat, args.seed)
         return
 
     spec = CASES[args.case]

@@ -255,6 +255,33 @@ def _toy_stage(rest, rng, n, model_seed):
     return lay, theta, t, resid, _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
 
 
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("rest", [False, True])
+def test_the_normal_equations_are_the_whole_residuals_jacobian_products(monkeypatch, rest, split):
+    """NormalEquations.with_gradient is (J^T J / N, J^T r / N) with J CasADi's MX Jacobian of the
+    whole residual with respect to theta (with the rest parametrisation's chain G applied in its
+    O(P^2 |rows|) form), the matrix exactly symmetric; ``split``: the Gram product in its two row
+    blocks on two threads (GRAM_SPLIT_FLOPS lowered), the same matrix to rounding."""
+    from clfgmr.fit import _jacobian
+
+    if split:
+        monkeypatch.setattr(_jacobian, "GRAM_SPLIT_FLOPS", 0)
+    rng = np.random.default_rng(11)
+    n = 37
+    lay, theta, t, resid, normal = _toy_stage(rest, rng, n, model_seed=5)
+    jac = np.asarray(ca.Function("J", [t], [ca.jacobian(resid, t)])(theta))
+    r = np.asarray(ca.Function("r", [t], [resid])(theta)).reshape(-1)
+    h, g = normal.with_gradient(theta, r)
+    assert np.abs(h).max() > 0 and np.abs(g).max() > 0
+    np.testing.assert_allclose(h, jac.T @ jac / n, rtol=1e-10, atol=1e-13 * np.abs(h).max())
+    np.testing.assert_allclose(g, jac.T @ r / n, rtol=1e-10, atol=1e-13 * np.abs(g).max())
+    if not rest:  # G^T H G is symmetric to rounding only
+        np.testing.assert_array_equal(h, h.T)
+    a = rng.normal(size=(2 * n + 1, lay.size))
+    np.testing.assert_array_equal(_jacobian.gram(a), _jacobian.gram(a).T)
+    np.testing.assert_allclose(_jacobian.gram(a), a.T @ a, rtol=1e-12)
+
+
 @pytest.mark.parametrize("rest", [False, True])
 def test_the_old_jacobian_times_a_new_residual_is_the_secants_product(rest):
     """NormalEquations.gradient_at_last(r) is J_r(theta_k)^T r / N for the point last evaluated and
@@ -385,7 +412,7 @@ def test_a_large_stages_jacobian_in_pieces_gives_the_same_normal_equations(monke
     r2 = rng.normal(size=r.size)
     np.testing.assert_allclose(b.gradient_at_last(r2), a.gradient_at_last(r2), rtol=1e-12,
                                atol=1e-14 * np.abs(g0).max())
-    assert max(jac.nbytes for jac, _ in b._results.values()) <= limit
+    assert max(jac.nbytes for jac in b._results.values()) <= limit
 
 
 def test_one_euler_step_window_is_the_mean_velocity_error():

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import casadi as ca
@@ -24,7 +26,7 @@ from ._layout import Layout
 from ._residual import Windows, _pull_at, residuals
 
 __all__ = ["Upgrade", "Piece", "ResidualJacobian", "NormalEquations", "residual_jacobian", "JIT_MIN_EVALUATIONS",
-           "EXPECTED_ITERATIONS", "PIECE_BYTES"]
+           "EXPECTED_ITERATIONS", "PIECE_BYTES", "GRAM_SPLIT_FLOPS", "gram"]
 
 #: The Jacobian is evaluated in pieces of at most about this many bytes (rows x parameters x 8):
 #: a stage below it (every benchmark case: the 3-D case, 27 000 x 279, is 60 MB) has one piece,
@@ -96,10 +98,9 @@ class NormalEquations:
 
     The Jacobian is evaluated straight into numpy memory (``Function.buffer``): converting the
     returned DM cost more than computing it (3-D case, 27000 x 279: 1.0 s of 1.4 s). A piece
-    arrives as the C-ordered ``(rows, P)`` matrix ``A``; the products are ``dot(A^T, A)`` and
-    ``dot(A^T, r)`` with ``A^T`` copied to C order once per evaluation — the BLAS calls (and so
-    the rounding) of ``numpy.tensordot``, which made two copies of a differently laid-out array
-    (3-D case: 0.20 of 0.44 s per iteration in those copies); several pieces are summed in order.
+    arrives as the C-ordered ``(rows, P)`` matrix ``A``; the matrix is :func:`gram` (the
+    symmetric rank-k product, half the flops of a general one, on up to two threads) and the
+    gradient ``dot(A^T, r)``, both on ``A`` in place; several pieces are summed in order.
     With the rest parametrisation ``J_theta = J_phi G`` and the matrix is ``G^T (J_phi^T J_phi) G``
     (the second derivatives of ``phi(theta)`` are left out, as Gauss-Newton leaves out those of
     the residual).
@@ -111,7 +112,7 @@ class NormalEquations:
         self.scale = 1.0 / n_samples
         self._x = np.zeros(n_x)
         self.n_rows = sum(piece.n_rows for piece in factors.pieces)
-        self._results: dict[int, tuple[FloatArray, FloatArray]] = {}  # rows -> (A, A^T), shared by equal pieces
+        self._results: dict[int, FloatArray] = {}  # rows -> A, shared by equal pieces
         self._bind(factors.pieces)
         self._upgrade, self.evaluations = factors.upgrade, 0
 
@@ -120,15 +121,15 @@ class NormalEquations:
         self._calls = []
         for piece in pieces:
             if piece.n_rows not in self._results:
-                self._results[piece.n_rows] = (np.zeros((piece.n_rows, self.n_x)), np.zeros((self.n_x, piece.n_rows)))
-            jac, jac_t = self._results[piece.n_rows]
+                self._results[piece.n_rows] = np.zeros((piece.n_rows, self.n_x))
+            jac = self._results[piece.n_rows]
             buffer, trigger = piece.function.buffer()
             # CasADi's stubs want a size argument that its Python binding takes from the memoryview
             buffer.set_arg(0, memoryview(self._x))  # type: ignore[call-arg, arg-type]
             for i, array in enumerate(piece.data, start=1):
                 buffer.set_arg(i, memoryview(array))  # type: ignore[call-arg, arg-type]
             buffer.set_res(0, memoryview(jac))  # type: ignore[call-arg, arg-type]
-            self._calls.append((buffer, trigger, jac, jac_t, piece.offset))
+            self._calls.append((buffer, trigger, jac, piece.offset))
 
     @property
     def upgrade_pending(self) -> bool:
@@ -145,24 +146,24 @@ class NormalEquations:
         one piece, the pieces evaluated again at that point with several)."""
         r = r.reshape(-1)
         if len(self._calls) == 1:
-            g = np.dot(self._calls[0][3], r) * self.scale
-        else:  # the pieces' A^T were overwritten by the later pieces: evaluate them again
+            g = np.dot(self._calls[0][2].T, r) * self.scale
+        else:  # the pieces' A were overwritten by the later pieces: evaluate them again
             g = np.zeros(self.n_x)
-            for _, trigger, jac, jac_t, offset in self._calls:
+            for _, trigger, jac, offset in self._calls:
                 trigger()
-                jac_t[...] = jac.T
-                g += np.dot(jac_t, r[offset: offset + jac.shape[0]])
+                g += np.dot(jac.T, r[offset: offset + jac.shape[0]])
             g *= self.scale
-        gm = self._chain_matrix()
-        return np.asarray(g if gm is None else gm.T @ g)
+        delta = self._chain_delta()
+        return np.asarray(g if delta is None else g + delta.T @ g[self._chain_rows])
 
-    def _chain_matrix(self) -> FloatArray | None:
-        """``G = d phi / d theta`` at the last point (None without the rest parametrisation)."""
+    def _chain_delta(self) -> FloatArray | None:
+        """``D = G[rows] - I[rows]`` at the last point, ``G = d phi / d theta`` (the identity but
+        for the offsets' rows ``rows``); None without the rest parametrisation."""
         if self._chain is None:
             return None
-        gm = np.eye(self.n_x)
-        gm[self._chain_rows] = np.asarray(self._chain(self._x))
-        return gm
+        delta = np.array(self._chain(self._x))
+        delta[np.arange(self._chain_rows.size), self._chain_rows] -= 1.0
+        return delta
 
     def with_gradient(self, x: FloatArray, r: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """The matrix at ``x`` and the gradient ``J_r^T r / N`` for the residual ``r`` there
@@ -173,27 +174,60 @@ class NormalEquations:
             self._upgrade = None
         self.evaluations += 1
         rv = None if r is None else r.reshape(-1)
-        if len(self._calls) == 1:  # one BLAS product (every stage below PIECE_BYTES)
-            _, trigger, jac, jac_t, _ = self._calls[0]
+        if len(self._calls) == 1:  # one piece (every stage below PIECE_BYTES)
+            _, trigger, jac, _ = self._calls[0]
             trigger()
-            jac_t[...] = jac.T
-            h = np.dot(jac_t, jac) * self.scale
-            g = np.zeros(0) if rv is None else np.dot(jac_t, rv) * self.scale
+            h = gram(jac) * self.scale
+            g = np.zeros(0) if rv is None else np.dot(jac.T, rv) * self.scale
         else:
             h, gs = np.zeros((self.n_x, self.n_x)), np.zeros(self.n_x)
-            for _, trigger, jac, jac_t, offset in self._calls:
+            for _, trigger, jac, offset in self._calls:
                 trigger()
-                jac_t[...] = jac.T
-                h += np.dot(jac_t, jac)
+                h += gram(jac)
                 if rv is not None:
-                    gs += np.dot(jac_t, rv[offset: offset + jac.shape[0]])
+                    gs += np.dot(jac.T, rv[offset: offset + jac.shape[0]])
             h *= self.scale
             g = np.zeros(0) if rv is None else gs * self.scale
-        gm = self._chain_matrix()
-        if gm is not None:  # J_theta = J_phi G: G^T (J_phi^T J_phi) G, O(P^3)
-            h = gm.T @ h @ gm
-            g = g if rv is None else gm.T @ g
+        delta = self._chain_delta()
+        if delta is not None:  # J_theta = J_phi G, G = I + E_rows^T D: G^T (J_phi^T J_phi) G in O(P^2 |rows|)
+            rows = self._chain_rows
+            hg = h + h[:, rows] @ delta
+            h = hg + delta.T @ hg[rows]
+            g = g if rv is None else g + delta.T @ g[rows]
         return h, g
+
+
+#: :func:`gram` splits ``A`` into two row blocks, one a thread, from this many multiply-adds
+#: (rows x P^2; the 2-D case's subsampled stage, 582 x 68, is below it: a thread costs more there).
+GRAM_SPLIT_FLOPS = 4_000_000
+_POOL: list[ThreadPoolExecutor] = []  # the second thread, started on first use
+if hasattr(os, "register_at_fork"):  # a forked child has the list but not the thread: start its own
+    os.register_at_fork(after_in_child=_POOL.clear)
+
+
+def gram(a: FloatArray) -> FloatArray:
+    """``A^T A`` for a C-ordered ``(rows, P)`` matrix ``A``, exactly symmetric.
+
+    ``dot(A.T, A)`` is BLAS's symmetric rank-k update (numpy recognises the transposed operand):
+    half the flops of a general product, and no transposed copy of ``A``. From
+    :data:`GRAM_SPLIT_FLOPS` on, the rows go in two fixed blocks ``A = [A_1; A_2]``, ``A_1^T A_1``
+    on a second thread (numpy releases the GIL; BLAS itself stays on one thread) and the two summed
+    in that order: the split depends on the shape only, so the doubles are the same on any
+    machine and any number of cores. 3-D case, 5187 x 279: 31 ms (transposed copy and general
+    product) -> 7 ms.
+    """
+    rows, p = a.shape
+    if rows < 2 or rows * p * p < GRAM_SPLIT_FLOPS:
+        return np.asarray(np.dot(a.T, a))
+    half = rows // 2
+    top, bottom = a[:half], a[half:]
+    if threads() < 2:
+        return np.asarray(np.dot(top.T, top) + np.dot(bottom.T, bottom))
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(1, thread_name_prefix="clfgmr-gram"))
+    first = _POOL[0].submit(np.dot, top.T, top)
+    second = np.dot(bottom.T, bottom)
+    return np.asarray(first.result() + second)
 
 
 def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: LoopSettings, weights: FloatArray | None,
