@@ -4,12 +4,14 @@ code, the example program and its Makefile (see :mod:`clfgmr.codegen`)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import casadi as ca
 
 from .model import GuidanceModel
 
-__all__ = ["ERROR_CODES", "FUNCTIONS", "c_comment_text", "state_layout", "header", "source", "main_c", "makefile"]
+__all__ = ["ERROR_CODES", "FUNCTIONS", "GatedGMR", "SKIP_BELOW", "COVERAGE_SKIP_BELOW", "c_comment_text", "state_layout",
+           "header", "source", "main_c", "makefile"]
 
 #: Return codes of the four C functions.
 ERROR_CODES = {"OK": 0, "ERR_NULL": 1, "ERR_NONFINITE_INPUT": 2, "ERR_NONFINITE_OUTPUT": 3, "ERR_EVAL": 4}
@@ -20,6 +22,48 @@ FUNCTIONS = (
     ("control", "u", "nx", "Sontag's correction u(x)"),
     ("energy", "V", 1, "the Lyapunov function V(x) (dimensionless)"),
 )
+
+#: A Gaussian whose shifted exponent (:func:`clfgmr.gmr.shifted_exponents`) is below this is
+#: skipped in the exported C: those exponents are floored at -500 (:data:`clfgmr.gmr.EXP_FLOOR`),
+#: so its weight is at most e^-499 ~ 2e-217, which no sum of the GMR sees (see :class:`GatedGMR`).
+SKIP_BELOW = -499.0
+#: A coverage factor ``1 - exp(q_k)`` with ``q_k`` below this is exactly 1.0 in double precision
+#: (e^-38 ~ 3.1e-17 < 2^-54, half the spacing of the doubles below 1), so it is skipped.
+COVERAGE_SKIP_BELOW = -38.0
+
+
+@dataclass(frozen=True)
+class GatedGMR:
+    """The exported form of ``velocity``, ``gmr_velocity`` and ``control`` that evaluates only
+    the Gaussians within reach.
+
+    ``gate``: ``x -> (m_k, [q_k])``, the K floored shifted exponents of the log-sum-exp
+    (:func:`clfgmr.gmr.shifted_exponents`) and, with ``coverage``, the floored exponents of
+    :func:`clfgmr.gmr.coverage_exponents`; ``experts[k]``: ``x -> A_k x_i + c_k``; ``loop``:
+    ``(x, v_gmr, psi) -> (v, u)``, the model's closed loop with the GMR field and the coverage as
+    inputs; ``velocity_scale``: the model's (``v_gmr`` is returned in physical units). The C
+    between them performs the model's own operations in its order (``e_k = exp(m_k)``, the sums
+    in component order, the division ``num / s`` that CasADi makes of ``num * (1 / s)``, the
+    coverage's product), except that a Gaussian with ``m_k < SKIP_BELOW`` is left out of the sums
+    (no ``exp``, no expert) and a coverage factor with ``q_k < COVERAGE_SKIP_BELOW`` is left out of
+    the product. The second is exact (the factor is 1.0). The first never changes the normaliser
+    (a sum of weights that include a 1, the largest) and changes the numerator only when a partial
+    sum of ``e_j (A_j x + c_j)`` is within ``2^53 K e^-499 max_k |A_k x + c_k|`` (about 10^-200 of
+    the experts' speeds) of 0; then the C's ``v_gmr`` differs from the model's by at most ``K
+    e^-499 max_k |A_k x + c_k|``. Otherwise the results are the model's bit for bit
+    (tests/test_codegen.py).
+    """
+
+    gate: ca.Function
+    experts: tuple[ca.Function, ...]
+    loop: ca.Function
+    coverage: bool
+    velocity_scale: tuple[float, ...]
+
+    @property
+    def functions(self) -> list[ca.Function]:
+        return [self.gate, *self.experts, self.loop]
+
 
 def state_layout(model: GuidanceModel) -> tuple[list[str], list[str]]:
     state = model.state
@@ -144,9 +188,79 @@ extern "C" {{
 """
 
 
-def source(prefix: str, functions: Sequence[ca.Function]) -> str:
-    bodies = []
-    for (suffix, _, size, _doc), fn in zip(FUNCTIONS, functions):
+def _work(prefix: str, functions: Sequence[ca.Function]) -> str:
+    """The declarations of the argument, result and work arrays the largest of ``functions`` needs."""
+    def most(attr: str) -> int:
+        return max(1, *(int(getattr(fn, attr)()) for fn in functions))
+    return (f"    const casadi_real *arg[{most('sz_arg')}];\n    casadi_real *res[{most('sz_res')}];\n"
+            f"    casadi_int iw[{most('sz_iw')}];\n    casadi_real w[{most('sz_w')}];\n")
+
+
+def _gated_source(prefix: str, gated: GatedGMR) -> str:
+    """``PREFIX_gated(xs, v, g, u)``: the guidance, the GMR field (physical) and the correction
+    at the state ``xs`` through :class:`GatedGMR`, unrolled over the Gaussians and components;
+    0 on success."""
+    k_total, nx = len(gated.experts), len(gated.velocity_scale)
+
+    def each(line: str) -> str:
+        return "".join(line.format(j=j) for j in range(nx))
+
+    parts = []
+    for k in range(k_total):
+        parts.append(f"""    if (!(m[{k}] < {SKIP_BELOW!r})) {{
+        e = exp(m[{k}]);
+        if ({prefix}_cg_expert{k}(arg, res, iw, w, 0) != 0) return 1;
+        s = s + e;
+{each("        n{j} = n{j} + e * local[{j}];" + chr(10))}    }}
+""")
+    coverage = ""
+    if gated.coverage:
+        coverage = "".join(f"    if (!(q[{k}] < {COVERAGE_SKIP_BELOW!r})) prod = prod * (1.0 - exp(q[{k}]));\n"
+                           for k in range(k_total)) + "    psi = 1.0 - prod;\n"
+    scales = "".join(f"    g[{j}] = vg[{j}] * {v!r};\n" for j, v in enumerate(gated.velocity_scale))
+    return f"""/* The guidance, the GMR field and the correction at xs, skipping the Gaussians out of reach:
+ * the model's operations in its order otherwise (see clfgmr._csource.GatedGMR). 0 on success. */
+static int {prefix}_gated(const casadi_real *xs, casadi_real *v, casadi_real *g, casadi_real *u)
+{{
+{_work(prefix, gated.functions)}    casadi_real m[{k_total}], q[{k_total}], local[{nx}], vg[{nx}];
+    /* the sums start at -0.0, which every first term t leaves as t (-0 + t = t, +0 and -0 included):
+     * the model's first term itself, to the sign of a zero */
+    casadi_real e, s = -0.0,{"".join(f" n{j} = -0.0," for j in range(nx))}{" prod = 1.0," if gated.coverage else ""} psi = 0.0;
+    arg[0] = xs;
+    res[0] = m;
+    res[1] = q;
+    if ({prefix}_cg_gate(arg, res, iw, w, 0) != 0) return 1;
+    res[0] = local;
+{"".join(parts)}{each("    vg[{j}] = n{j} / s;" + chr(10))}{coverage}    arg[1] = vg;
+    arg[2] = &psi;
+    res[0] = v;
+    res[1] = u;
+    if ({prefix}_cg_loop(arg, res, iw, w, 0) != 0) return 1;
+{scales}    return 0;
+}}
+
+
+"""
+
+
+def source(prefix: str, functions: Sequence[ca.Function], gated: GatedGMR | None = None) -> str:
+    bodies = [] if gated is None else [_gated_source(prefix, gated)]
+    for (suffix, name, size, _doc), fn in zip(FUNCTIONS, functions):
+        if gated is not None and name != "V":
+            pick = {"v": "vv", "v_gmr": "vg", "u": "vu"}[name]
+            bodies.append(f"""int {prefix}_{suffix}(const double *x, double *v)
+{{
+    casadi_real xs[{prefix}_NX], vv[{prefix}_NX], vg[{prefix}_NX], vu[{prefix}_NX];
+    int status = load_state(x, v, {prefix}_NX, xs);
+    if (status != {prefix}_OK) return status;
+    if ({prefix}_gated(xs, vv, vg, vu) != 0) {{
+        zero(v, {prefix}_NX);
+        return {prefix}_ERR_EVAL;
+    }}
+    return store_result({pick}, v, {prefix}_NX);
+}}
+""")
+            continue
         out = "v" if size == "nx" else "V"
         n_out = f"{prefix}_NX" if size == "nx" else "1"
         sz_iw = max(1, int(fn.sz_iw()))

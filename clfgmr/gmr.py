@@ -43,7 +43,7 @@ from ._typing import FloatArray
 EXP_FLOOR = -500.0
 
 __all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities", "coverage",
-           "piece_weights"]
+           "coverage_exponents", "shifted_exponents", "expert_velocity", "piece_weights"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -224,12 +224,18 @@ def _shifted_exp(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]
     glibc; a fitted 3-D, K=12 model evaluated in C went from 192 to 151 ns per call with it).
 
     """
+    return ca.exp(shifted_exponents(x, priors, mu_x, precision_chol))
+
+
+def shifted_exponents(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
+    """``max(log w_k - max_j log w_j, EXP_FLOOR)``, shape (K, n_points): the exponents of
+    :func:`_shifted_exp` (the exported C evaluates them apart, :mod:`clfgmr.codegen`)."""
     lw = log_weights(x, priors, mu_x, precision_chol)
     k = lw.shape[0]
     top = lw[0, :]
     for i in range(1, k):
         top = maximum(top, lw[i, :])
-    return ca.exp(maximum(lw - ca.repmat(top, k, 1), EXP_FLOOR))
+    return maximum(lw - ca.repmat(top, k, 1), EXP_FLOOR)
 
 
 def responsibilities(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
@@ -245,12 +251,27 @@ def coverage(x: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
     at three (the priors do not enter: a thin Gaussian covers its samples as much as a wide
     one). The exponent is floored as in :func:`responsibilities` (glibc's fast ``exp`` path).
     """
-    n = x.shape[1]
+    q = coverage_exponents(x, mu_x, precision_chol)
     out: Any = 1
+    for k in range(len(mu_x)):
+        out = out * (1 - ca.exp(q[k, :]))
+    return 1 - out
+
+
+def coverage_exponents(x: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
+    """``max(-|W_k (x - mu_k^x)|^2 / 2, EXP_FLOOR)`` for every component, shape (K, n_points):
+    the exponents of :func:`coverage` (the exported C evaluates them apart, :mod:`clfgmr.codegen`)."""
+    n = x.shape[1]
+    rows = []
     for mu, w in zip(mu_x, precision_chol):
         z = ca.mtimes(w, x - ca.repmat(mu, 1, n))
-        out = out * (1 - ca.exp(maximum(-0.5 * ca.sum1(z * z), EXP_FLOOR)))
-    return 1 - out
+        rows.append(maximum(-0.5 * ca.sum1(z * z), EXP_FLOOR))
+    return ca.vertcat(*rows)
+
+
+def expert_velocity(x: Sym, gain: Sym, offset: Sym) -> Sym:
+    """One expert's velocity ``A_k x + c_k``, shape (d, n_points) (:func:`gmr_field`'s terms)."""
+    return ca.mtimes(gain, x) + ca.repmat(offset, 1, x.shape[1])
 
 
 def gmr_field(
@@ -266,13 +287,11 @@ def gmr_field(
     Evaluated as ``sum_k e_k (A_k x + c_k) / sum_k e_k`` with the shifted exponentials ``e_k``
     (normalising once per point instead of once per component).
     """
-    n = x.shape[1]
     d = x.shape[0]
     e = _shifted_exp(x, priors, mu_x, precision_chol)
     out = 0
     for k, (a, c) in enumerate(zip(gains, offsets)):
-        local = ca.mtimes(a, x) + ca.repmat(c, 1, n)
-        out = out + ca.repmat(e[k, :], d, 1) * local
+        out = out + ca.repmat(e[k, :], d, 1) * expert_velocity(x, a, c)
     return out * ca.repmat(1 / ca.sum1(e), d, 1)
 
 

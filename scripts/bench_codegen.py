@@ -1,6 +1,6 @@
 """Benchmark: one call of the exported C ``PREFIX_velocity`` versus Python/CasADi evaluation.
 
-    python scripts/bench_codegen.py [--repeat 101] [--calls 20000] [--fitted]
+    python scripts/bench_codegen.py [--repeat 101] [--calls 20000] [--fitted] [--instructions]
     python scripts/bench_codegen.py --model a.json b.json     # model files, e.g. with and without a term
 
 Prints, per model (2-D K=5 L=1 and 3-D K=12 L=1), the median time of one ``PREFIX_velocity``
@@ -20,6 +20,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # problems/ lives at the repository root
 
 import argparse
+import re
+import shutil
 import statistics
 import subprocess
 import tempfile
@@ -58,14 +60,36 @@ int main(int argc, char **argv)
 """
 
 
-def time_c(model, tmp: Path, flags: list[str], calls: int, repeat: int, tag: str, states: np.ndarray) -> float:
+def _harness(model, tmp: Path, flags: list[str], tag: str, states: np.ndarray) -> tuple[Path, Path]:
     out = tmp / tag
-    export_c(model, out, prefix="bench_model")
+    export_c(model, out, prefix="bench_model", force=True)
     np.savetxt(out / "states.txt", states, fmt="%.17g")
     (out / "harness.c").write_text(HARNESS.replace("PREFIX", "bench_model"))
-    exe = compile_c([out / "harness.c", out / "bench_model.c"], out / "harness", flags=flags)
-    proc = subprocess.run([str(exe), str(calls), str(repeat), str(out / "states.txt")], capture_output=True, text=True, check=True)
+    return compile_c([out / "harness.c", out / "bench_model.c"], out / "harness", flags=flags), out / "states.txt"
+
+
+def time_c(model, tmp: Path, flags: list[str], calls: int, repeat: int, tag: str, states: np.ndarray) -> float:
+    exe, data = _harness(model, tmp, flags, tag, states)
+    proc = subprocess.run([str(exe), str(calls), str(repeat), str(data)], capture_output=True, text=True, check=True)
     return statistics.median(float(s) for s in proc.stdout.split())
+
+
+def instructions_c(model, tmp: Path, flags: list[str], tag: str, states: np.ndarray) -> float | None:
+    """Machine instructions per ``velocity`` call under valgrind's callgrind (deterministic, where
+    this VM's clock drifts): the count of 2048 calls less that of 1024 (the set once more), over
+    1024. None without valgrind."""
+    if shutil.which("valgrind") is None:
+        return None
+    exe, data = _harness(model, tmp, flags, tag, states)
+    counts = []
+    for calls in (1024, 2048):
+        run = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp / tag / 'callgrind.out'}",
+                              str(exe), str(calls), "1", str(data)], capture_output=True, text=True, check=True)
+        found = re.search(r"Collected\s*:\s*(\d+)", run.stderr)
+        if found is None:
+            return None
+        counts.append(int(found.group(1)))
+    return (counts[1] - counts[0]) / 1024
 
 
 
@@ -100,11 +124,13 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=101)
     parser.add_argument("--calls", type=int, default=20000)
     parser.add_argument("--fitted", action="store_true", help="use fitted models instead of random ones")
+    parser.add_argument("--instructions", action="store_true",
+                        help="also count machine instructions per velocity call (-O2) under valgrind's callgrind")
     parser.add_argument("--model", nargs="+", type=Path, metavar="FILE",
                         help="time these model files instead (C and the CasADi batch; states in their data box + 20 %%)")
     args = parser.parse_args()
     if args.model:
-        time_files(args.model, args.calls, args.repeat)
+        time_files(args.model, args.calls, args.repeat, args.instructions)
         return
     cases = [("2-D K=5 L=1", 2, 5), ("3-D K=12 L=1", 3, 12)]
     rng = np.random.default_rng(0)
@@ -122,6 +148,10 @@ def main() -> None:
             states = rng.uniform(-1.2, 1.2, (1024, d)) * scale
             o2 = time_c(model, tmp, ["-std=c99", "-O2"], args.calls, args.repeat, f"o2_{d}", states)
             o3 = time_c(model, tmp, ["-std=c99", "-O3", "-march=native"], args.calls, args.repeat, f"o3_{d}", states)
+            if args.instructions:
+                count = instructions_c(model, tmp, ["-std=c99", "-O2"], f"ir_{d}", states)
+                print(f"{label:14s} instructions per velocity call (-O2, callgrind): "
+                      f"{'valgrind not found' if count is None else f'{count:.0f}'}")
             x1 = rng.uniform(-1, 1, d) * scale
             model.velocity(x1)
             single = []
@@ -131,23 +161,29 @@ def main() -> None:
                     model.velocity(x1)
                 single.append((time.perf_counter() - t0) / 200)
             xb = rng.uniform(-1, 1, (10000, d)) * scale
-            # the numpy timing is only meaningful if it computes the same field
-            err = np.max(np.abs(numpy_velocity(model, xb) - model.velocity(xb))) / np.max(np.abs(model.velocity(xb)))
-            if not err < 1e-9:
-                raise SystemExit(f"{label}: numpy implementation disagrees with the model (relative error {err:.3g})")
+            # the numpy twin has the paper's field only: a fit with fit()'s defaults (the gain on the
+            # data, the control step) has terms it lacks, and then it is not timed
+            twin = all(getattr(model, name) is None for name in
+                       ("rho0_data", "control_step", "pull", "envelope", "decay_rate", "margin", "no_go"))
+            if twin:  # the numpy timing is only meaningful if it computes the same field
+                err = np.max(np.abs(numpy_velocity(model, xb) - model.velocity(xb))) / np.max(np.abs(model.velocity(xb)))
+                if not err < 1e-9:
+                    raise SystemExit(f"{label}: numpy implementation disagrees with the model (relative error {err:.3g})")
             batch, nump = [], []
             for _ in range(max(3, args.repeat // 3)):
                 t0 = time.perf_counter()
                 model.velocity(xb)
                 batch.append((time.perf_counter() - t0) / len(xb))
-                t0 = time.perf_counter()
-                numpy_velocity(model, xb)
-                nump.append((time.perf_counter() - t0) / len(xb))
+                if twin:
+                    t0 = time.perf_counter()
+                    numpy_velocity(model, xb)
+                    nump.append((time.perf_counter() - t0) / len(xb))
+            numpy_text = f"{1e9 * statistics.median(nump):13.1f}ns" if nump else f"{'(other terms)':>15s}"
             print(f"{label:14s} {o2:7.1f}ns {o3:11.1f}ns {1e6 * statistics.median(single):11.1f}us"
-                  f" {1e9 * statistics.median(batch):14.1f}ns {1e9 * statistics.median(nump):13.1f}ns")
+                  f" {1e9 * statistics.median(batch):14.1f}ns {numpy_text}")
 
 
-def time_files(paths: list[Path], calls: int, repeat: int) -> None:
+def time_files(paths: list[Path], calls: int, repeat: int, instructions: bool = False) -> None:
     """C -O2, C -O3 native and the CasADi batch per point for model files (whatever terms they
     have: the field is the file's, so no independent numpy twin here)."""
     from clfgmr import load_model
@@ -168,6 +204,10 @@ def time_files(paths: list[Path], calls: int, repeat: int) -> None:
             states = centre + rng.uniform(-1, 1, (1024, model.n_dims)) * half
             o2 = time_c(model, tmp, ["-std=c99", "-O2"], calls, repeat, f"o2_{i}", states)
             o3 = time_c(model, tmp, ["-std=c99", "-O3", "-march=native"], calls, repeat, f"o3_{i}", states)
+            if instructions:
+                count = instructions_c(model, tmp, ["-std=c99", "-O2"], f"ir_{i}", states)
+                print(f"{str(path)[-40:]:40s} instructions per velocity call (-O2, callgrind): "
+                      f"{'valgrind not found' if count is None else f'{count:.0f}'}")
             xb = centre + rng.uniform(-1, 1, (10000, model.n_dims)) * half
             batch = []
             for _ in range(max(3, repeat // 3)):

@@ -86,8 +86,9 @@ def model(request, planted_fit):
 
 
 def test_compiled_functions_equal_the_python_model(model, tmp_path):
-    """All four functions on 10^4 states: relative error <= 1e-12 (the C is the same expression
-    graph, compiled without fast-math, so in practice it agrees to the last bit)."""
+    """All four functions on 10^4 states, near the data and far beyond: the Python model's
+    doubles, bit for bit (the same operations in the same order, compiled without fast-math; the
+    Gaussians the C skips change no sum here, see test_the_c_skips_only_gaussians_below_the_floor)."""
     _, lib = _build(model, tmp_path)
     x = _states(model)
     ref = model.evaluate(x)
@@ -97,11 +98,40 @@ def test_compiled_functions_equal_the_python_model(model, tmp_path):
         for i, xi in enumerate(x):
             code, got[i] = lib.call(name, xi)
             assert code == 0, (name, xi)
-        err = np.abs(got - expected)
-        assert np.all(err <= 1e-12 * np.abs(expected) + 1e-300), f"{name}: max rel err {np.max(err / (np.abs(expected) + 1e-300))}"
+        np.testing.assert_array_equal(got, expected, err_msg=name)
     # the target is a rest point of the closed loop's Lyapunov function
     code, v_target = lib.call("energy", np.zeros(model.n_dims))
     assert code == 0 and v_target[0] == 0.0
+
+
+def test_the_c_skips_only_gaussians_below_the_floor(tmp_path):
+    """A Gaussian whose log-weight is more than 500 below the largest is left out of the C's sums
+    (no exp, no expert): planted with an absurd expert (offset 1e250) so that its floored weight
+    e^-500 shows, the C's v_gmr differs from the model's by that term and no more (the bound of
+    clfgmr._csource.GatedGMR: e_k |c_k| / S); where the Gaussian is within reach, the two agree bit
+    for bit, absurd expert included."""
+    from clfgmr import GuidanceModel, Scaling
+    from clfgmr.gmr import RegressionGMM
+
+    reg = RegressionGMM(priors=np.array([0.5, 0.5]), mu_x=np.array([[0.0, 0.0], [0.5, 0.5]]),
+                        precision_chol=np.array([40.0 * np.eye(2), np.eye(2)]),
+                        gains=np.array([-np.eye(2), -np.eye(2)]), offsets=np.array([[1e250, 0.0], [0.0, 0.0]]),
+                        conditional_cov=np.tile(0.05 * np.eye(2), (2, 1, 1)))
+    model = GuidanceModel(reg.to_joint(), np.eye(2), np.zeros((0, 2, 2)), np.zeros((0, 2)), Scaling.identity(2), 0.1)
+    _, lib = _build(model, tmp_path)
+    far, near = np.array([0.9, 0.8]), np.array([0.2, 0.1])  # Mahalanobis^2 / 2 from Gaussian 0: 1160, 40
+    for x, skipped in ((far, True), (near, False)):
+        want = model.evaluate(x)
+        code, got = lib.call("gmr_velocity", x)
+        assert code == 0
+        if not skipped:
+            np.testing.assert_array_equal(got, want["v_gmr"])
+            continue
+        expert_1 = -x + 0.0
+        np.testing.assert_array_equal(got, expert_1)  # Gaussian 1 alone
+        term = want["v_gmr"] - got  # the floored Gaussian's share in the model: e^-500 (c_0 - x) / (1 + e^-500)
+        assert 0 < term[0] <= np.exp(-499) * 1e250 and abs(term[1]) <= 1e-300
+        np.testing.assert_allclose(term[0], np.exp(-500) * 1e250, rtol=1e-12)
 
 
 def test_no_go_export_evaluates_each_cells_edges_only_with_the_same_bits(tmp_path):
