@@ -59,10 +59,13 @@ def _build(model, tmp_path, prefix="clfgmr_model"):
     return result, Library(lib, prefix, model.n_dims)
 
 
-@pytest.fixture(params=["planted-2d", "random-3d-K12", "fitted-2d", "random-3d-envelope-rate-gain", "random-3d-no-go"])
+@pytest.fixture(params=["planted-2d", "random-3d-K12", "random-2d-K1", "fitted-2d", "random-3d-envelope-rate-gain",
+                        "random-3d-no-go"])
 def model(request, planted_fit):
     if request.param == "planted-2d":
         return planted_model()
+    if request.param == "random-2d-K1":  # one Gaussian: the log-sum-exp's largest is its own
+        return random_model(2, 1, 1, seed=2)
     if request.param == "random-3d-K12":
         return random_model(3, 12, 1, seed=3)
     if request.param.startswith("random-3d-"):  # every optional term of the field, rho0_data and the step too
