@@ -17,7 +17,7 @@ Checks (``x ≠ 0``; physical units, ``s(x) = |f| / |v_gmr + u|`` the envelope f
   bounds the spectral radius, so this is a sufficient condition for a stable step on the
   linearisation, reported with the largest stable steps of Euler (2/‖J‖) and RK4 (2.78/‖J‖);
 * ``c_export`` (with a C export folder): the compiled example program against the model,
-  ``max |f_C − f| ≤ 1e-12 (1 + |f|)``;
+  ``max |f_C − f| ≤ 1e-12 (1 + |f|)`` and ``|V_C − V| ≤ 1e-12 (1 + V)`` (it prints both);
 * with no-go zones (``model.no_go``), ``decrease`` and ``rate`` are checked on the guidance
   before the modulation ``M`` (which keeps out of the zones and may climb V near them), and two
   checks of ``M`` itself: ``no_go_speed``, ``|M f|_plane ≤ |f|_plane (1 + 1e-12)`` (never
@@ -256,7 +256,7 @@ def _facts(model: GuidanceModel) -> dict[str, Any]:
 
 
 def _check_c(model: GuidanceModel, folder: Path, states: FloatArray) -> Check:
-    """Compile the exported example program and compare its velocities with the model's."""
+    """Compile the exported example program and compare its velocities and energies with the model's."""
     manifest_path = folder / "manifest.json"
     try:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
@@ -279,12 +279,13 @@ def _check_c(model: GuidanceModel, folder: Path, states: FloatArray) -> Check:
     if rows.shape != (states.shape[0], model.n_dims + 1):
         return Check("c_export", "the C example program prints one velocity and V per state", False, math.inf, 0.0, None,
                      f"got output of shape {rows.shape} for {states.shape[0]} states")
-    ref = model.velocity(states)
-    dev = np.abs(rows[:, : model.n_dims] - ref) / (1 + np.abs(ref))
+    ref = model.evaluate(states)
+    want = np.column_stack([ref["v"], ref["V"]])  # the program prints both: a corrupted energy shows too
+    dev = np.abs(rows - want) / (1 + np.abs(want))
     k = int(np.unravel_index(np.argmax(dev), dev.shape)[0])
     worst = float(np.max(dev))
-    return Check("c_export", "max |f_C - f| / (1 + |f|) <= 1e-12", bool(worst <= 1e-12), worst, 1e-12, _worst(states, k),
-                 f"{states.shape[0]} states through {folder / 'main.c'}")
+    return Check("c_export", "max |f_C - f| / (1 + |f|) and |V_C - V| / (1 + |V|) <= 1e-12", bool(worst <= 1e-12), worst,
+                 1e-12, _worst(states, k), f"{states.shape[0]} states through {folder / 'main.c'}")
 
 
 def stored_certificate(model: GuidanceModel) -> dict[str, Any] | None:

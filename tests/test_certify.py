@@ -77,6 +77,16 @@ def test_the_c_check_catches_a_changed_coefficient(guided, tmp_path):
     code = main(["check", str(tmp_path / "m.json"), "--c", str(tmp_path / "c"), "--points", "1000"], stdout=out, stderr=err)
     assert code == 4 and "c_export" in err.getvalue()
     assert "worst state" in out.getvalue()
+    # and one of the closed loop's (the velocity's path: the first coefficient of its generated function)
+    src.write_text(text)
+    assert next(c for c in certify(guided, n_points=1000, c_dir=tmp_path / "c").checks if c.name == "c_export").passed
+    body = re.search(r"return (casadi_f\d+)\(arg, res, iw, w, mem\);", text[text.index("int clfgmr_model_cg_loop("):])
+    start = text.index(f"static int {body.group(1)}(")
+    match = re.compile(r"(\d\.\d{6})(\d)").search(text, start)
+    digit = str((int(match.group(2)) + 5) % 10)
+    src.write_text(text[: match.start(2)] + digit + text[match.end(2):])
+    check = next(c for c in certify(guided, n_points=1000, c_dir=tmp_path / "c").checks if c.name == "c_export")
+    assert not check.passed and check.value > 1e-9
 
 
 def test_check_command_json_and_exit_codes(guided, tmp_path):
