@@ -3,7 +3,7 @@ code, the example program and its Makefile (see :mod:`clfgmr.codegen`)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import casadi as ca
@@ -188,7 +188,7 @@ extern "C" {{
 """
 
 
-def _work(prefix: str, functions: Sequence[ca.Function]) -> str:
+def _work(functions: Sequence[ca.Function]) -> str:
     """The declarations of the argument, result and work arrays the largest of ``functions`` needs."""
     def most(attr: str) -> int:
         return max(1, *(int(getattr(fn, attr)()) for fn in functions))
@@ -222,7 +222,7 @@ def _gated_source(prefix: str, gated: GatedGMR) -> str:
  * the model's operations in its order otherwise (see clfgmr._csource.GatedGMR). 0 on success. */
 static int {prefix}_gated(const casadi_real *xs, casadi_real *v, casadi_real *g, casadi_real *u)
 {{
-{_work(prefix, gated.functions)}    casadi_real m[{k_total}], q[{k_total}], local[{nx}], vg[{nx}];
+{_work(gated.functions)}    casadi_real m[{k_total}], q[{k_total}], local[{nx}], vg[{nx}];
     /* the sums start at -0.0, which every first term t leaves as t (-0 + t = t, +0 and -0 included):
      * the model's first term itself, to the sign of a zero */
     casadi_real e, s = -0.0,{"".join(f" n{j} = -0.0," for j in range(nx))}{" prod = 1.0," if gated.coverage else ""} psi = 0.0;
@@ -243,9 +243,11 @@ static int {prefix}_gated(const casadi_real *xs, casadi_real *v, casadi_real *g,
 """
 
 
-def source(prefix: str, functions: Sequence[ca.Function], gated: GatedGMR | None = None) -> str:
+def source(prefix: str, functions: Mapping[str, ca.Function], gated: GatedGMR | None = None) -> str:
+    """``PREFIX.c``: the four C functions around ``functions`` (generated, by output name: all four,
+    or with ``gated`` only ``V``, the others through :class:`GatedGMR`)."""
     bodies = [] if gated is None else [_gated_source(prefix, gated)]
-    for (suffix, name, size, _doc), fn in zip(FUNCTIONS, functions):
+    for suffix, name, size, _doc in FUNCTIONS:
         if gated is not None and name != "V":
             pick = {"v": "vv", "v_gmr": "vg", "u": "vu"}[name]
             bodies.append(f"""int {prefix}_{suffix}(const double *x, double *v)
@@ -261,6 +263,7 @@ def source(prefix: str, functions: Sequence[ca.Function], gated: GatedGMR | None
 }}
 """)
             continue
+        fn = functions[name]
         out = "v" if size == "nx" else "V"
         n_out = f"{prefix}_NX" if size == "nx" else "1"
         sz_iw = max(1, int(fn.sz_iw()))

@@ -87,14 +87,15 @@ class ExportResult:
     manifest: Path
 
 
-def _functions(model: GuidanceModel, prefix: str) -> list[ca.Function]:
+def _functions(model: GuidanceModel, prefix: str, names: Sequence[str]) -> dict[str, ca.Function]:
+    """The generated functions of the outputs ``names`` (of :data:`FUNCTIONS`), each the whole expression."""
     x = ca.SX.sym("x", model.n_dims)
     e = model.expressions(x)
-    out = [ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name], dict(FUNCTION_OPTIONS))
-           for suffix, name, _, _ in FUNCTIONS]
+    out = {name: ca.Function(f"{prefix}_cg_{suffix}", [x], [e[name]], ["x"], [name], dict(FUNCTION_OPTIONS))
+           for suffix, name, _, _ in FUNCTIONS if name in names}
     modulation = model.loop_settings().modulation
-    if modulation is not None:  # the zones' modulation only near them, each cell's edges only (the same values)
-        out[[name for _, name, _, _ in FUNCTIONS].index("v")] = _zoned_velocity(model, prefix, modulation)
+    if modulation is not None and "v" in out:  # the zones' modulation only near them, each cell's edges only (the same values)
+        out["v"] = _zoned_velocity(model, prefix, modulation)
     return out
 
 
@@ -222,13 +223,13 @@ def export_c(
         raise OutputExistsError(f"{out}: would overwrite {', '.join(existing)}", [str(out / n) for n in existing])
 
     digest = model_hash(model)
-    functions = _functions(model, prefix)
-    gated = _gated(model, prefix)
+    gated = _gated(model, prefix)  # the energy alone is then left whole
+    functions = _functions(model, prefix, [name for _, name, _, _ in FUNCTIONS if gated is None or name == "V"])
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out, prefix=".export-") as tmp_name:
         tmp = Path(tmp_name)
         gen = ca.CodeGenerator(f"{prefix}_casadi.c", {"with_header": False})
-        for fn in (functions if gated is None else [functions[-1], *gated.functions]):
+        for fn in [*functions.values(), *(gated.functions if gated is not None else [])]:
             gen.add(fn)
         gen.generate(str(tmp) + os.sep)
         (tmp / f"{prefix}.h").write_text(header(model, prefix, digest, __version__), encoding="utf-8")
