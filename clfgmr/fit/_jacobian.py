@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -201,6 +202,7 @@ class NormalEquations:
 #: (rows x P^2; the 2-D case's subsampled stage, 582 x 68, is below it: a thread costs more there).
 GRAM_SPLIT_FLOPS = 4_000_000
 _POOL: list[ThreadPoolExecutor] = []  # the second thread, started on first use
+_POOL_LOCK = threading.Lock()
 if hasattr(os, "register_at_fork"):  # a forked child has the list but not the thread: start its own
     os.register_at_fork(after_in_child=_POOL.clear)
 
@@ -213,8 +215,8 @@ def gram(a: FloatArray) -> FloatArray:
     :data:`GRAM_SPLIT_FLOPS` on, the rows go in two fixed blocks ``A = [A_1; A_2]``, ``A_1^T A_1``
     on a second thread (numpy releases the GIL; BLAS itself stays on one thread) and the two summed
     in that order: the split depends on the shape only, so the doubles are the same on any
-    machine and any number of cores. 3-D case, 5187 x 279: 31 ms (transposed copy and general
-    product) -> 7 ms.
+    machine and any number of cores. 3-D case, 5187 x 279: 37.8 ms (transposed copy and general
+    product) -> 9.7 ms (docs/benchmarks.md, "The Gauss-Newton matrix by the symmetric product").
     """
     rows, p = a.shape
     if rows < 2 or rows * p * p < GRAM_SPLIT_FLOPS:
@@ -223,8 +225,9 @@ def gram(a: FloatArray) -> FloatArray:
     top, bottom = a[:half], a[half:]
     if threads() < 2:
         return np.asarray(np.dot(top.T, top) + np.dot(bottom.T, bottom))
-    if not _POOL:
-        _POOL.append(ThreadPoolExecutor(1, thread_name_prefix="clfgmr-gram"))
+    with _POOL_LOCK:  # fits in two threads of one process share the one worker
+        if not _POOL:
+            _POOL.append(ThreadPoolExecutor(1, thread_name_prefix="clfgmr-gram"))
     first = _POOL[0].submit(np.dot, top.T, top)
     second = np.dot(bottom.T, bottom)
     return np.asarray(first.result() + second)
