@@ -2,6 +2,7 @@
 
 * :func:`swept_error_area` -- SEA (Khansari-Zadeh & Billard 2014; the paper's Table 2),
 * :func:`velocity_rms` -- Vrms at the demonstration samples (no rollout),
+* :func:`correction_ratio` -- how much the guidance changes the GMR's velocity at the samples,
 * :func:`dtw_distance` -- dynamic time warping between reproduction and demo,
 * :func:`reproduce` / :func:`evaluate_demos` -- per-demo figures, final distances,
 * :func:`convergence_from_random_starts` -- fraction of random starts that reach the target.
@@ -28,6 +29,7 @@ __all__ = [
     "swept_error_area",
     "quadrilateral_areas",
     "velocity_rms",
+    "correction_ratio",
     "dtw_distance",
     "distance_to_target",
     "reproduce",
@@ -107,6 +109,23 @@ def velocity_rms(model: GuidanceModel, demos: Demonstrations, *, field: str = "c
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
+def correction_ratio(model: GuidanceModel, demos: Demonstrations) -> float:
+    """``sqrt(sum_t |f_p(x_t) - v_gmr_p(x_t)|^2 / sum_t |v_p(t)|^2)`` over every sample: the RMS of
+    what the guidance adds to the GMR's velocity (Sontag's correction, and the speed envelope,
+    pull, margin and no-go terms where the model has them) over the RMS demonstrated speed, on
+    the components :func:`distance_to_target` measures (the distance of a polar state, the
+    east/north plane, every component of a state with neither). 0 where the GMR alone already decreases V fast enough on the data; the share
+    of the demonstrations' velocity the guarantee overrides, which a reproduction then departs
+    from. inf when the demonstrations do not move on those components."""
+    x, v = demos.stacked()
+    comps = _distance_components(model)
+    change = (model.velocity(x) - model.gmr_velocity(x))[:, comps]
+    speed2 = float(np.sum(v[:, comps] ** 2))
+    if not speed2 > 0:
+        return math.inf
+    return float(np.sqrt(float(np.sum(change**2)) / speed2))
+
+
 def dtw_distance(a: ArrayLike, b: ArrayLike) -> float:
     """Dynamic time warping distance (sum of Euclidean point distances along the best alignment).
 
@@ -166,6 +185,7 @@ class DemoScore:
     dtw_per_point: float
     final_distance: float  # after the demo's duration
     final_distance_5x: float  # after 5x the demo's duration
+    correction: float = math.nan  # correction_ratio on this demo's samples (closed loop; NaN for field="gmr")
 
 
 def _position_part(model: GuidanceModel) -> list[int] | None:
@@ -189,7 +209,8 @@ def distance_to_target(model: GuidanceModel, x: ArrayLike) -> FloatArray:
 
 def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop",
                    progress: Callable[[int, int], None] | None = None, method: str = "rk4") -> list[DemoScore]:
-    """SEA, Vrms, DTW and final distances for every demo (see the module docstring).
+    """SEA, Vrms, DTW, final distances and the guidance's correction for every demo (see the
+    module docstring).
 
     ``field="gmr"`` scores the GMR field alone (a reproduction that diverges gives inf/NaN
     figures). DTW is measured on the components :func:`distance_to_target` uses (the plane, the
@@ -215,6 +236,7 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
             dtw_per_point=d / n,
             final_distance=float(distance_to_target(model, rep[-1])),
             final_distance_5x=float(distance_to_target(model, long[i][-1])),
+            correction=correction_ratio(model, one) if field == "closed-loop" else math.nan,
         ))
         if progress is not None:
             progress(i + 1, demos.n_demos)

@@ -90,6 +90,8 @@ def score(model, evaluation, field, method="rk4"):
         "dtw_per_point": mean([s.dtw_per_point for s in finite]),
         "diverged": len(scores) - len(finite),
         "convergence": conv.fraction,
+        # what the guarantee changes in the GMR's velocity at the samples (metrics.correction_ratio)
+        "correction": mean([s.correction for s in scores]) if field == "closed-loop" else math.nan,
     }
 
 
@@ -229,6 +231,7 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False):
         results.append(row)
         changes.append(moved)
         print(f"{name:8s} " + "  ".join(f"{lab} SEA {r['sea']:7.1f} conv {100 * r['convergence']:5.1f} %"
+                                        + (f" corr {100 * r['correction']:4.1f} %" if math.isfinite(r["correction"]) else "")
                                         for lab, r in row.items() if lab != "shape"), flush=True)
         if perturb:
             print(f"{'':8s} " + "  ".join(f"{lab} refits SEA " + " / ".join(f"{r['sea']:.0f}" for r in refits)

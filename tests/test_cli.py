@@ -90,10 +90,11 @@ def test_evaluate_json_and_text(small_model, small_log):
     for d in rep["demos"]:
         assert d["sea_m2"] > 0 and d["sea_km2"] == pytest.approx(d["sea_m2"] / 1e6, rel=1e-5)
         assert d["vrms_mps"] > 0 and d["dtw_m"] > 0 and d["final_distance_m"] >= 0
+        assert 0 <= d["correction_percent"] < 100
     c = rep["convergence"]
     assert 0 <= c["fraction"] <= 1 and c["n_starts"] == 100 and c["tolerance_m"] > 0 and c["wall_time_s"] > 0
     code, out, err = run_cli("evaluate", path, small_log, "--starts", "50")
-    assert code == 0 and "SEA" in out and "random starts" in out
+    assert code == 0 and "SEA" in out and "random starts" in out and "corr. [%]" in out
 
 
 def test_plot_and_export_c(small_model, small_log, tmp_path):

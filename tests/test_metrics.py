@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from clfgmr.metrics import (
     convergence_from_random_starts,
+    correction_ratio,
     dtw_distance,
     evaluate_demos,
     quadrilateral_areas,
@@ -75,6 +78,53 @@ def test_vrms_is_zero_on_exact_demonstrations_and_evaluate_demos():
         # the demos are rollouts of the model itself: reproduction = demo
         assert s.sea < 1e-9 and s.dtw < 1e-6 and s.vrms < 1e-12
         assert s.final_distance_5x <= s.final_distance
+
+
+def _line_to_target(d: int = 2):
+    """Three demos moving straight to the target, v = -x (x = x0 e^-t)."""
+    from clfgmr import Demonstrations
+
+    t = np.linspace(0.0, 3.0, 61)
+    starts = [np.r_[1.0, 0.5, 0.2][:d], np.r_[-0.8, 0.3, -0.4][:d], np.r_[0.2, -1.1, 0.6][:d]]
+    pos = [np.exp(-t)[:, None] * s for s in starts]
+    return Demonstrations.from_arrays(pos, times=[t] * 3, velocities=[-p for p in pos])
+
+
+@pytest.mark.parametrize("rho0", [0.05, 0.1, 0.3])
+def test_correction_ratio_closed_forms(rho0):
+    """V = |x|^2, b = 2x. A GMR v = -x descends V faster than Sontag asks (a + rho = |x|^2
+    (-2 + rho0 sqrt 20) < 0): no correction, ratio 0 exactly. A GMR v = +x climbs it: Sontag's
+    u = -(a + rho) b / |b|^2 = -(1 + rho0 sqrt 5) x, so against demos v = -x the ratio is
+    1 + rho0 sqrt 5 on every sample, and evaluate_demos reports it per demo."""
+    demos = _line_to_target()
+    toward = toy.linear_spiral_model(-np.eye(2), rho0=rho0)
+    assert correction_ratio(toward, demos) == 0.0
+    away = toy.linear_spiral_model(np.eye(2), rho0=rho0)
+    assert correction_ratio(away, demos) == pytest.approx(1 + rho0 * np.sqrt(5), rel=1e-12)
+    scores = evaluate_demos(away, demos)
+    assert [s.correction for s in scores] == pytest.approx([1 + rho0 * np.sqrt(5)] * 3, rel=1e-12)
+    assert all(np.isnan(s.correction) for s in evaluate_demos(away, demos, field="gmr"))
+
+
+def test_correction_ratio_uses_the_distance_components_only():
+    """A 3-D model without a state description is measured on its first two components (the
+    plane distance_to_target uses): the third component's correction does not enter, and demos
+    that do not move there give inf."""
+    from clfgmr import Demonstrations
+
+    demos = _line_to_target(3)
+    # V = x^T P x with P = diag(e, e, 1): Sontag's u is along b = 2 P x, almost all on the third component
+    model = dataclasses.replace(toy.linear_spiral_model(np.diag([-0.1, -0.1, 3.0])), p0=np.diag([1e-3, 1e-3, 1.0]))
+    x, _ = demos.stacked()
+    change = model.velocity(x) - model.gmr_velocity(x)
+    expected = np.sqrt(np.sum(change[:, :2] ** 2) / np.sum(x[:, :2] ** 2))  # v = -x: |v| = |x|
+    every = np.sqrt(np.sum(change**2) / np.sum(x**2))
+    assert 0 < expected < 0.01 * every  # the two measures differ by orders of magnitude here
+    assert correction_ratio(model, demos) == pytest.approx(expected, rel=1e-12)
+    z = np.linspace(1.0, 0.0, 6)
+    vertical = Demonstrations.from_arrays([np.column_stack([0 * z, 0 * z, z])], times=[np.arange(6.0)],
+                                          velocities=[np.tile([0.0, 0.0, -0.2], (6, 1))])
+    assert correction_ratio(model, vertical) == np.inf
 
 
 def test_random_start_convergence_of_a_known_stable_model():
