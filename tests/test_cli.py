@@ -166,6 +166,8 @@ def test_demo_command(tmp_path):
     assert (folder / "model.json").exists() and (folder / "overview.png").stat().st_size > 50_000
     summary = strict_json((folder / "summary.json").read_text())
     assert summary["evaluation"]["convergence"]["n_starts"] == 300
+    corr = [d["correction_percent"] for d in summary["evaluation"]["demos"]]
+    assert all(0 < c < 100 for c in corr) and f"by {min(corr):.1f}-{max(corr):.1f} %" in out
     assert "SIMULATED" in out
     code, out, err = run_cli("demo", "-o", folder)
     assert code == 2 and "--force" in err
