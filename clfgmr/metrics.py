@@ -111,12 +111,13 @@ def velocity_rms(model: GuidanceModel, demos: Demonstrations, *, field: str = "c
 
 def correction_ratio(model: GuidanceModel, demos: Demonstrations) -> float:
     """``sqrt(sum_t |f_p(x_t) - v_gmr_p(x_t)|^2 / sum_t |v_p(t)|^2)`` over every sample: the RMS of
-    what the guidance adds to the GMR's velocity (Sontag's correction, and the speed envelope,
+    what the guidance changes in the GMR's velocity (Sontag's correction, and the speed envelope,
     pull, margin and no-go terms where the model has them) over the RMS demonstrated speed, on
-    the components :func:`distance_to_target` measures (the distance of a polar state, the
-    east/north plane, every component of a state with neither). 0 where the GMR alone already decreases V fast enough on the data; the share
-    of the demonstrations' velocity the guarantee overrides, which a reproduction then departs
-    from. inf when the demonstrations do not move on those components."""
+    the components :func:`distance_to_target` measures (the east/north plane, the distance of a
+    polar state, every component of a state with neither). For a model with Sontag's term alone
+    it is 0 where the GMR already decreases V fast enough (``a + rho <= 0``, so ``u = 0``);
+    elsewhere it is the share of the demonstrated velocity the guarantee overrides, which a
+    reproduction then departs from. inf when the demonstrations do not move on those components."""
     x, v = demos.stacked()
     comps = _distance_components(model)
     change = (model.velocity(x) - model.gmr_velocity(x))[:, comps]

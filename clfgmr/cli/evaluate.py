@@ -146,8 +146,8 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
     for d in demos:
         out.write("  " + f"{d['label']:<10s}" + "".join(" " + _cell(d.get(k), f, w) for k, (_, f, w) in cols) + "\n")
     if any("correction_percent" in d for d in demos):
-        out.write("  corr.: what the guarantee and the guidance terms change in the GMR's velocity at the demo's "
-                  "samples (RMS, % of the demo's RMS speed; metrics.correction_ratio)\n")
+        out.write("  corr.: the RMS change the guarantee and the guidance terms make to the GMR's velocity at the "
+                  "demo's samples, % of the demo's RMS speed (position part; metrics.correction_ratio)\n")
     c = report["convergence"]
     if c:
         tol = next(v for k, v in c.items() if k.startswith("tolerance_"))
