@@ -12,7 +12,9 @@ Cases
 The criterion is the time at which J (on all the data, internal units) first comes within 1 % of
 the best J known for the case; that best J comes from a long reference run (``--reference``:
 the same pipeline with the stall rule off and a large iteration limit, run once and printed), or
-from ``--best`` when known. Every run also reports its own final J.
+from ``--best`` when known. Every run also reports its own final J, and a run of ``fit()``'s
+defaults' objective (no ``--paper``, ``--set`` or balanced weights) of a case in ``BEST_KNOWN``
+how far its J is from the lowest one known for it and when it came within 1 %.
 
 Side by side with another checkout (``--baseline``): each run is a fresh process of one checkout
 (its own ``clfgmr``, ``problems/`` and ``scripts/``), the two alternating, ``--repeat`` rounds;
@@ -51,6 +53,10 @@ from bench_lasa import _value as option_value  # scripts/ is the script's own di
 from clfgmr import FitOptions, FitWarning, fit
 from clfgmr.fit import PAPER
 from problems.lasa import load_shape, load_shape_with_heading
+
+#: The lowest J known for ``fit()``'s defaults' problem (any seed, solver or iteration limit: the
+#: same J), and where it comes from: the speed issue's "within 1 % of the best J known".
+BEST_KNOWN = {"2d": (0.009339, "--reference --max-iter 3000, seed 0 of seeds 0-4, 2026-12-21, docs/benchmarks.md")}
 
 CASES = {
     "2d": dict(loader=lambda: load_shape("Angle", [0, 1, 2]), n_gaussians=5, n_asym=1),
@@ -226,6 +232,14 @@ def main() -> None:
     print(f"MEDIAN wall {statistics.median(walls):.2f}s  iterations {statistics.median(r['iterations'] for r in runs)}  "
           f"final J {statistics.median(r['J'] for r in runs):.6f}  best J used {best:.6f}  "
           f"time-to-1% {statistics.median([t for t in t1s if t is not None]) if any(t is not None for t in t1s) else 'never'}")
+    same_problem = not (args.paper or args.set or args.axis_weights != "uniform")  # the objective of fit()'s defaults
+    if args.case in BEST_KNOWN and same_problem and args.best is None:
+        known, source = BEST_KNOWN[args.case]
+        t_known = [time_to(r["trace"], "joint", 1.01 * known) for r in runs]
+        reached = [t for t in t_known if t is not None]
+        print(f"best J known for fit()'s defaults: {known:.6f} ({source}); median final J "
+              f"{100 * (statistics.median(r['J'] for r in runs) / known - 1):+.1f} % from it; within 1 % of it: "
+              + (f"{len(reached)} of {len(runs)} runs, median {statistics.median(reached):.2f}s" if reached else "never"))
     if args.reference:
         tr = runs[0]["trace"]
         marks = []
