@@ -168,6 +168,9 @@ def test_demo_command(tmp_path):
     assert summary["evaluation"]["convergence"]["n_starts"] == 300
     corr = [d["correction_percent"] for d in summary["evaluation"]["demos"]]
     assert all(0 < c < 100 for c in corr) and f"by {min(corr):.1f}-{max(corr):.1f} %" in out
+    model = load_model(folder / "model.json")  # the terms named are the model's own
+    for name, term in (("the speed envelope", model.envelope), ("the pull", model.pull), ("the current margin", model.margin)):
+        assert (name in out) == (term is not None)
     assert "SIMULATED" in out
     code, out, err = run_cli("demo", "-o", folder)
     assert code == 2 and "--force" in err

@@ -66,8 +66,12 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         out.write(f"random starts: {100 * conv['fraction']:.0f} % of {conv['n_starts']} reach the target "
                   f"(within {conv['tolerance_m']:.1f} m; checked in {conv['wall_time_s']:.1f} s)\n")
         corr = [d["correction_percent"] for d in summary["evaluation"]["demos"]]
+        terms = ["the guarantee"] + [name for name, term in (("the speed envelope", model.envelope), ("the pull", model.pull),
+                                                             ("the current margin", model.margin), ("the no-go zones", model.no_go))
+                                     if term is not None]
+        listed = ", ".join(terms[:-1]) + " and " + terms[-1] if len(terms) > 1 else terms[0]
         out.write(f"the law changes the GMR's velocity at the pilot's samples by {min(corr):.1f}-{max(corr):.1f} % of "
-                  "the pilot's speed (RMS per run: the guarantee, the envelope, the pull and the current margin)\n")
+                  f"the pilot's speed (RMS per run: {listed})\n")
         rs = summary["evaluation"]["no_go"]["random_starts"]
         out.write(f"harbour ({example_path('harbour').name}): {100 * rs['fraction_entering']:.0f} % of {rs['n_starts']} random "
                   f"starts on the water enter the land or its {zones.clearance:g} m clearance (this model does not know "
