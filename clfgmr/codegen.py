@@ -48,15 +48,16 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from . import _jit
-from ._csource import ERROR_CODES, FUNCTIONS, GatedGMR, header, main_c, makefile, source, state_layout
+from ._csource import ERROR_CODES, FUNCTIONS, GatedGMR, GateTables, header, main_c, makefile, source, state_layout
 from ._files import jsonable
 from ._sym import FUNCTION_OPTIONS
 from ._version import __version__
 from .errors import ExportError, OutputExistsError
 from .field import FieldParameters, closed_loop
-from .gmr import coverage_exponents, expert_velocity, shifted_exponents
+from .gmr import coverage_exponents, expert_velocity, log_weight_constant, shifted_exponents
 from .model import GuidanceModel
 from .modelfile import model_hash
 from .modulation import Modulation
@@ -123,10 +124,17 @@ def _gated(model: GuidanceModel, prefix: str) -> GatedGMR | None:
     x = ca.SX.sym("x", d)
     xi = x * ca.DM(1 / model.scaling.position_scale)  # as GuidanceModel.expressions
     params = model.field_parameters()
-    exponents = shifted_exponents(xi, params.priors, params.mu_x, params.precision_chol)
     with_coverage = model.rho0_data is not None
-    gate_out = [exponents] + ([coverage_exponents(xi, params.mu_x, params.precision_chol)] if with_coverage else [])
-    gate = ca.Function(f"{prefix}_cg_gate", [x], gate_out, opts)
+    tables = GateTables(
+        tuple(float(v) for v in 1 / model.scaling.position_scale),
+        tuple(tuple(float(v) for v in np.asarray(mu).ravel()) for mu in params.mu_x),
+        tuple(tuple(tuple(float(v) for v in row) for row in np.asarray(w)) for w in params.precision_chol),
+        tuple(float(log_weight_constant(params.priors[k], w)) for k, w in enumerate(params.precision_chol)))
+    gate: GateTables | ca.Function = tables
+    if any(v == 0.0 for mu in tables.centres for v in mu):  # the model's expression folds these: CasADi's own gate
+        exponents = shifted_exponents(xi, params.priors, params.mu_x, params.precision_chol)
+        gate_out = [exponents] + ([coverage_exponents(xi, params.mu_x, params.precision_chol)] if with_coverage else [])
+        gate = ca.Function(f"{prefix}_cg_gate", [x], gate_out, opts)
     experts = tuple(ca.Function(f"{prefix}_cg_expert{k}", [x], [expert_velocity(xi, a, c)], opts)
                     for k, (a, c) in enumerate(zip(params.gains, params.offsets)))
     vg, cov = ca.SX.sym("v_gmr", d), ca.SX.sym("coverage")

@@ -43,7 +43,7 @@ from ._typing import FloatArray
 EXP_FLOOR = -500.0
 
 __all__ = ["GMMParameters", "RegressionGMM", "fit_gmm", "gmr_field", "log_weights", "responsibilities", "coverage",
-           "coverage_exponents", "shifted_exponents", "expert_velocity", "piece_weights"]
+           "coverage_exponents", "shifted_exponents", "log_weight_constant", "expert_velocity", "piece_weights"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -206,14 +206,19 @@ def log_weights(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym])
     mu_x : K entries of (d, 1)
     precision_chol : K entries of (d, d) lower-triangular W_k
     """
-    d = x.shape[0]
     n = x.shape[1]
     rows = []
     for k, (mu, w) in enumerate(zip(mu_x, precision_chol)):
         z = ca.mtimes(w, x - ca.repmat(mu, 1, n))
-        const = ca.log(priors[k]) + ca.sum1(ca.log(ca.diag(w))) - 0.5 * d * _LOG_2PI
-        rows.append(const - 0.5 * ca.sum1(z * z))
+        rows.append(log_weight_constant(priors[k], w) - 0.5 * ca.sum1(z * z))
     return ca.vertcat(*rows)
+
+
+def log_weight_constant(prior: Sym, w: Sym) -> Sym:
+    """``log pi_k + sum_i log W_k,ii - d/2 log(2 pi)``, the part of :func:`log_weights` that does
+    not depend on ``x`` (with numbers: a ``DM``, the very value the expression folds to; the
+    exported C's tables take it from here, :class:`clfgmr._csource.GateTables`)."""
+    return ca.log(prior) + ca.sum1(ca.log(ca.diag(w))) - 0.5 * w.shape[0] * _LOG_2PI
 
 
 def _shifted_exp(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:

@@ -137,6 +137,71 @@ def test_the_c_skips_only_gaussians_below_the_floor(tmp_path):
         np.testing.assert_allclose(term[0], np.exp(-500) * 1e250, rtol=1e-12)
 
 
+GATE_HARNESS = r"""
+#include <stdio.h>
+#include "PREFIX.c"
+int main(void)
+{
+    double x[PREFIX_NX], m[64], q[64];
+    int i;
+    while (1) {
+        for (i = 0; i < PREFIX_NX; ++i) if (scanf("%lf", &x[i]) != 1) return 0;
+        PREFIX_gate(x, m, q);
+        for (i = 0; i < K; ++i) printf("%.17g %.17g ", m[i], q[i]);
+        printf("\n");
+    }
+}
+"""
+
+
+@pytest.mark.parametrize("n_dims, n_gaussians", [(3, 3), (2, 5), (1, 4)])
+def test_the_c_gate_loops_give_the_models_exponents_bit_for_bit(tmp_path, n_dims, n_gaussians):
+    """The C's gate (clfgmr._csource.gate_source: loops over tables padded to a multiple of 4
+    Gaussians) against the model's own expressions, clfgmr.gmr.shifted_exponents and
+    coverage_exponents, on states near and far (exponents at the floor), with the parameters
+    where CasADi's expression leaves operations out (factors W_k with entries 0, 1 and -1). A
+    mean component of exactly 0, where the model's expression folds two constants, makes the
+    export use CasADi's own gate instead, with the same bits through gmr_velocity."""
+    from clfgmr.gmr import coverage_exponents, shifted_exponents
+
+    base = random_model(n_dims, n_gaussians, 1, seed=7)
+    reg = base.gmm.to_regression()
+    chol, mu = reg.precision_chol.copy(), reg.mu_x.copy()
+    chol[0] = np.eye(n_dims)  # all ones on the diagonal, zeros below
+    if n_dims > 1:
+        chol[1][1, 0] = -1.0
+        chol[-1][-1, 0] = 0.0
+    reg = dataclasses.replace(reg, precision_chol=chol)
+    model = dataclasses.replace(base, gmm=reg.to_joint(), rho0_data=0.05)  # with the coverage's exponents
+    export_c(model, tmp_path / "export", prefix="g")
+    assert "g_cg_gate" not in (tmp_path / "export" / "g_casadi.c").read_text()
+    (tmp_path / "export" / "harness.c").write_text(GATE_HARNESS.replace("PREFIX", "g").replace(" K;", f" {n_gaussians};"))
+    exe = compile_c([tmp_path / "export" / "harness.c"], tmp_path / "harness")
+    x = _states(model, n=4000, seed=3)
+    run = subprocess.run([str(exe)], input="\n".join(" ".join(repr(float(v)) for v in row) for row in x) + "\n",
+                         capture_output=True, text=True, check=True)
+    got = np.array([[float(v) for v in line.split()] for line in run.stdout.splitlines()]).reshape(len(x), n_gaussians, 2)
+    params = model.field_parameters()
+    xs = ca.SX.sym("x", n_dims)
+    xi = xs * ca.DM(1 / model.scaling.position_scale)
+    gate = ca.Function("gate", [xs], [shifted_exponents(xi, params.priors, params.mu_x, params.precision_chol),
+                                      coverage_exponents(xi, params.mu_x, params.precision_chol)])
+    m_ref, q_ref = (np.array(out).T for out in gate.map(len(x))(x.T))
+    np.testing.assert_array_equal(got[:, :, 0], m_ref)
+    np.testing.assert_array_equal(got[:, :, 1], q_ref)
+    # states with Gaussians at the floor and states with none there, both plenty
+    assert np.mean(np.any(m_ref == -500.0, axis=1)) > 0.2 and np.mean(np.all(m_ref > -500.0, axis=1)) > 0.2
+
+    mu[0] = 0.0
+    mu[-1][0] = 0.0
+    zero_mean = dataclasses.replace(model, gmm=dataclasses.replace(reg, mu_x=mu).to_joint())
+    _, lib = _build(zero_mean, tmp_path / "zero-mean", prefix="z")
+    assert "z_cg_gate" in (tmp_path / "zero-mean" / "export" / "z_casadi.c").read_text()
+    want = zero_mean.evaluate(x)["v_gmr"].reshape(len(x), -1)
+    got_v = np.array([lib.call("gmr_velocity", xi)[1] for xi in x])
+    np.testing.assert_array_equal(got_v, want)
+
+
 def test_no_go_export_evaluates_each_cells_edges_only_with_the_same_bits(tmp_path):
     """The C switches over the cells of the zones' edge grid (the bare model far from every
     edge, a cell's edges only near them): on states off the grid, in far cells and in several
