@@ -211,6 +211,7 @@ class Pull:
     radius: float
     position_scale: tuple[float, float]
     velocity_scale: tuple[float, float]
+    saturation: str = "tanh"
 
     def term(self, x: Sym) -> Sym:
         """The pull at internal states ``x`` (d, n): (d, n)."""
@@ -226,7 +227,7 @@ class Pull:
         cn: Sym = 0
         for r, (p, nrm, cap) in enumerate(zip(self.points, self.normals, self.caps)):
             cross = nrm[0] * (p[0] - xe) + nrm[1] * (p[1] - xn)
-            mag = e[r, :] * cap * ca.tanh(cross / (cap * self.time))
+            mag = e[r, :] * cap * saturate(cross / (cap * self.time), self.saturation)
             ce, cn = ce + mag * nrm[0], cn + mag * nrm[1]
         r2 = xe**2 + xn**2
         fade = r2 / (r2 + self.radius**2) * (1 - reach) / ca.sum1(e)
@@ -234,6 +235,21 @@ class Pull:
         rows[i] = fade * ce / self.velocity_scale[0]
         rows[j] = fade * cn / self.velocity_scale[1]
         return ca.vertcat(*rows)
+
+
+#: The pull's saturating functions ``s`` (odd, ``s'(0) = 1``, ``|s| < 1``): ``tanh`` (model files
+#: before version 6), ``y / sqrt(1 + y^2)`` ("algebraic": a square root and a division where glibc's
+#: ``tanh`` costs ~115 machine instructions).
+SATURATIONS = ("tanh", "algebraic")
+
+
+def saturate(y: Sym, kind: str) -> Sym:
+    """``tanh(y)`` or ``y / sqrt(1 + y^2)`` (:data:`SATURATIONS`)."""
+    if kind == "tanh":
+        return ca.tanh(y)
+    if kind == "algebraic":
+        return y / ca.sqrt(1 + y * y)
+    raise ValueError(f"saturation must be one of {', '.join(SATURATIONS)}, got {kind!r}")
 
 
 @dataclass(frozen=True)

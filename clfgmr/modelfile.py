@@ -9,8 +9,10 @@ gain on the data), beside ``"rho0"``; version 3 adds ``"corridor_pull"`` (``{"co
 a file with ``"rho0_data"`` and without it is of the earlier rule, ``"coverage"``, and loads with
 it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); version 5 adds
 ``"no_go"`` (:meth:`clfgmr.terms.NoGoModulation.to_dict`: the zones' boundary segments in metres
-of the local frame, the clearance and the barrier's lengths, the zones' file and sha256); a key
-this reader does not know is refused)::
+of the local frame, the clearance and the barrier's lengths, the zones' file and sha256); version 6
+adds ``"saturation": "algebraic"`` to ``"corridor_pull"`` (:class:`clfgmr.terms.CorridorPull`: a
+pull without it is the ``tanh`` of the earlier versions); a key this reader does not know is
+refused)::
 
     {
       "format": "clfgmr-model",
@@ -94,8 +96,8 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: the term) are version 3; models with a decay rate, an envelope, a margin, the rest or
 #: ``rho0_data`` (coverage rule) but no pull are version 2, models with none of them version 1,
 #: which every clfgmr reads.
-SCHEMA_VERSION = 5
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+SCHEMA_VERSION = 6
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 _V3_KEYS = ("corridor_pull",)
 _V4_KEYS = ("rho0_data_rule", "control_step")
@@ -209,7 +211,16 @@ def model_document(model: GuidanceModel, *, key: bytes | None = None) -> dict[st
     return doc
 
 
+def _saturated(content: dict[str, Any]) -> bool:
+    """Whether the content's corridor pull names a saturation (version 6: a reader of versions
+    3-5 would evaluate its ``tanh`` instead)."""
+    pull = content.get("corridor_pull")
+    return isinstance(pull, dict) and "saturation" in pull
+
+
 def _version_of(content: dict[str, Any]) -> int:
+    if _saturated(content):
+        return 6
     if any(k in content for k in _V5_KEYS):
         return 5
     if any(k in content for k in _V4_KEYS):
@@ -348,6 +359,8 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
              4: _V5_KEYS}.get(version, ())
     if any(k in content for k in later):
         raise ModelFileError(f"{where}: a version {version} file cannot hold {', '.join(later)}")
+    if version < 6 and _saturated(content):
+        raise ModelFileError(f"{where}: a version {version} file cannot hold corridor_pull.saturation")
     decay, rho0_data = content.get("decay_rate"), content.get("rho0_data")
     for key, number in (("decay_rate", decay), ("rho0_data", rho0_data)):
         if number is not None and (not isinstance(number, (int, float)) or isinstance(number, bool)):

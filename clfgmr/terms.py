@@ -16,9 +16,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ._checks import Interval, index_groups, indices, is_integer, validate
+from ._checks import Interval, Options, index_groups, indices, is_integer, validate
 from .demos import Scaling
-from .field import LoopSettings, Margin, Pull, StepGuard, envelope_for
+from .field import SATURATIONS, LoopSettings, Margin, Pull, StepGuard, envelope_for
 from .modulation import Modulation
 
 __all__ = ["SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "NoGoModulation", "loop_settings"]
@@ -121,7 +121,7 @@ class CorridorPull:
     demonstration, the unit normal ``normals[j]`` of its course there and the demonstrated speed
     ``caps[j]``; the pull is (:class:`clfgmr.field.Pull`)::
 
-        c(x) = sigma(x) chi(x) sum_j w_j(x) cap_j tanh(n_j . (p_j - x) / (cap_j time)) n_j,
+        c(x) = sigma(x) chi(x) sum_j w_j(x) cap_j s(n_j . (p_j - x) / (cap_j time)) n_j,
         g_j(x) = exp(-|x - p_j|^2 / (2 length^2)),   w_j = g_j / sum_i g_i,
         chi(x) = 1 - prod_j (1 - g_j(x)),   sigma(x) = |x|^2 / (|x|^2 + radius^2):
 
@@ -130,7 +130,11 @@ class CorridorPull:
     0.011 three lengths from the nearest) keeps it near the demonstrations, where "back to the
     corridor" means something, and ``sigma`` fades it within ``radius`` of the target (``c =
     O(|x|^2)``: the rest at the target is kept). It is added to the GMR before Sontag's formula,
-    so the decrease of V does not depend on it.
+    so the decrease of V does not depend on it. ``s`` is ``saturation``: ``"tanh"`` (the default
+    here and what model files before version 6 hold) or ``"algebraic"``, ``s(y) = y / sqrt(1 +
+    y^2)`` (what :func:`clfgmr.fit` builds by default since, :attr:`FitOptions.pull_saturation`):
+    the same slope 1 at 0 and bound 1, a slower approach to it (0.71 against 0.76 at ``y = 1``,
+    0.89 against 0.96 at 2), at half the cost of a field evaluation with 100 pieces.
     """
 
     components: tuple[int, ...]
@@ -140,8 +144,10 @@ class CorridorPull:
     length: float
     time: float
     radius: float = 5.0
+    saturation: str = "tanh"
 
     def __post_init__(self) -> None:
+        validate("pull saturation", self.saturation, Options(SATURATIONS))
         comps = indices("pull components", self.components)
         if len(comps) != 2:
             raise ValueError(f"a corridor pull needs a plane of two components, got {self.components!r}")
@@ -167,19 +173,26 @@ class CorridorPull:
     def summary(self) -> dict[str, Any]:
         """The C manifest's and the certificate's form: everything but the pieces themselves."""
         return {"components": list(self.components), "pieces": len(self.points), "length": self.length,
-                "time": self.time, "radius": self.radius, "largest_cap": max(self.caps)}
+                "time": self.time, "radius": self.radius, "largest_cap": max(self.caps), "saturation": self.saturation}
 
     def to_dict(self) -> dict[str, Any]:
-        """The model-file form."""
-        return {"components": list(self.components), "points": [list(p) for p in self.points],
-                "normals": [list(n) for n in self.normals], "caps": list(self.caps), "length": self.length,
-                "time": self.time, "radius": self.radius}
+        """The model-file form (``"saturation"`` only when not ``"tanh"``, which files before
+        version 6 mean: their hashes stay what they were)."""
+        doc: dict[str, Any] = {"components": list(self.components), "points": [list(p) for p in self.points],
+                               "normals": [list(n) for n in self.normals], "caps": list(self.caps),
+                               "length": self.length, "time": self.time, "radius": self.radius}
+        if self.saturation != "tanh":
+            doc["saturation"] = self.saturation
+        return doc
 
     @classmethod
     def from_dict(cls, doc: Mapping[str, Any]) -> CorridorPull:
+        unknown = sorted(set(doc) - {"components", "points", "normals", "caps", "length", "time", "radius", "saturation"})
+        if unknown:
+            raise ValueError(f"unknown corridor_pull key {unknown[0]!r}")
         return cls(tuple(doc["components"]), tuple(tuple(p) for p in doc["points"]),
                    tuple(tuple(n) for n in doc["normals"]), tuple(doc["caps"]), float(doc["length"]),
-                   float(doc["time"]), float(doc["radius"]))
+                   float(doc["time"]), float(doc["radius"]), doc.get("saturation", "tanh"))
 
 
 Ring = tuple[tuple[float, float], ...]
@@ -337,7 +350,7 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
         vs = scaling.velocity_scale
         internal_pull = Pull((i, j), pull.points, pull.normals, pull.caps, pull.length, pull.time, pull.radius,
                              (float(scaling.position_scale[i]), float(scaling.position_scale[j])),
-                             (float(vs[i]), float(vs[j])))
+                             (float(vs[i]), float(vs[j])), pull.saturation)
     guard = None if step is None else StepGuard(step.period * scaling.time_scale, step.gain)
     modulation = None
     if no_go is not None:

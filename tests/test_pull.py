@@ -6,11 +6,13 @@ Known answers:
   unit normals of its course and their caps its speed;
 * the pull equals an independent numpy implementation of its formula
   (:class:`clfgmr.CorridorPull`) at random states; along a single straight corridor it is the
-  closed form ``sigma(x) chi(x) cap tanh(-delta / (cap T)) n`` of the offset ``delta``;
+  closed form ``sigma(x) chi(x) cap s(-delta / (cap T)) n`` of the offset ``delta``, for both
+  saturations ``s`` (``tanh`` and ``y / sqrt(1 + y^2)``);
 * on random models with a pull, ``dV/dt < 0`` off the target and ``b . (v_gmr + u) =
   min(b . (v_gmr + c), -rho)`` (Sontag's switch acts on the pulled field), ``f(0) = 0`` and the
   pull is ``O(|x|^2)`` at the target;
-* model files carry the pull (schema 3) and refuse what an older or newer reader would misread;
+* model files carry the pull (schema 3; 6 with the algebraic saturation) and refuse what an older
+  or newer reader would misread;
 * a fit with ``p0_floor`` has every eigenvalue of ``P0`` at least the floor and trace ``d``.
 """
 
@@ -42,7 +44,8 @@ def _numpy_pull(pull: CorridorPull, x: np.ndarray) -> np.ndarray:
     w /= w.sum(axis=1, keepdims=True)
     reach = 1 - np.prod(1 - np.exp(q), axis=1)
     cross = np.sum(nrm[None] * (p[None] - xy[:, None, :]), axis=2)
-    mag = w * cap * np.tanh(cross / (cap * pull.time))
+    y = cross / (cap * pull.time)
+    mag = w * cap * (np.tanh(y) if pull.saturation == "tanh" else y / np.sqrt(1 + y * y))
     r2 = np.sum(xy**2, axis=1)
     c = (r2 / (r2 + pull.radius**2) * reach)[:, None] * np.einsum("nk,kc->nc", mag, nrm)
     out = np.zeros_like(x)
@@ -57,13 +60,13 @@ def _pull_of(model, x):
     return np.array(term).T * s.velocity_scale
 
 
-def _random_pull(rng, scale, n_pieces=7):
+def _random_pull(rng, scale, n_pieces=7, saturation="tanh"):
     points = tuple(tuple(v) for v in rng.uniform(-1, 1, (n_pieces, 2)) * scale[:2])
     angles = rng.uniform(0, 2 * np.pi, n_pieces)
     normals = tuple((math.cos(a), math.sin(a)) for a in angles)
     caps = tuple(rng.uniform(0.2, 2.0, n_pieces) * float(np.mean(scale[:2])))
     return CorridorPull((0, 1), points, normals, caps, length=0.4 * float(np.mean(scale[:2])), time=0.7,
-                        radius=0.1 * float(np.mean(scale[:2])))
+                        radius=0.1 * float(np.mean(scale[:2])), saturation=saturation)
 
 
 def _states(model, n=3000, seed=0):
@@ -87,26 +90,28 @@ def test_pieces_of_a_straight_demo_lie_on_it():
     np.testing.assert_allclose(speeds, 2.0, rtol=1e-9)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_the_pull_is_its_formula(seed):
+@pytest.mark.parametrize("seed, saturation", [(0, "tanh"), (1, "tanh"), (0, "algebraic"), (1, "algebraic")])
+def test_the_pull_is_its_formula(seed, saturation):
     rng = np.random.default_rng(seed)
     base = toy.random_model(3, 5, 1, seed=seed)
-    model = dataclasses.replace(base, pull=_random_pull(rng, base.scaling.position_scale))
+    model = dataclasses.replace(base, pull=_random_pull(rng, base.scaling.position_scale, saturation=saturation))
     x = _states(model, seed=seed)
     np.testing.assert_allclose(_pull_of(model, x), _numpy_pull(model.pull, x), rtol=1e-10, atol=1e-12)
 
 
-def test_along_a_straight_corridor_the_pull_is_the_closed_form():
+@pytest.mark.parametrize("saturation, s", [("tanh", np.tanh), ("algebraic", lambda y: y / np.sqrt(1 + y * y))])
+def test_along_a_straight_corridor_the_pull_is_the_closed_form(saturation, s):
     n = 12
     points = tuple((-100.0 * k - 50.0, 0.0) for k in range(n))  # the east axis, course towards +east
-    pull = CorridorPull((0, 1), points, ((0.0, 1.0),) * n, (2.0,) * n, length=100.0, time=10.0, radius=5.0)
+    pull = CorridorPull((0, 1), points, ((0.0, 1.0),) * n, (2.0,) * n, length=100.0, time=10.0, radius=5.0,
+                        saturation=saturation)
     model = dataclasses.replace(toy.random_model(2, 3, 1, seed=5), pull=pull)
     delta = np.array([-30.0, -3.0, 0.0, 0.5, 3.0, 30.0])
     x = np.column_stack([np.full(delta.size, -600.0), delta])  # 30 m north is pulled south, at most 2 m/s
     sigma = (600.0**2 + delta**2) / (600.0**2 + delta**2 + 25.0)
     along = np.array([p[0] for p in points]) + 600.0  # each piece's distance along the corridor
     chi = 1 - np.prod(1 - np.exp(-(along[None, :] ** 2 + delta[:, None] ** 2) / (2 * 100.0**2)), axis=1)
-    expected = sigma * chi * 2.0 * np.tanh(-delta / 20.0)
+    expected = sigma * chi * 2.0 * s(-delta / 20.0)
     got = _pull_of(model, x)
     np.testing.assert_allclose(got[:, 1], expected, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(got[:, 0], 0.0, atol=1e-15)
@@ -162,6 +167,29 @@ def test_model_files_carry_the_pull_in_version_3(tmp_path):
     assert json.loads(plain.read_text())["schema_version"] == 1
 
 
+def test_the_algebraic_saturation_is_a_version_6_file_and_tanh_files_keep_their_hash(tmp_path):
+    tanh_model = _pulled_model()
+    algebraic = dataclasses.replace(tanh_model, pull=dataclasses.replace(tanh_model.pull, saturation="algebraic"))
+    path = save_model(algebraic, tmp_path / "a.json")
+    doc = json.loads(path.read_text())
+    assert doc["schema_version"] == 6 and doc["model"]["corridor_pull"]["saturation"] == "algebraic"
+    again = load_model(path)
+    assert again.pull.saturation == "algebraic"
+    x = _states(algebraic, 200)
+    np.testing.assert_array_equal(again.velocity(x), algebraic.velocity(x))
+    assert not np.allclose(algebraic.velocity(x), tanh_model.velocity(x))  # another field
+    # a tanh pull writes no saturation key: its file is the version 3 file of before, hash included
+    old = json.loads(save_model(tanh_model, tmp_path / "t.json").read_text())
+    assert old["schema_version"] == 3 and "saturation" not in old["model"]["corridor_pull"]
+    assert old["sha256"] == json.loads(save_model(load_model(tmp_path / "t.json"), tmp_path / "t2.json").read_text())["sha256"]
+    # an older reader would evaluate tanh: a version 3-5 file cannot name the saturation
+    doc["schema_version"] = 5
+    rehash(doc)
+    (tmp_path / "b.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match="version 5 file cannot hold corridor_pull.saturation"):
+        load_model(tmp_path / "b.json")
+
+
 @pytest.mark.parametrize("edit, match", [
     (lambda d: d.__setitem__("schema_version", 2), "version 2 file cannot hold corridor_pull"),
     (lambda d: d["model"].__setitem__("obstacles", []), "unknown model key 'obstacles'"),
@@ -170,6 +198,9 @@ def test_model_files_carry_the_pull_in_version_3(tmp_path):
     (lambda d: d["model"]["corridor_pull"].__setitem__("time", -1), "pull time"),
     (lambda d: d["model"]["corridor_pull"]["points"].__setitem__(2, [1.0, "x"]), r"pull points\[2\] must be two finite numbers"),
     (lambda d: d["model"].__setitem__("corridor_pull", [1]), "'corridor_pull' must be an object"),
+    (lambda d: d["model"]["corridor_pull"].__setitem__("saturaton", "tanh"), "unknown corridor_pull key 'saturaton'"),
+    (lambda d: (d.__setitem__("schema_version", 6), d["model"]["corridor_pull"].__setitem__("saturation", "erf")),
+     "pull saturation"),
 ])
 def test_bad_pulls_in_model_files_are_refused(tmp_path, edit, match):
     path = save_model(_pulled_model(), tmp_path / "m.json")
@@ -209,6 +240,7 @@ def test_a_fit_with_a_pull_and_a_floor():
     scale = float(np.max(np.abs(demos.stacked()[0])))
     model = fit(demos, quick_options(corridor_pull=0.5, p0_floor=0.3, rest_at_target=True, max_iter=60))
     assert model.pull is not None and model.pull.time == 0.5 and len(model.pull.points) >= 3
+    assert model.pull.saturation == "algebraic"  # fit()'s default; FitOptions(pull_saturation="tanh") the earlier pull
     eig = np.linalg.eigvalsh(model.p0)
     assert eig.min() >= 0.3 - 1e-9 and math.isclose(eig.sum(), 2.0, rel_tol=1e-9)
     # J the fit reports (the pull precomputed at the data) is the model's field on the data

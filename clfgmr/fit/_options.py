@@ -9,6 +9,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
+from ..field import SATURATIONS
 from ._ipopt_options import check_ipopt_options
 
 __all__ = ["FitOptions", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
@@ -64,6 +65,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "corridor_time": (Interval(float, 0, None, closed="neither"),),
     "corridor_pull": (Interval(float, 0, None, closed="neither"), None),
     "pull_spacing": (Interval(float, 0, None, closed="neither"), None),
+    "pull_saturation": (Options(SATURATIONS),),
     "p0_floor": (Interval(float, 0, 1, closed="left"),),
     "corridor_heading": (Interval(float, 0, math.pi, closed="neither"), None),
     "heading_component": (Interval(int, 0, None), None),
@@ -241,6 +243,11 @@ class FitOptions:
         The pull's pieces are this far apart along each demonstration and blend over this length
         (units of the components); None: the demonstrations' median speed times ``corridor_pull``.
         At most 1000 pieces (each is evaluated at every call of the field).
+    pull_saturation : "algebraic" or "tanh"
+        The pull's saturating function ``s`` (:class:`clfgmr.CorridorPull`): ``"algebraic"``
+        (default), ``y / sqrt(1 + y^2)``; ``"tanh"``, the pull of clfgmr before 2026-12-21, twice
+        the cost of a field evaluation with 100 pieces (docs/benchmarks.md, "The pull's
+        saturation").
     p0_floor : float
         The quadratic part of V is ``P_0 = eps I + (1 - eps) R_0 R_0^T`` with trace ``d`` (internal
         units), so its eigenvalues are at least ``eps`` (in [0, 1)). Without a floor (0, the
@@ -320,6 +327,7 @@ class FitOptions:
     corridor_heading: float | None = None
     corridor_pull: float | None = None
     pull_spacing: float | None = None
+    pull_saturation: str = "algebraic"
     heading_component: int | None = None
     rollout_weight: float | None = None
     rollout_window: float | None = None
@@ -421,6 +429,7 @@ class FitOptions:
             "corridor_heading": self.corridor_heading,
             "corridor_pull": self.corridor_pull,
             "pull_spacing": self.pull_spacing,
+            "pull_saturation": self.pull_saturation,
             "p0_floor": self.p0_floor,
             "core_spacing": self.core_spacing,
         }

@@ -345,7 +345,7 @@ def _pull(demos: Demonstrations, options: FitOptions) -> CorridorPull | None:
         raise ValueError(f"corridor_pull: pieces every {spacing:.3g} units give {len(points)} pieces, more than "
                          f"{MAX_PULL_PIECES}; give a longer corridor_pull (return time) or pull_spacing")
     return CorridorPull(comps, points, normals, tuple(max(s, 1e-12) for s in speeds), spacing, options.corridor_pull,
-                        options.margin_radius)
+                        options.margin_radius, options.pull_saturation)
 
 
 def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: RegressionGMM, options: FitOptions,
