@@ -46,6 +46,8 @@ def test_fit_writes_a_model_and_a_summary(small_model):
     assert summary["fit_status"] == model.fit_result.status
     if summary["fit_status"] == "Stalled":
         assert summary["stopped_by"] == "stall rule" and summary["ipopt_status"] is None
+    elif summary["fit_status"].startswith("LM_"):  # the Levenberg-Marquardt loop's own end (solver="lm")
+        assert summary["stopped_by"] == "Levenberg-Marquardt" and summary["ipopt_status"] is None
     else:
         assert summary["stopped_by"] == "Ipopt" and summary["ipopt_status"] == summary["fit_status"]
 

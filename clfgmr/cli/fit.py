@@ -15,6 +15,7 @@ from .. import vessel
 from .._files import check_writable
 from ..certify import FIT_POINTS, certify
 from ..errors import FitError, UsageError
+from ..field import SATURATIONS
 from ..fit import GMM_SEEDINGS, SOLVERS, FitOptions
 from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
@@ -97,6 +98,9 @@ def add_common_arguments(p: Any) -> None:
                    help="pull a boat that is off the demonstrated paths back across their course within about S seconds, "
                         "added to the learned field before Sontag's formula (default: "
                         f"{g['corridor_pull']:g}; xy and xyh states)")
+    p.add_argument("--pull-saturation", choices=SATURATIONS, default=None,
+                   help="how the pull saturates at the demonstrated speed: y/sqrt(1+y^2) (algebraic, default) or tanh "
+                        "(clfgmr's pull before 2026-12-21, twice the cost of a field evaluation)")
     p.add_argument("--p0-floor", type=float, default=None, metavar="EPS",
                    help="smallest eigenvalue of the quadratic part P0 of V (trace d): keeps V from flattening along a "
                         f"direction, which makes the correction stiff there (default: {g['p0_floor']:g}; 0: the paper's)")
@@ -183,6 +187,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
                            corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),
                            corridor_pull=_number_or_off(args.pull, "--pull", "a time in s"), p0_floor=args.p0_floor,
+                           pull_saturation=getattr(args, "pull_saturation", None),
                            rho0_data=_number_or_off(args.rho0_data, "--rho0-data", "a gain in (0, 1)", ("auto",)))
 
 
