@@ -207,7 +207,7 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
         lines.append(f"Corridor pull: back across the course of the nearest of {len(c.points)} pieces of the demonstrations "
                      f"(x[{c.components[0]}], x[{c.components[1]}]) within about {c.time:.6g} s, at most the demonstrated "
                      f"speed there, fading within {c.radius:.6g} of the target; added before Sontag's formula "
-                     f"(saturation {'tanh' if c.saturation == 'tanh' else 'y/sqrt(1+y^2)'}).")
+                     f"(saturation {'tanh' if c.saturation == 'tanh' else 'y(27+y^2)/(27+9y^2), |y| clamped at 3'}).")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
     if model.no_go is not None:

@@ -237,18 +237,22 @@ class Pull:
         return ca.vertcat(*rows)
 
 
-#: The pull's saturating functions ``s`` (odd, ``s'(0) = 1``, ``|s| < 1``): ``tanh`` (model files
-#: before version 6), ``y / sqrt(1 + y^2)`` ("algebraic": a square root and a division where glibc's
-#: ``tanh`` costs ~115 machine instructions).
-SATURATIONS = ("tanh", "algebraic")
+#: The pull's saturating functions ``s`` (odd, increasing, ``s'(0) = 1``, ``|s| <= 1``): ``tanh``
+#: (model files before version 6) and "rational", the Pade form ``y (27 + y^2) / (27 + 9 y^2)`` of
+#: ``tanh`` for ``|y| < 3`` and ``sign(y)`` beyond, where it meets 1 with slope 0 (continuously
+#: differentiable; within 0.024 of ``tanh`` everywhere): a few products and a division where glibc's
+#: ``tanh`` costs ~115 machine instructions.
+SATURATIONS = ("tanh", "rational")
 
 
 def saturate(y: Sym, kind: str) -> Sym:
-    """``tanh(y)`` or ``y / sqrt(1 + y^2)`` (:data:`SATURATIONS`)."""
+    """``tanh(y)`` or its clamped Pade form (:data:`SATURATIONS`)."""
     if kind == "tanh":
         return ca.tanh(y)
-    if kind == "algebraic":
-        return y / ca.sqrt(1 + y * y)
+    if kind == "rational":
+        yc = ca.if_else(y > 3, 3, ca.if_else(y < -3, -3, y))  # exact: the clamp selects, it does not round
+        y2 = yc * yc
+        return yc * (27 + y2) / (27 + 9 * y2)
     raise ValueError(f"saturation must be one of {', '.join(SATURATIONS)}, got {kind!r}")
 
 

@@ -131,10 +131,10 @@ class CorridorPull:
     corridor" means something, and ``sigma`` fades it within ``radius`` of the target (``c =
     O(|x|^2)``: the rest at the target is kept). It is added to the GMR before Sontag's formula,
     so the decrease of V does not depend on it. ``s`` is ``saturation``: ``"tanh"`` (the default
-    here and what model files before version 6 hold) or ``"algebraic"``, ``s(y) = y / sqrt(1 +
-    y^2)`` (what :func:`clfgmr.fit` builds by default since, :attr:`FitOptions.pull_saturation`):
-    the same slope 1 at 0 and bound 1, a slower approach to it (0.71 against 0.76 at ``y = 1``,
-    0.89 against 0.96 at 2), at half the cost of a field evaluation with 100 pieces.
+    here and what model files before version 6 hold) or ``"rational"``, the Pade form ``y (27 + y^2)
+    / (27 + 9 y^2)`` of ``tanh`` clamped at ``|y| = 3`` (what :func:`clfgmr.fit` builds by default
+    since, :attr:`FitOptions.pull_saturation`): odd, increasing, slope 1 at 0, 1 with slope 0 from
+    3 on, within 0.024 of ``tanh``, at half the cost of a field evaluation with 100 pieces.
     """
 
     components: tuple[int, ...]

@@ -7,11 +7,11 @@ Known answers:
 * the pull equals an independent numpy implementation of its formula
   (:class:`clfgmr.CorridorPull`) at random states; along a single straight corridor it is the
   closed form ``sigma(x) chi(x) cap s(-delta / (cap T)) n`` of the offset ``delta``, for both
-  saturations ``s`` (``tanh`` and ``y / sqrt(1 + y^2)``);
+  saturations ``s`` (``tanh`` and its clamped Pade form);
 * on random models with a pull, ``dV/dt < 0`` off the target and ``b . (v_gmr + u) =
   min(b . (v_gmr + c), -rho)`` (Sontag's switch acts on the pulled field), ``f(0) = 0`` and the
   pull is ``O(|x|^2)`` at the target;
-* model files carry the pull (schema 3; 6 with the algebraic saturation) and refuse what an older
+* model files carry the pull (schema 3; 6 with the rational saturation) and refuse what an older
   or newer reader would misread;
 * a fit with ``p0_floor`` has every eigenvalue of ``P0`` at least the floor and trace ``d``.
 """
@@ -45,7 +45,8 @@ def _numpy_pull(pull: CorridorPull, x: np.ndarray) -> np.ndarray:
     reach = 1 - np.prod(1 - np.exp(q), axis=1)
     cross = np.sum(nrm[None] * (p[None] - xy[:, None, :]), axis=2)
     y = cross / (cap * pull.time)
-    mag = w * cap * (np.tanh(y) if pull.saturation == "tanh" else y / np.sqrt(1 + y * y))
+    yc = np.clip(y, -3.0, 3.0)
+    mag = w * cap * (np.tanh(y) if pull.saturation == "tanh" else yc * (27 + yc**2) / (27 + 9 * yc**2))
     r2 = np.sum(xy**2, axis=1)
     c = (r2 / (r2 + pull.radius**2) * reach)[:, None] * np.einsum("nk,kc->nc", mag, nrm)
     out = np.zeros_like(x)
@@ -90,7 +91,7 @@ def test_pieces_of_a_straight_demo_lie_on_it():
     np.testing.assert_allclose(speeds, 2.0, rtol=1e-9)
 
 
-@pytest.mark.parametrize("seed, saturation", [(0, "tanh"), (1, "tanh"), (0, "algebraic"), (1, "algebraic")])
+@pytest.mark.parametrize("seed, saturation", [(0, "tanh"), (1, "tanh"), (0, "rational"), (1, "rational")])
 def test_the_pull_is_its_formula(seed, saturation):
     rng = np.random.default_rng(seed)
     base = toy.random_model(3, 5, 1, seed=seed)
@@ -99,7 +100,26 @@ def test_the_pull_is_its_formula(seed, saturation):
     np.testing.assert_allclose(_pull_of(model, x), _numpy_pull(model.pull, x), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("saturation, s", [("tanh", np.tanh), ("algebraic", lambda y: y / np.sqrt(1 + y * y))])
+def test_the_rational_saturation_is_a_bounded_odd_increasing_c1_tanh():
+    """The clamped Pade form: odd, increasing, slope 1 at 0, exactly 1 with slope 0 from 3 on
+    (so continuously differentiable there), within 0.024 of tanh."""
+    from clfgmr.field import saturate
+
+    y = ca.SX.sym("y")
+    s = saturate(y, "rational")
+    f = ca.Function("s", [y], [s, ca.jacobian(s, y)])
+    half = np.linspace(0, 8, 8001)
+    grid = np.concatenate([-half[::-1], half])
+    value, slope = (np.array(out).ravel() for out in f.map(grid.size)(grid))
+    np.testing.assert_array_equal(value, -value[::-1])
+    assert np.all(np.diff(value) >= 0) and np.all(np.abs(value) <= 1.0)
+    assert np.all(value[grid >= 3] == 1.0) and np.all(slope[np.abs(grid) >= 3] == 0.0)
+    assert abs(float(f(0.0)[1]) - 1.0) < 1e-15 and abs(float(f(3 - 1e-6)[1])) < 1e-10
+    assert np.max(np.abs(value - np.tanh(grid))) < 0.024
+
+
+@pytest.mark.parametrize("saturation, s", [("tanh", np.tanh), ("rational", lambda y: np.clip(y, -3, 3) * (27 + np.clip(y, -3, 3) ** 2)
+                                                                     / (27 + 9 * np.clip(y, -3, 3) ** 2))])
 def test_along_a_straight_corridor_the_pull_is_the_closed_form(saturation, s):
     n = 12
     points = tuple((-100.0 * k - 50.0, 0.0) for k in range(n))  # the east axis, course towards +east
@@ -167,17 +187,17 @@ def test_model_files_carry_the_pull_in_version_3(tmp_path):
     assert json.loads(plain.read_text())["schema_version"] == 1
 
 
-def test_the_algebraic_saturation_is_a_version_6_file_and_tanh_files_keep_their_hash(tmp_path):
+def test_the_rational_saturation_is_a_version_6_file_and_tanh_files_keep_their_hash(tmp_path):
     tanh_model = _pulled_model()
-    algebraic = dataclasses.replace(tanh_model, pull=dataclasses.replace(tanh_model.pull, saturation="algebraic"))
-    path = save_model(algebraic, tmp_path / "a.json")
+    rational = dataclasses.replace(tanh_model, pull=dataclasses.replace(tanh_model.pull, saturation="rational"))
+    path = save_model(rational, tmp_path / "a.json")
     doc = json.loads(path.read_text())
-    assert doc["schema_version"] == 6 and doc["model"]["corridor_pull"]["saturation"] == "algebraic"
+    assert doc["schema_version"] == 6 and doc["model"]["corridor_pull"]["saturation"] == "rational"
     again = load_model(path)
-    assert again.pull.saturation == "algebraic"
-    x = _states(algebraic, 200)
-    np.testing.assert_array_equal(again.velocity(x), algebraic.velocity(x))
-    assert not np.allclose(algebraic.velocity(x), tanh_model.velocity(x))  # another field
+    assert again.pull.saturation == "rational"
+    x = _states(rational, 200)
+    np.testing.assert_array_equal(again.velocity(x), rational.velocity(x))
+    assert not np.allclose(rational.velocity(x), tanh_model.velocity(x))  # another field
     # a tanh pull writes no saturation key: its file is the version 3 file of before, hash included
     old = json.loads(save_model(tanh_model, tmp_path / "t.json").read_text())
     assert old["schema_version"] == 3 and "saturation" not in old["model"]["corridor_pull"]
@@ -240,7 +260,7 @@ def test_a_fit_with_a_pull_and_a_floor():
     scale = float(np.max(np.abs(demos.stacked()[0])))
     model = fit(demos, quick_options(corridor_pull=0.5, p0_floor=0.3, rest_at_target=True, max_iter=60))
     assert model.pull is not None and model.pull.time == 0.5 and len(model.pull.points) >= 3
-    assert model.pull.saturation == "algebraic"  # fit()'s default; FitOptions(pull_saturation="tanh") the earlier pull
+    assert model.pull.saturation == "rational"  # fit()'s default; FitOptions(pull_saturation="tanh") the earlier pull
     eig = np.linalg.eigvalsh(model.p0)
     assert eig.min() >= 0.3 - 1e-9 and math.isclose(eig.sum(), 2.0, rel_tol=1e-9)
     # J the fit reports (the pull precomputed at the data) is the model's field on the data

@@ -171,7 +171,7 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     with pytest.raises(UsageError, match="core_spacing"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "-1"]), "xy")
     pulled = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "20", "--p0-floor", "0"]), "xy")
-    assert (pulled.corridor_pull, pulled.p0_floor, pulled.pull_saturation) == (20.0, 0.0, "algebraic")
+    assert (pulled.corridor_pull, pulled.p0_floor, pulled.pull_saturation) == (20.0, 0.0, "rational")
     tanh = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull-saturation", "tanh"]), "xyh")
     assert tanh.pull_saturation == "tanh"
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "off"]), "xy").corridor_pull is None

@@ -243,9 +243,9 @@ class FitOptions:
         The pull's pieces are this far apart along each demonstration and blend over this length
         (units of the components); None: the demonstrations' median speed times ``corridor_pull``.
         At most 1000 pieces (each is evaluated at every call of the field).
-    pull_saturation : "algebraic" or "tanh"
-        The pull's saturating function ``s`` (:class:`clfgmr.CorridorPull`): ``"algebraic"``
-        (default), ``y / sqrt(1 + y^2)``; ``"tanh"``, the pull of clfgmr before 2026-12-21, twice
+    pull_saturation : "rational" or "tanh"
+        The pull's saturating function ``s`` (:class:`clfgmr.CorridorPull`): ``"rational"``
+        (default), ``tanh``'s Pade form clamped at 3; ``"tanh"``, the pull of clfgmr before 2026-12-21, twice
         the cost of a field evaluation with 100 pieces (docs/benchmarks.md, "The pull's
         saturation").
     p0_floor : float
@@ -327,7 +327,7 @@ class FitOptions:
     corridor_heading: float | None = None
     corridor_pull: float | None = None
     pull_spacing: float | None = None
-    pull_saturation: str = "algebraic"
+    pull_saturation: str = "rational"
     heading_component: int | None = None
     rollout_weight: float | None = None
     rollout_window: float | None = None
