@@ -10,7 +10,7 @@ a file with ``"rho0_data"`` and without it is of the earlier rule, ``"coverage"`
 it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); version 5 adds
 ``"no_go"`` (:meth:`clfgmr.terms.NoGoModulation.to_dict`: the zones' boundary segments in metres
 of the local frame, the clearance and the barrier's lengths, the zones' file and sha256); version 6
-adds ``"saturation": "algebraic"`` to ``"corridor_pull"`` (:class:`clfgmr.terms.CorridorPull`: a
+adds ``"saturation": "rational"`` to ``"corridor_pull"`` (:class:`clfgmr.terms.CorridorPull`: a
 pull without it is the ``tanh`` of the earlier versions); a key this reader does not know is
 refused)::
 

@@ -130,11 +130,11 @@ class CorridorPull:
     0.011 three lengths from the nearest) keeps it near the demonstrations, where "back to the
     corridor" means something, and ``sigma`` fades it within ``radius`` of the target (``c =
     O(|x|^2)``: the rest at the target is kept). It is added to the GMR before Sontag's formula,
-    so the decrease of V does not depend on it. ``s`` is ``saturation``: ``"tanh"`` (the default
-    here and what model files before version 6 hold) or ``"rational"``, the Pade form ``y (27 + y^2)
-    / (27 + 9 y^2)`` of ``tanh`` clamped at ``|y| = 3`` (what :func:`clfgmr.fit` builds by default
-    since, :attr:`FitOptions.pull_saturation`): odd, increasing, slope 1 at 0, 1 with slope 0 from
-    3 on, within 0.024 of ``tanh``, at half the cost of a field evaluation with 100 pieces.
+    so the decrease of V does not depend on it. ``s`` is ``saturation``: ``"tanh"`` (the default,
+    and what model files before version 6 hold) or ``"rational"``, the Pade form ``y (27 + y^2) /
+    (27 + 9 y^2)`` of ``tanh`` clamped at ``|y| = 3`` (:attr:`FitOptions.pull_saturation`): odd,
+    increasing, slope 1 at 0, 1 with slope 0 from 3 on, within 0.024 of ``tanh``, ~40 % cheaper
+    for a field evaluation with 100 pieces.
     """
 
     components: tuple[int, ...]

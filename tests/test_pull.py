@@ -260,7 +260,9 @@ def test_a_fit_with_a_pull_and_a_floor():
     scale = float(np.max(np.abs(demos.stacked()[0])))
     model = fit(demos, quick_options(corridor_pull=0.5, p0_floor=0.3, rest_at_target=True, max_iter=60))
     assert model.pull is not None and model.pull.time == 0.5 and len(model.pull.points) >= 3
-    assert model.pull.saturation == "rational"  # fit()'s default; FitOptions(pull_saturation="tanh") the earlier pull
+    assert model.pull.saturation == "tanh"  # fit()'s default
+    cheap = fit(demos, quick_options(corridor_pull=0.5, pull_saturation="rational", max_iter=5))
+    assert cheap.pull.saturation == "rational" and cheap.pull.points == model.pull.points
     eig = np.linalg.eigvalsh(model.p0)
     assert eig.min() >= 0.3 - 1e-9 and math.isclose(eig.sum(), 2.0, rel_tol=1e-9)
     # J the fit reports (the pull precomputed at the data) is the model's field on the data

@@ -171,9 +171,9 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     with pytest.raises(UsageError, match="core_spacing"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "-1"]), "xy")
     pulled = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "20", "--p0-floor", "0"]), "xy")
-    assert (pulled.corridor_pull, pulled.p0_floor, pulled.pull_saturation) == (20.0, 0.0, "rational")
-    tanh = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull-saturation", "tanh"]), "xyh")
-    assert tanh.pull_saturation == "tanh"
+    assert (pulled.corridor_pull, pulled.p0_floor, pulled.pull_saturation) == (20.0, 0.0, "tanh")
+    cheap = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull-saturation", "rational"]), "xyh")
+    assert cheap.pull_saturation == "rational"
     assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "off"]), "xy").corridor_pull is None
     with pytest.raises(UsageError, match="--pull: 'soon' is not a time in s or 'off'"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "soon"]), "xy")

@@ -243,11 +243,11 @@ class FitOptions:
         The pull's pieces are this far apart along each demonstration and blend over this length
         (units of the components); None: the demonstrations' median speed times ``corridor_pull``.
         At most 1000 pieces (each is evaluated at every call of the field).
-    pull_saturation : "rational" or "tanh"
-        The pull's saturating function ``s`` (:class:`clfgmr.CorridorPull`): ``"rational"``
-        (default), ``tanh``'s Pade form clamped at 3; ``"tanh"``, the pull of clfgmr before 2026-12-21, twice
-        the cost of a field evaluation with 100 pieces (docs/benchmarks.md, "The pull's
-        saturation").
+    pull_saturation : "tanh" or "rational"
+        The pull's saturating function ``s`` (:class:`clfgmr.CorridorPull`): ``"tanh"`` (default)
+        or ``"rational"``, ``tanh``'s Pade form clamped at 3, which makes a field evaluation with
+        100 pieces ~40 % cheaper (C, rollouts) but moved the port benchmark's item 8 on the
+        held-out basin (docs/benchmarks.md, "The pull's saturation"; measured, not a default).
     p0_floor : float
         The quadratic part of V is ``P_0 = eps I + (1 - eps) R_0 R_0^T`` with trace ``d`` (internal
         units), so its eigenvalues are at least ``eps`` (in [0, 1)). Without a floor (0, the
@@ -327,7 +327,7 @@ class FitOptions:
     corridor_heading: float | None = None
     corridor_pull: float | None = None
     pull_spacing: float | None = None
-    pull_saturation: str = "rational"
+    pull_saturation: str = "tanh"
     heading_component: int | None = None
     rollout_weight: float | None = None
     rollout_window: float | None = None

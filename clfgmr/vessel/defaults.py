@@ -95,7 +95,7 @@ GUIDANCE_DEFAULTS: Mapping[str, Any] = {
     "corridor_offset": 30.0,
     "corridor_time": 10.0,
     "corridor_pull": 10.0,
-    "pull_saturation": "rational",  # tanh's clamped Pade form: half the cost of a tanh pull (benchmarks.md, "The pull's saturation")
+    "pull_saturation": "tanh",  # "rational" is ~40 % cheaper, not robust enough on the basin (benchmarks.md, "The pull's saturation")
     "p0_floor": 0.2,
 }
 
