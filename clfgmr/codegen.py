@@ -51,7 +51,8 @@ import casadi as ca
 import numpy as np
 
 from . import _jit
-from ._csource import ERROR_CODES, FUNCTIONS, GatedGMR, GateTables, header, main_c, makefile, source, state_layout
+from ._cgated import GatedGMR, GateTables
+from ._csource import ERROR_CODES, FUNCTIONS, header, main_c, makefile, source, state_layout
 from ._files import jsonable
 from ._sym import FUNCTION_OPTIONS
 from ._version import __version__
@@ -116,7 +117,7 @@ class _GivenGMR(FieldParameters):
 
 
 def _gated(model: GuidanceModel, prefix: str) -> GatedGMR | None:
-    """The exported form that skips the Gaussians out of reach (:class:`clfgmr._csource.GatedGMR`),
+    """The exported form that skips the Gaussians out of reach (:class:`clfgmr._cgated.GatedGMR`),
     or None for a model with no-go zones (their cells' switch keeps the whole expression)."""
     if model.loop_settings().modulation is not None:
         return None

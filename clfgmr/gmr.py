@@ -217,7 +217,7 @@ def log_weights(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym])
 def log_weight_constant(prior: Sym, w: Sym) -> Sym:
     """``log pi_k + sum_i log W_k,ii - d/2 log(2 pi)``, the part of :func:`log_weights` that does
     not depend on ``x`` (with numbers: a ``DM``, the very value the expression folds to; the
-    exported C's tables take it from here, :class:`clfgmr._csource.GateTables`)."""
+    exported C's tables take it from here, :class:`clfgmr._cgated.GateTables`)."""
     return ca.log(prior) + ca.sum1(ca.log(ca.diag(w))) - 0.5 * w.shape[0] * _LOG_2PI
 
 

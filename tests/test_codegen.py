@@ -111,7 +111,7 @@ def test_the_c_skips_only_gaussians_below_the_floor(tmp_path):
     """A Gaussian whose log-weight is more than 500 below the largest is left out of the C's sums
     (no exp, no expert): planted with an absurd expert (offset 1e250) so that its floored weight
     e^-500 shows, the C's v_gmr differs from the model's by that term and no more (the bound of
-    clfgmr._csource.GatedGMR: e_k |c_k| / S); where the Gaussian is within reach, the two agree bit
+    clfgmr._cgated.GatedGMR: e_k |c_k| / S); where the Gaussian is within reach, the two agree bit
     for bit, absurd expert included."""
     from clfgmr import GuidanceModel, Scaling
     from clfgmr.gmr import RegressionGMM
@@ -156,7 +156,7 @@ int main(void)
 
 @pytest.mark.parametrize("n_dims, n_gaussians", [(3, 3), (2, 5), (1, 4)])
 def test_the_c_gate_loops_give_the_models_exponents_bit_for_bit(tmp_path, n_dims, n_gaussians):
-    """The C's gate (clfgmr._csource.gate_source: loops over tables padded to a multiple of 4
+    """The C's gate (clfgmr._cgated.gate_source: loops over tables padded to an even number of
     Gaussians) against the model's own expressions, clfgmr.gmr.shifted_exponents and
     coverage_exponents, on states near and far (exponents at the floor), with the parameters
     where CasADi's expression leaves operations out (factors W_k with entries 0, 1 and -1). A

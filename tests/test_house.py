@@ -19,7 +19,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"field", "modulation", "integrate", "terms"}),
     frozenset({"model"}),
     frozenset({"fit"}),
-    frozenset({"modelfile", "_records", "metrics", "simulate", "codegen", "_csource", "plot", "certify", "estimator",
+    frozenset({"modelfile", "_records", "metrics", "simulate", "codegen", "_csource", "_cgated", "plot", "certify", "estimator",
                "selection", "zones"}),
     frozenset({"vessel"}),
     frozenset({"cli"}),
