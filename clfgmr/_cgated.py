@@ -180,9 +180,9 @@ def gated_source(prefix: str, gated: GatedGMR) -> str:
                            for k in range(k_total)) + "    psi = 1.0 - prod;\n"
     scales = "".join(f"    g[{j}] = vg[{j}] * {v!r};\n" for j, v in enumerate(gated.velocity_scale))
     if isinstance(gated.gate, GateTables):
-        gate = f"    {prefix}_gate(xs, m, q);\n"
+        gate = f"    {prefix}_gate(xs, m, q);"
     else:
-        gate = f"    res[0] = m;\n    res[1] = q;\n    if ({prefix}_cg_gate(arg, res, iw, w, 0) != 0) return 1;\n"
+        gate = f"    res[0] = m;\n    res[1] = q;\n    if ({prefix}_cg_gate(arg, res, iw, w, 0) != 0) return 1;"
     return f"""/* The guidance, the GMR field and the correction at xs, skipping the Gaussians out of reach:
  * the model's operations in its order otherwise (see clfgmr._cgated.GatedGMR). 0 on success. */
 static int {prefix}_gated(const casadi_real *xs, casadi_real *v, casadi_real *g, casadi_real *u)

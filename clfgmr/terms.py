@@ -134,7 +134,7 @@ class CorridorPull:
     and what model files before version 6 hold) or ``"rational"``, the Pade form ``y (27 + y^2) /
     (27 + 9 y^2)`` of ``tanh`` clamped at ``|y| = 3`` (:attr:`FitOptions.pull_saturation`): odd,
     increasing, slope 1 at 0, 1 with slope 0 from 3 on, within 0.024 of ``tanh``, ~40 % cheaper
-    for a field evaluation with 100 pieces.
+    in the exported C of a pull with 100 pieces.
     """
 
     components: tuple[int, ...]

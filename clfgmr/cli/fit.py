@@ -100,7 +100,7 @@ def add_common_arguments(p: Any) -> None:
                         f"{g['corridor_pull']:g}; xy and xyh states)")
     p.add_argument("--pull-saturation", choices=SATURATIONS, default=None,
                    help="how the pull saturates at the demonstrated speed: tanh (default) or its Pade form clamped at 3 "
-                        "(rational: a field evaluation ~40 %% cheaper; measured, not a default, docs/benchmarks.md)")
+                        "(rational: the exported C call ~40 %% cheaper; measured, not a default, docs/benchmarks.md)")
     p.add_argument("--p0-floor", type=float, default=None, metavar="EPS",
                    help="smallest eigenvalue of the quadratic part P0 of V (trace d): keeps V from flattening along a "
                         f"direction, which makes the correction stiff there (default: {g['p0_floor']:g}; 0: the paper's)")

@@ -245,9 +245,9 @@ class FitOptions:
         At most 1000 pieces (each is evaluated at every call of the field).
     pull_saturation : "tanh" or "rational"
         The pull's saturating function ``s`` (:class:`clfgmr.CorridorPull`): ``"tanh"`` (default)
-        or ``"rational"``, ``tanh``'s Pade form clamped at 3, which makes a field evaluation with
-        100 pieces ~40 % cheaper (C, rollouts) but moved the port benchmark's item 8 on the
-        held-out basin (docs/benchmarks.md, "The pull's saturation"; measured, not a default).
+        or ``"rational"``, ``tanh``'s Pade form clamped at 3, which makes a vessel model's C call
+        ~40 % cheaper (the rollouts of ``evaluate`` hardly) but moved the port benchmark's item 8
+        on the held-out basin (docs/benchmarks.md, "The pull's saturation"; measured, not a default).
     p0_floor : float
         The quadratic part of V is ``P_0 = eps I + (1 - eps) R_0 R_0^T`` with trace ``d`` (internal
         units), so its eigenvalues are at least ``eps`` (in [0, 1)). Without a floor (0, the
