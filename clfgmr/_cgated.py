@@ -67,8 +67,9 @@ class GatedGMR:
     ``W_k,ij (s_j x_j)`` into ``(W_k,ij s_j) x_j``, which the tables' loop does not), CasADi's
     ``x -> (m_k, [q_k])``;
     ``experts[k]``: ``x -> A_k x_i + c_k``; ``loop``: ``(x, v_gmr, psi) -> (v, u)``, the model's
-    closed loop with the GMR field and the coverage as inputs; ``velocity_scale``: the model's
-    (``v_gmr`` is returned in physical units). The C between them performs the model's own
+    closed loop with the GMR field and the coverage as inputs, and with ``loop_gmr`` a third
+    output, the GMR field the closed loop starts from (the local rest's, which is not the input
+    one); ``velocity_scale``: the model's (``v_gmr`` is returned in physical units). The C between them performs the model's own
     operations in its order (``e_k = exp(m_k)``, the sums in component order, the division
     ``num / s`` that CasADi makes of ``num * (1 / s)``, the coverage's product), except that a
     Gaussian with ``m_k < SKIP_BELOW`` is left out of the sums (no ``exp``, no expert) and a
@@ -85,6 +86,7 @@ class GatedGMR:
     loop: ca.Function
     coverage: bool
     velocity_scale: tuple[float, ...]
+    loop_gmr: bool = False
 
     @property
     def functions(self) -> list[ca.Function]:
@@ -179,6 +181,11 @@ def gated_source(prefix: str, gated: GatedGMR) -> str:
         coverage = "".join(f"    if (!(q[{k}] < {COVERAGE_SKIP_BELOW!r})) prod = prod * (1.0 - exp(q[{k}]));\n"
                            for k in range(k_total)) + "    psi = 1.0 - prod;\n"
     scales = "".join(f"    g[{j}] = vg[{j}] * {v!r};\n" for j, v in enumerate(gated.velocity_scale))
+    if gated.loop_gmr:  # the loop returns the field it started from
+        scales = ""
+        loop_out = "    res[2] = g;\n"
+    else:
+        loop_out = ""
     if isinstance(gated.gate, GateTables):
         gate = f"    {prefix}_gate(xs, m, q);"
     else:
@@ -198,7 +205,7 @@ static int {prefix}_gated(const casadi_real *xs, casadi_real *v, casadi_real *g,
     arg[2] = &psi;
     res[0] = v;
     res[1] = u;
-    if ({prefix}_cg_loop(arg, res, iw, w, 0) != 0) return 1;
+{loop_out}    if ({prefix}_cg_loop(arg, res, iw, w, 0) != 0) return 1;
 {scales}    return 0;
 }}
 

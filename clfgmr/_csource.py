@@ -71,6 +71,10 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
                      f"(x[{c.components[0]}], x[{c.components[1]}]) within about {c.time:.6g} s, at most the demonstrated "
                      f"speed there, fading within {c.radius:.6g} of the target; added before Sontag's formula "
                      f"(saturation {'tanh' if c.saturation == 'tanh' else 'y(27+y^2)/(27+9y^2), |y| clamped at 3'}).")
+    if model.rest_radius is not None:
+        radius = ", ".join(f"{model.rest_radius * float(s):.6g}" for s in model.scaling.position_scale)
+        lines.append(f"Rest at the target: v(0) = 0, the GMR less its value at the target faded as "
+                     f"exp(-sum_j (x_j/r_j)^2 / 2), r = ({radius}) (state units).")
     if model.decay_rate is not None:
         lines.append(f"Rate: dV/dt < -{model.decay_rate:.6g} V (1/s) wherever the envelope does not slow the guidance.")
     if model.no_go is not None:

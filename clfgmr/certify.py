@@ -178,7 +178,7 @@ def certify(model: GuidanceModel, *, n_points: int = 100_000, seed: int = 0, con
         k = int(np.argmin(ratio))
         checks.append(Check("rate", "dV/dt <= -s(x) lambda V", bool(ratio[k] >= 1 - 1e-9), float(ratio[k]), 1.0,
                             _worst(states, k), f"lambda = {model.decay_rate:g}/s; value = min -dV/dt / (s lambda V)"))
-    if model.metadata.get("fit_options", {}).get("rest_at_target"):
+    if model.rest_at_target or model.rest_radius is not None or model.metadata.get("fit_options", {}).get("rest_at_target"):
         f0 = float(np.max(np.abs(model.velocity(np.zeros((1, model.n_dims))))))
         limit = 1e-9 * float(np.max(model.scaling.velocity_scale))
         checks.append(Check("rest", "|f(0)| <= 1e-9 velocity scale", bool(f0 <= limit), f0, limit, (0.0,) * model.n_dims))
@@ -252,6 +252,7 @@ def _facts(model: GuidanceModel) -> dict[str, Any]:
         "control_step": model.control_step.to_dict() if model.control_step is not None else None,
         "no_go": model.no_go.summary() if model.no_go is not None else None,
         "rest_at_target": bool(model.metadata.get("fit_options", {}).get("rest_at_target", False)),
+        "rest_radius": model.rest_radius,
     }
 
 

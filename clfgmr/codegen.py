@@ -143,8 +143,10 @@ def _gated(model: GuidanceModel, prefix: str) -> GatedGMR | None:
                       given_gmr=vg, given_coverage=cov)
     loop = closed_loop(xi, given, model.loop_settings())
     scale = ca.DM(model.scaling.velocity_scale)
-    rest = ca.Function(f"{prefix}_cg_loop", [x, vg, cov], [loop.f * scale, loop.u * scale], opts)
-    return GatedGMR(gate, experts, rest, with_coverage, tuple(float(v) for v in model.scaling.velocity_scale))
+    local = model.rest_radius is not None  # the loop's GMR is the input less the local rest
+    rest = ca.Function(f"{prefix}_cg_loop", [x, vg, cov],
+                       [loop.f * scale, loop.u * scale] + ([loop.v_gmr * scale] if local else []), opts)
+    return GatedGMR(gate, experts, rest, with_coverage, tuple(float(v) for v in model.scaling.velocity_scale), local)
 
 
 def _zoned_velocity(model: GuidanceModel, prefix: str, modulation: Modulation) -> ca.Function:

@@ -42,7 +42,7 @@ from .gmr import EXP_FLOOR, coverage, gmr_field, piece_weights
 from .modulation import Modulation
 
 __all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
-           "envelope_for", "Pull", "descent_weight", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard"]
+           "envelope_for", "Pull", "descent_weight", "local_rest", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard"]
 
 #: Where the gain on the data applies: ``"climb"`` (weak on the data where the nominal field goes
 #: down V, see :func:`descent_weight`), ``"coverage"`` (weak on the data wherever; the rule of
@@ -73,10 +73,17 @@ class FieldParameters:
     p0: Sym
     p_asym: list[Sym]
     mu_asym: list[Sym]
+    rest_radius: float | None = None
 
     def gmr(self, x: Sym) -> Sym:
         """The GMR field ``v_gmr(x)``, shape (d, n_points)."""
         return gmr_field(x, self.priors, self.mu_x, self.precision_chol, self.gains, self.offsets)
+
+    def gmr_at_target(self) -> Sym:
+        """The GMR field at the target, ``v_gmr(0)`` (d, 1), from the parameters themselves
+        (also where :meth:`gmr` is given, as in the C export)."""
+        d = int(self.mu_x[0].shape[0])
+        return gmr_field(ca.DM.zeros(d, 1), self.priors, self.mu_x, self.precision_chol, self.gains, self.offsets)
 
     def coverage(self, x: Sym) -> Sym:
         """How close ``x`` is to the GMR's Gaussians, in [0, 1], shape (1, n_points)
@@ -275,6 +282,8 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     ``pull``: the value of ``settings.pull.term(x)`` when the caller has it (it does not depend
     on the parameters: the fit computes it once at its data)."""
     v_gmr = params.gmr(x)
+    if params.rest_radius is not None:
+        v_gmr = v_gmr - local_rest(x, params.gmr_at_target(), params.rest_radius)
     grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
     v = energy_of(x, params)
     decay = None if settings.decay is None else settings.decay * v
@@ -304,6 +313,17 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     if settings.modulation is not None:
         f = settings.modulation.apply(x, f)
     return ClosedLoop(v_gmr, u, f, grad, v)
+
+
+def local_rest(x: Sym, at_target: Sym, radius: float) -> Sym:
+    """The local rest's correction ``phi(x) v_gmr(0)`` at states ``x`` (d, n), ``phi(x) =
+    exp(-|x|^2 / (2 radius^2))`` (internal units): subtracted from the GMR, it leaves
+    ``v_gmr(0) = 0`` exactly (``phi(0) = 1``) and the GMR as it is farther than a few radii from
+    the target, where the offsets' correction of ``rest_at_target`` moves the field of every
+    Gaussian active at the target."""
+    d, n = x.shape
+    phi = ca.exp(-ca.sum1(x * x) / (2 * radius**2))
+    return ca.repmat(at_target, 1, n) * ca.repmat(phi, d, 1)
 
 
 #: The climb speed at which the descent weight is 1/2, internal units (a tenth of the

@@ -125,6 +125,11 @@ class GuidanceModel:
         ``rest_at_target`` parametrisation, applied again to the numbers), so ``v_gmr(0) = 0`` to
         rounding however ill-conditioned the stored covariances are (the joint form's round trip
         to regression form alone loses up to ~1e-6 of the field there).
+    rest_radius : float or None
+        The local rest at the target (internal units): the GMR the closed loop starts from is
+        ``v_gmr(x) - exp(-|x|^2 / (2 r^2)) v_gmr(0)`` (:func:`clfgmr.field.local_rest`), which is
+        0 at the target and the stored GMR a few radii away; the offsets are not corrected
+        (``rest_at_target`` is then False). None: no local rest.
     rho0_data : float or None
         Sontag's gain on the data, ``0 < rho0_data <= rho0``: the gain is ``rho0 - (rho0 -
         rho0_data) psi(x) w(x)``, ``psi`` the coverage of the Gaussians (:func:`clfgmr.gmr.coverage`)
@@ -156,6 +161,8 @@ class GuidanceModel:
     envelope: SpeedEnvelope | None = field(default=None, kw_only=True)
     margin: DisturbanceMargin | None = field(default=None, kw_only=True)
     rest_at_target: bool = field(default=False, kw_only=True)
+    #: the local rest's radius, internal units (None: none), see clfgmr.field.local_rest
+    rest_radius: float | None = field(default=None, kw_only=True)
     #: Sontag's gain on the data (rho0 away from it; None: rho0 everywhere), see clfgmr.field
     rho0_data: float | None = field(default=None, kw_only=True)
     rho0_data_rule: str = field(default="climb", kw_only=True)
@@ -185,6 +192,10 @@ class GuidanceModel:
         validate("decay_rate", self.decay_rate, Interval(float, 0, None, closed="neither"), None)
         validate("rho0_data", self.rho0_data, Interval(float, 0, self.rho0, closed="right"), None)
         validate("rho0_data_rule", self.rho0_data_rule, Options(RHO0_DATA_RULES))
+        validate("rest_radius", self.rest_radius, Interval(float, 0, None, closed="neither"), None)
+        if self.rest_radius is not None and self.rest_at_target:
+            raise ValueError("a model rests at the target by its offsets (rest_at_target) or by a local rest "
+                             "(rest_radius), not both")
         if self.envelope is not None and max(i for g in self.envelope.groups for i in g) >= d:
             raise ValueError(f"envelope groups {self.envelope.groups!r} name components beyond the {d} dimensions")
         if self.pull is not None and max(self.pull.components) >= d:
@@ -203,6 +214,8 @@ class GuidanceModel:
         object.__setattr__(self, "p_asym", p_asym)
         object.__setattr__(self, "mu_asym", mu_asym)
         object.__setattr__(self, "state", state)
+        if self.rest_radius is not None:
+            object.__setattr__(self, "rest_radius", float(self.rest_radius))
         object.__setattr__(self, "metadata", MappingProxyType(dict(self.metadata)))
 
     def __repr__(self) -> str:
@@ -211,6 +224,7 @@ class GuidanceModel:
         if self.state.frame is not None and self.state.frame.crs:
             state += f" in {self.state.frame.crs}"
         terms = ["rests at the target" if self.rest_at_target else "",
+                 f"rests at the target (local, radius {self.rest_radius:g})" if self.rest_radius is not None else "",
                  f"rate {self.decay_rate:.3g}/s" if self.decay_rate is not None else "",
                  (f"rho0 {self.rho0_data:g} on the data" + (" (coverage rule)" if self.rho0_data_rule == "coverage" else ""))
                  if self.rho0_data is not None else "",
@@ -258,6 +272,7 @@ class GuidanceModel:
             ca.DM(self.p0),
             [ca.DM(p) for p in self.p_asym],
             [ca.DM(m) for m in self.mu_asym],
+            rest_radius=self.rest_radius,
         )
 
     def loop_settings(self) -> LoopSettings:

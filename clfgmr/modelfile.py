@@ -11,8 +11,9 @@ it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); versi
 ``"no_go"`` (:meth:`clfgmr.terms.NoGoModulation.to_dict`: the zones' boundary segments in metres
 of the local frame, the clearance and the barrier's lengths, the zones' file and sha256); version 6
 adds ``"saturation": "rational"`` to ``"corridor_pull"`` (:class:`clfgmr.terms.CorridorPull`: a
-pull without it is the ``tanh`` of the earlier versions); a key this reader does not know is
-refused)::
+pull without it is the ``tanh`` of the earlier versions); version 7 adds ``"rest_radius"`` (the
+local rest at the target, internal units: :func:`clfgmr.field.local_rest`); a key this reader
+does not know is refused)::
 
     {
       "format": "clfgmr-model",
@@ -96,17 +97,19 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: the term) are version 3; models with a decay rate, an envelope, a margin, the rest or
 #: ``rho0_data`` (coverage rule) but no pull are version 2, models with none of them version 1,
 #: which every clfgmr reads.
-SCHEMA_VERSION = 6
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+SCHEMA_VERSION = 7
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 _V3_KEYS = ("corridor_pull",)
 _V4_KEYS = ("rho0_data_rule", "control_step")
 #: no-go zones (``"no_go"``: a field readers of versions 1-4 would evaluate without them)
 _V5_KEYS = ("no_go",)
+#: the local rest (``"rest_radius"``: readers of versions 1-6 would evaluate the GMR without it)
+_V7_KEYS = ("rest_radius",)
 #: Every key a model's content may hold (any other is refused: a term this clfgmr does not know
 #: would otherwise be dropped silently and another field evaluated).
 _KNOWN_KEYS = frozenset(("n_dims", "n_gaussians", "n_asym", "rho0", "scaling", "gmm", "clf", "metadata", "fit_result",
-                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS, *_V5_KEYS))
+                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS, *_V5_KEYS, *_V7_KEYS))
 FORMAT = "clfgmr-model"
 
 
@@ -155,6 +158,8 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["margin"] = model.margin.to_dict()
     if model.rest_at_target:
         content["rest_at_target"] = True
+    if model.rest_radius is not None:
+        content["rest_radius"] = model.rest_radius
     if model.rho0_data is not None:
         content["rho0_data"] = model.rho0_data
         if model.rho0_data_rule != "coverage":  # the coverage rule is what versions 2-3 meant
@@ -219,6 +224,8 @@ def _saturated(content: dict[str, Any]) -> bool:
 
 
 def _version_of(content: dict[str, Any]) -> int:
+    if any(k in content for k in _V7_KEYS):
+        return 7
     if _saturated(content):
         return 6
     if any(k in content for k in _V5_KEYS):
@@ -357,6 +364,8 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
                              f"a newer clfgmr may have written the file)")
     later = {1: _V2_KEYS + _V3_KEYS + _V4_KEYS + _V5_KEYS, 2: _V3_KEYS + _V4_KEYS + _V5_KEYS, 3: _V4_KEYS + _V5_KEYS,
              4: _V5_KEYS}.get(version, ())
+    if version < 7:
+        later = later + _V7_KEYS
     if any(k in content for k in later):
         raise ModelFileError(f"{where}: a version {version} file cannot hold {', '.join(later)}")
     if version < 6 and _saturated(content):
@@ -379,6 +388,12 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     rest = content.get("rest_at_target", False)
     if not isinstance(rest, bool):
         raise ModelFileError(f"{where}: 'rest_at_target' must be true or false")
+    radius = content.get("rest_radius")
+    if radius is not None and (not isinstance(radius, (int, float)) or isinstance(radius, bool)
+                               or not math.isfinite(radius) or radius <= 0):
+        raise ModelFileError(f"{where}: 'rest_radius' must be a number > 0, got {radius!r:.60}")
+    if radius is not None and rest:
+        raise ModelFileError(f"{where}: 'rest_radius' and 'rest_at_target' together (a model rests by one of them)")
     envelope = SpeedEnvelope.from_dict(env_doc) if env_doc is not None else None
     margin = DisturbanceMargin.from_dict(margin_doc) if margin_doc is not None else None
     pull = CorridorPull.from_dict(pull_doc) if pull_doc is not None else None
@@ -386,6 +401,7 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     no_go = NoGoModulation.from_dict(no_go_doc) if no_go_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
-                         rest_at_target=rest, rho0_data=None if rho0_data is None else float(rho0_data),
+                         rest_at_target=rest, rest_radius=None if radius is None else float(radius),
+                         rho0_data=None if rho0_data is None else float(rho0_data),
                          rho0_data_rule=rule if rho0_data is not None else "climb", pull=pull,
                          control_step=step, no_go=no_go)

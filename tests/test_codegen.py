@@ -60,7 +60,7 @@ def _build(model, tmp_path, prefix="clfgmr_model"):
 
 
 @pytest.fixture(params=["planted-2d", "random-3d-K12", "random-2d-K1", "fitted-2d", "random-3d-envelope-rate-gain",
-                        "random-3d-no-go"])
+                        "random-3d-local-rest", "random-3d-no-go"])
 def model(request, planted_fit):
     if request.param == "planted-2d":
         return planted_model()
@@ -78,6 +78,9 @@ def model(request, planted_fit):
         model = dataclasses.replace(base, decay_rate=0.05, rho0_data=0.02, pull=pull,
                                     envelope=SpeedEnvelope(((0, 1), (2,)), (3.0, 0.5)), control_step=ControlStep(0.1))
         if request.param == "random-3d-envelope-rate-gain":
+            return model
+        model = dataclasses.replace(model, rest_radius=0.2)  # the local rest at the target
+        if request.param == "random-3d-local-rest":
             return model
         # and no-go zones (a square with a hole, a triangle) turning the field along their walls
         sq = np.array([[0.3, 0.3], [0.9, 0.3], [0.9, 0.9], [0.3, 0.9]]) * scale[:2]

@@ -212,17 +212,37 @@ def test_rest_at_target_makes_the_target_an_equilibrium():
     assert np.all(np.linalg.norm(end, axis=1) < 1e-6)
 
 
-@pytest.mark.parametrize("rest", [False, True])
+def test_the_local_rest_makes_the_target_an_equilibrium_without_touching_the_offsets():
+    demos = toy.planted_demos()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)
+        model = fit(demos, quick_options(n_gaussians=3, rest_at_target=True, rest_radius=0.2))
+    assert model.rest_radius == 0.2 and not model.rest_at_target
+    assert model.metadata["fit_options"]["rest_radius"] == 0.2
+    scale = np.abs(model.gmr_velocity(np.vstack(demos.positions))).max()
+    assert np.all(model.gmr_velocity(np.zeros(2)) == 0.0) and np.all(model.velocity(np.zeros(2)) == 0.0)
+    reg = model.gmm.to_regression()
+    bare = dataclasses.replace(model, rest_radius=None)  # the same numbers without the local rest
+    assert np.abs(bare.gmr_velocity(np.zeros(2))).max() > 1e-6 * scale  # the fit did not rest by its offsets
+    np.testing.assert_array_equal(bare.gmm.to_regression().offsets, reg.offsets)
+    end = model.rollout(np.array([p[0] for p in demos.positions]), 0.04, 1500)[:, -1]
+    assert np.all(np.linalg.norm(end, axis=1) < 1e-6)
+    with pytest.raises(ValueError, match="rest_radius must be"):
+        quick_options(rest_radius=0.0)
+
+
+@pytest.mark.parametrize("rest", [False, True, "local"])
 def test_gauss_newton_factors_equal_the_residual_jacobian(rest):
     """The per-sample Jacobian (of the plain field, at the effective vector) times the chain of
     the rest parametrisation equals the Jacobian of the whole residual by CasADi's MX AD, an
-    independent differentiation of the same expression."""
+    independent differentiation of the same expression (the local rest: through v_gmr(0) too)."""
     from clfgmr.fit import _nlp
     from clfgmr.fit._layout import Layout
     from clfgmr.model import loop_settings
 
     rng = np.random.default_rng(0)
-    lay = Layout(2, 4, 1, rest)
+    lay = Layout(2, 4, 1, rest is True, rest_radius=0.3 if rest == "local" else None)
+    rest = rest is True
     n, p = 40, lay.size
     x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
     settings = loop_settings(0.1, None, None, toy.random_model(2, 4, 1, seed=2).scaling, None)

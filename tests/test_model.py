@@ -386,6 +386,41 @@ def test_a_model_that_rests_at_the_target_rests_there_whatever_its_covariances(t
         load_model(tmp_path / "bad.json")
 
 
+def test_the_local_rest_survives_the_model_file_as_version_7_and_bad_files_are_refused(tmp_path):
+    """A model with the local rest rests at the target exactly, is written as schema version 7
+    (earlier readers would evaluate the GMR without it) and reads back to the same doubles; a
+    file of an earlier version holding it, a radius that is not a positive number and a model
+    that names both rests are refused."""
+    from clfgmr import GuidanceModel
+
+    base = toy.random_model(2, 4, 1, seed=3)
+    assert np.abs(base.gmr_velocity(np.zeros(2))).max() > 1e-3  # the check can fail
+    model = dataclasses.replace(base, rest_radius=0.25)
+    assert np.all(model.velocity(np.zeros(2)) == 0.0) and np.all(model.gmr_velocity(np.zeros(2)) == 0.0)
+    assert "rests at the target (local, radius 0.25)" in repr(model)
+    x = np.random.default_rng(1).uniform(-3, 3, (300, 2)) * base.scaling.position_scale
+    save_model(model, tmp_path / "m.json")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["schema_version"] == 7 and doc["model"]["rest_radius"] == 0.25
+    back = load_model(tmp_path / "m.json")
+    assert back.rest_radius == 0.25 and model_hash(back) == model_hash(model)
+    np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
+    save_model(base, tmp_path / "b.json")
+    assert json.loads((tmp_path / "b.json").read_text())["schema_version"] < 7  # files without it are unchanged
+    for change, message in ((lambda d: d.update(schema_version=6), "version 6 file cannot hold"),
+                            (lambda d: d["model"].update(rest_radius=-1.0), "'rest_radius' must be a number > 0"),
+                            (lambda d: d["model"].update(rest_radius="0.25"), "'rest_radius' must be a number > 0"),
+                            (lambda d: d["model"].update(rest_at_target=True), "'rest_radius' and 'rest_at_target'")):
+        bad = json.loads(json.dumps(doc))
+        change(bad)
+        (tmp_path / "bad.json").write_text(json.dumps(rehash(bad)))
+        with pytest.raises(ModelFileError, match=message):
+            load_model(tmp_path / "bad.json")
+    with pytest.raises(ValueError, match="not both"):
+        GuidanceModel(base.gmm, base.p0, base.p_asym, base.mu_asym, base.scaling, base.rho0, rest_at_target=True,
+                      rest_radius=0.25)
+
+
 def test_velocity_at_one_state_is_the_batch_velocity_bit_for_bit():
     """velocity_one (one buffer, no DM) computes the same doubles as velocity, at the target,
     near it and far out, for a model whose field has every term off and for a fitted one;

@@ -80,3 +80,42 @@ def test_the_projections_gating_at_the_target_is_the_dm_formula_bit_for_bit(d, k
         want = np.array(responsibilities(ca.DM.zeros(d, 1), ca.DM(p["priors"]), [ca.DM(m) for m in p["mu_x"]],
                                          [ca.DM(w) for w in p["precision_chol"]])).reshape(-1)
         np.testing.assert_array_equal(np.array(_gating_at_target(lay)(theta)).reshape(-1), want)
+
+
+@pytest.mark.parametrize(("d", "k", "seed", "radius"), [(1, 3, 0, 0.1), (2, 5, 1, 0.3), (3, 12, 2, 0.05), (2, 1, 3, 1.0)])
+def test_the_local_rest_rests_for_any_parameters_and_keeps_the_gmr_away_from_the_target(d, k, seed, radius):
+    """With ``rest_radius`` the closed loop's GMR is ``v_gmr(x) - exp(-|x|^2 / (2 r^2)) v_gmr(0)``
+    for random parameters (the closed form, against the plain GMR of the same numbers): exactly
+    0 at the target, Lipschitz there (``|v(x)| / |x|`` bounded as ``x -> 0``), the plain GMR to
+    ``e^-32 |v_gmr(0)|`` farther than 8 radii; the offsets are left as they are."""
+    from clfgmr.field import LoopSettings, closed_loop
+
+    local, plain = Layout(d, k, 1, rest_radius=radius), Layout(d, k, 1)
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=local.size)
+    theta[local.diagonal_mask()] = np.abs(theta[local.diagonal_mask()]) + 0.5
+    theta[local.slices()["priors"]] = np.abs(theta[local.slices()["priors"]]) + 0.1
+    s = ca.MX.sym("s", local.size)
+    direction = rng.normal(size=(d, 1))
+    near = direction / np.linalg.norm(direction) * np.array([[1e-3, 1e-5, 1e-7]])
+    x = np.hstack([np.zeros((d, 1)), near, rng.normal(size=(d, 30)) * radius, rng.normal(size=(d, 10)) * 20 * radius])
+    settings = LoopSettings(rho0=0.1)
+
+    def field(layout):
+        loop = closed_loop(ca.DM(x), layout.field_parameters(s), settings)
+        return np.array(ca.Function("f", [s], [loop.v_gmr])(theta))
+
+    with_rest, bare = field(local), field(plain)
+    v0 = bare[:, :1]
+    assert np.abs(v0).max() > 1e-3 * np.abs(bare).max()  # the check can fail: the GMR was not at rest
+    assert np.all(with_rest[:, 0] == 0.0)
+    want = bare - v0 * np.exp(-np.sum(x**2, axis=0) / (2 * radius**2))
+    np.testing.assert_allclose(with_rest, want, rtol=1e-12, atol=1e-14 * np.abs(bare).max())
+    slope = np.linalg.norm(with_rest[:, 1:4], axis=0) / np.linalg.norm(near, axis=0)
+    assert slope.max() < 2 * slope[-1] + 1e-12 and np.isfinite(slope).all()  # |v| <= c |x| near the target
+    far = np.linalg.norm(x, axis=0) > 8 * radius
+    assert far.sum() >= 5
+    assert np.abs(with_rest[:, far] - bare[:, far]).max() <= np.exp(-32) * np.abs(v0).max() * (1 + 1e-12)
+    offsets = [np.array(ca.Function("o", [s], [ca.vertcat(*lay.field_parameters(s).offsets)])(theta))
+               for lay in (local, plain)]
+    np.testing.assert_array_equal(offsets[0], offsets[1])

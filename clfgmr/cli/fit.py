@@ -70,6 +70,11 @@ def add_common_arguments(p: Any) -> None:
     p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                    help="make the learned field rest at the berth, v_gmr(0) = 0, by construction "
                         f"(default: {'on' if g['rest_at_target'] else 'off'})")
+    p.add_argument("--rest-radius", default=None, metavar="FRACTION|off",
+                   help="rest at the berth by a local correction of the learned field, fading within FRACTION of the "
+                        "demos' largest distance from the berth (per axis), instead of the offsets' correction, which "
+                        "moves the field along the demos' last stretch; off: the offsets' correction (default: "
+                        f"{g.get('rest_radius') or 'off'})")
     p.add_argument("--envelope", default=None, metavar="FACTOR|off",
                    help="bound the speed (and yaw rate) by FACTOR times the demos' largest "
                         f"(default: {g['speed_envelope']:g})")
@@ -176,6 +181,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            rho0=getattr(args, "rho0", None), gmm_init=getattr(args, "gmm_init", None),
                            warm_starts=args.warm_starts, gmm_seeding=args.gmm_seeding,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
+                           rest_radius=_number_or_off(args.rest_radius, "--rest-radius", "a fraction"),
                            max_iter=args.max_iter, solver=args.solver,
                            core_spacing=_number_or_off(args.core, "--core", "a block length"),
                            proximal_weight=_number_or_off(args.proximal, "--proximal", "a weight"),
@@ -242,6 +248,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "warm_starts": options.warm_starts,
         "gmm_seeding": options.gmm_seeding,
         "rest_at_target": options.rest_at_target,
+        "rest_radius": model.rest_radius,
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,
         "control_period_s": model.control_step.period if model.control_step is not None else None,
@@ -291,7 +298,9 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
              "phase": "equal-length pieces of the demos"}[s["gmm_seeding"]]
     out.write(f"K = {s['n_gaussians']} Gaussians (EM from {start}), L = {s['n_asym']} asymmetric terms, rho0 = {s['rho0']:g}"
               + (f" ({s['rho0_data']:g} on the data)" if s.get("rho0_data") is not None else "") + ", "
-              f"rest at target {'on' if s['rest_at_target'] else 'off'}, axis weights {s['axis_weights']}\n")
+              f"rest at target {'on' if s['rest_at_target'] else 'off'}"
+              + (f" (local, radius {s['rest_radius']:g})" if s.get("rest_radius") is not None else "")
+              + f", axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
               f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",
               f"decrease against an Euler step of {s['control_period_s']:.3g} s" if s.get("control_period_s") else "",

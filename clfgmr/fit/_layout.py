@@ -30,14 +30,16 @@ __all__ = ["Layout"]
 @dataclass(frozen=True)
 class Layout:
     """Sizes of the model (d, K, L), where each parameter block sits in the decision vector,
-    and whether the field rests at the target by construction (``rest_at_target``, see
-    :meth:`field_parameters`)."""
+    and whether the field rests at the target by construction: by its offsets
+    (``rest_at_target``, see :meth:`effective`) or by the local rest of radius ``rest_radius``
+    (:func:`clfgmr.field.local_rest`, internal units; not both)."""
 
     n_dims: int
     n_gaussians: int
     n_asym: int
     rest_at_target: bool = False
     p0_floor: float = 0.0
+    rest_radius: float | None = None
 
     def p0(self, r0: Sym) -> Sym:
         """``P_0 = eps I + (1 - eps) R_0 R_0^T`` (``eps = p0_floor``; CasADi or numpy): with the fit's
@@ -156,7 +158,7 @@ class Layout:
     @property
     def plain(self) -> Layout:
         """The same sizes without the rest parametrisation (the field of the effective vector)."""
-        return Layout(self.n_dims, self.n_gaussians, self.n_asym, False, self.p0_floor)
+        return Layout(self.n_dims, self.n_gaussians, self.n_asym, False, self.p0_floor, self.rest_radius)
 
     def effective(self, theta: Sym) -> Sym:
         """The vector the field is built from: ``theta`` itself, or with ``rest_at_target`` its
@@ -189,6 +191,7 @@ class Layout:
             p0=self.p0(r0),
             p_asym=[ca.mtimes(r, r.T) for r in sym["p_chol"]],
             mu_asym=sym["mu_asym"],
+            rest_radius=self.rest_radius,
         )
 
     def unpack_sym(self, theta: Sym) -> dict[str, Any]:

@@ -51,6 +51,7 @@ _CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "clf_prefit": (bool,),
     "refit_experts": (bool,),
     "rest_at_target": (bool,),
+    "rest_radius": (Interval(float, 0, None, closed="neither"), None),
     "random_state": (Interval(int, None, None), None),
     "decay_rate": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
     "control_period": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
@@ -166,6 +167,14 @@ class FitOptions:
         Sharpc, split protocol: without it the candidate defaults orbited 1.3 mm from the target
         at 27 mm/s in RK4 at the check's step, 0.7 % of random starts home; with it 100 %).
         Default True (the paper's: False).
+    rest_radius : float or None
+        With ``rest_at_target``, rest by a local correction instead of the offsets': the field
+        starts from ``v_gmr(x) - exp(-|x|^2 / (2 r^2)) v_gmr(0)`` (:func:`clfgmr.field.local_rest`;
+        ``r`` in internal units, where the largest |position| of the demos per axis is 1), which
+        is exactly 0 at the target and leaves the GMR as it is a few radii away; the same
+        guarantees (``f(0) = 0``, ``|f(x)| <= c |x|``) for any parameters. The offsets' correction
+        moves the field of every Gaussian active at the target, i.e. along the demos' last
+        stretch. None (default): the offsets' correction.
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
         means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
@@ -309,6 +318,7 @@ class FitOptions:
     clf_prefit: bool = True
     refit_experts: bool = True
     rest_at_target: bool = True
+    rest_radius: float | None = None
     p0_floor: float = 0.0
     subsample: int | None = None
     subsample_size: int = 300
@@ -412,6 +422,7 @@ class FitOptions:
             "proximal_weight": self.proximal_weight,
             "axis_weights": self.axis_weights,
             "rest_at_target": self.rest_at_target,
+            "rest_radius": self.rest_radius,
             "decay_rate": self.decay_rate,
             "control_period": self.control_period,
             "control_gain": self.control_gain,

@@ -111,7 +111,9 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
             cx, cv = np.vstack([cx, hx]), np.vstack([cv, hv])
         extra = (cx / warm.scaling.position_scale, cv / warm.scaling.velocity_scale)
         xs, vs = np.vstack([xs, extra[0]]), np.vstack([vs, extra[1]])
-    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target, options.p0_floor)
+    local = options.rest_at_target and options.rest_radius is not None
+    layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target and not local,
+                    options.p0_floor, options.rest_radius if local else None)
     weights = _nlp.axis_weights(options, warm.v)
     decay_rate, envelope = _rate_and_envelope(demos, options)
     margin = None
@@ -367,5 +369,5 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     p_asym = np.array([r @ r.T for r in p["p_chol"]]).reshape(layout.n_asym, layout.n_dims, layout.n_dims)
     return GuidanceModel(reg.to_joint(), layout.p0(r0), p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
-                         margin=margin, rest_at_target=layout.rest_at_target, rho0_data=options.gain_on_data,
-                         pull=pull, control_step=step)
+                         margin=margin, rest_at_target=layout.rest_at_target, rest_radius=layout.rest_radius,
+                         rho0_data=options.gain_on_data, pull=pull, control_step=step)
