@@ -15,15 +15,14 @@ from .. import vessel
 from .._files import check_writable
 from ..certify import FIT_POINTS, certify
 from ..errors import FitError, UsageError
-from ..field import SATURATIONS
-from ..fit import GMM_SEEDINGS, SOLVERS, FitOptions
+from ..fit import FitOptions
 from ..metrics import distance_to_target, reproduce
 from ..model import GuidanceModel
 from ..modelfile import model_hash, save_model
-from ..vessel import STATE_KINDS, PreparedLog, PrepOptions, VesselLog, check_zones, fit_options_for, missed_arrivals, read_log
-from ..vessel.defaults import GUIDANCE_DEFAULTS, OFF
+from ..vessel import PreparedLog, PrepOptions, VesselLog, check_zones, missed_arrivals, read_log
 from ..zones import NoGoZones
-from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, no_go_clearance, numbers, optional, parents, require_dask, scheduler_of
+from ._common import EXIT_OK, KEY_ENV, dumps, key_from, log_columns, no_go_clearance, parents, require_dask, scheduler_of
+from ._options import add_common_arguments, default_by_state, fit_options_of, prep_options_of
 from ._progress import Reporter, dashboard_message
 
 __all__ = ["add", "run", "fit_and_save", "summary", "print_summary", "add_common_arguments", "fit_options_of", "prep_options_of",
@@ -50,7 +49,7 @@ def add(sub: Any) -> None:
                         "of one process per core)")
     p.add_argument("--asym", type=int, default=None, metavar="L",
                    help=f"asymmetric terms of the Lyapunov function (default: {fit_defaults.n_asym})")
-    p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {_default_by_state('rho0')})")
+    p.add_argument("--rho0", type=float, default=None, help=f"Sontag's rho0 in (0, 1) (default: {default_by_state('rho0')})")
     p.add_argument("--gmm-init", type=int, default=None, metavar="N",
                    help="EM runs of the GMM warm start, the most likely kept (default: 1; the best N is data-dependent: "
                         "compare with clfgmr sweep --gmm-init 1,10)")
@@ -60,101 +59,6 @@ def add(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-def add_common_arguments(p: Any) -> None:
-    """The flags ``fit`` and ``sweep`` share: the state, the guidance terms, the seed and the
-    iteration limit, the weights, the target and the preprocessing."""
-    fit_defaults, prep_defaults = FitOptions(), PrepOptions()
-    p.add_argument("--state", choices=STATE_KINDS, default="xy",
-                   help="xy: east/north; xyh: + heading; polar: distance + heading (default: xy)")
-    g = GUIDANCE_DEFAULTS
-    p.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
-                   help="make the learned field rest at the berth, v_gmr(0) = 0, by construction "
-                        f"(default: {'on' if g['rest_at_target'] else 'off'})")
-    p.add_argument("--rest-radius", default=None, metavar="FRACTION|off",
-                   help="rest at the berth by a local correction of the learned field, fading within FRACTION of the "
-                        "demos' largest distance from the berth (per axis), instead of the offsets' correction, which "
-                        "moves the field along the demos' last stretch; off: the offsets' correction (default: "
-                        f"{g.get('rest_radius') or 'off'})")
-    p.add_argument("--envelope", default=None, metavar="FACTOR|off",
-                   help="bound the speed (and yaw rate) by FACTOR times the demos' largest "
-                        f"(default: {g['speed_envelope']:g})")
-    p.add_argument("--decay", default=None, metavar="auto|RATE|off",
-                   help=f"require dV/dt < -RATE V (1/s); auto: 1 / the longest demo's duration (default: {g['decay_rate']})")
-    p.add_argument("--control-period", default=None, metavar="auto|SECONDS|off",
-                   help="the fixed step the boat's computer will run the law at (explicit Euler): the decrease then "
-                        "also beats what such a step adds to V, so the discrete iteration does not cycle where the "
-                        "continuous law barely descends; auto: twice the log's sample period (default: "
-                        f"{g.get('control_period') or 'off'})")
-    p.add_argument("--margin", default=None, metavar="M_S|off",
-                   help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
-    p.add_argument("--rho0-data", default=None, metavar="RHO|auto|off",
-                   help="Sontag's gain on the data, at most rho0: the correction bends the learned field less near "
-                        "the demos where it goes down V, and keeps rho0 away from them and where it climbs V; "
-                        "auto: rho0 / 10 (default: off, rho0 everywhere)")
-    p.add_argument("--corridor", default=None, metavar="METRES|off",
-                   help="corrective samples this far beside the demos, returning within --corridor-time "
-                        f"(default: {g['corridor_offset']:g}; xy and xyh states)")
-    p.add_argument("--corridor-heading", default=None, metavar="DEG|off",
-                   help="with a heading state: also corrective samples turned this many degrees off the demos' "
-                        "heading, turning back within --corridor-time (default: 20 for an xyh state)")
-    p.add_argument("--corridor-time", type=float, default=None, metavar="S",
-                   help=f"return time of the corrective samples in s (default: {g['corridor_time']:g})")
-    p.add_argument("--pull", default=None, metavar="S|off",
-                   help="pull a boat that is off the demonstrated paths back across their course within about S seconds, "
-                        "added to the learned field before Sontag's formula (default: "
-                        f"{g['corridor_pull']:g}; xy and xyh states)")
-    p.add_argument("--pull-saturation", choices=SATURATIONS, default=None,
-                   help="how the pull saturates at the demonstrated speed: tanh (default) or its Pade form clamped at 3 "
-                        "(rational: the exported C call ~40 %% cheaper; measured, not a default, docs/benchmarks.md)")
-    p.add_argument("--p0-floor", type=float, default=None, metavar="EPS",
-                   help="smallest eigenvalue of the quadratic part P0 of V (trace d): keeps V from flattening along a "
-                        f"direction, which makes the correction stiff there (default: {g['p0_floor']:g}; 0: the paper's)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="random seed of the GMM warm start with --gmm-seeding kmeans, and of the extra --warm-starts "
-                        f"(default: {fit_defaults.random_state})")
-    p.add_argument("--gmm-seeding", choices=GMM_SEEDINGS, default=None,
-                   help="where EM starts: kmeans (random, --seed), or pieces of equal path length (phase) or "
-                        f"duration (time) along the demos, deterministic (default: {_default_by_state('gmm_seeding')})")
-    p.add_argument("--warm-starts", type=int, default=None, metavar="N",
-                   help="fit from N GMM warm starts through the cheap stages and finish the one whose closed loop "
-                        f"reproduces the demos best (default: {FitOptions().warm_starts})")
-    p.add_argument("--solver", choices=SOLVERS, default=None,
-                   help="who solves the joint stages: ipopt, or a projected Levenberg-Marquardt loop that only takes "
-                        f"steps that lower J (default: {_default_by_state('solver')}, with --core; docs/benchmarks.md)")
-    p.add_argument("--core", default=None, metavar="SPACING|off",
-                   help="solve the full-data stage on means of consecutive samples over blocks about SPACING long "
-                        "(internal units, where the data span [-1, 1]), each weighted by its count, and the "
-                        "subsampled stage on means over coarser blocks; J is reported on every sample; off: every "
-                        "sample, and every n-th for the subsampled stage (default: "
-                        f"{_default_by_state('core_spacing')})")
-    p.add_argument("--proximal", default=None, metavar="WEIGHT|off",
-                   help="keep the joint fit near where it leaves from (the warm start's GMR and the pre-fitted V): adds "
-                        "WEIGHT/2 times the squared step, in the loop's damping metric, to J; a small change of the data "
-                        f"then moves the fit less (default: {_default_by_state('proximal_weight')})")
-    p.add_argument("--max-iter", type=int, default=None,
-                   help=f"iteration limit per stage (Ipopt's or the loop's; default: {fit_defaults.max_iter})")
-    p.add_argument("--weights", choices=("uniform", "balanced"), default=None,
-                   help="loss weights of the state components (default: balanced with a heading, else uniform)")
-    p.add_argument("--target", metavar="LAT,LON[,HEADING]", help="target (default: mean of the demos' end points)")
-    p.add_argument("--target-xy", metavar="X,Y[,HEADING]", help="target in the log's x/y (or projected) frame")
-    p.add_argument("--crs", metavar="EPSG:NNNN", help="projected CRS (default: UTM zone of the data, ETRS89 in Europe)")
-    p.add_argument("--dt", type=float, default=None, help="resampling step in s (default: median step of the data)")
-    p.add_argument("--window", type=float, default=None,
-                   help=f"Savitzky-Golay smoothing window in s (default: {prep_defaults.window_s:g})")
-    p.add_argument("--blend", type=float, default=None,
-                   help="length in s of the end-point correction (default: 1/4 of each demo, <= 60 s)")
-
-
-def _default_by_state(option: str) -> str:
-    """The vessel default of a fit option by state, for a flag's help ("0.005", or "x for xy, y for polar")."""
-    def shown(v: Any) -> str:
-        return "off" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
-    text = {state: shown(getattr(fit_options_for(state), option)) for state in STATE_KINDS}
-    if len(set(text.values())) == 1:
-        return next(iter(text.values()))
-    return ", ".join(f"{v} for {k}" for k, v in text.items())
-
-
 def _gaussians(text: str) -> int | str:
     if text == "auto":
         return text
@@ -162,59 +66,6 @@ def _gaussians(text: str) -> int | str:
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of Gaussians or 'auto'") from None
-
-
-def _number_or_off(text: str | None, flag: str, what: str, words: tuple[str, ...] = ()) -> float | str | None:
-    """A flag's value: None (not given), OFF, one of ``words``, or a number."""
-    if text is None or text in (OFF, *words):
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise UsageError(f"{flag}: {text!r} is not {what}" + "".join(f", '{w}'" for w in words) + " or 'off'") from None
-
-
-def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
-    """The FitOptions of the flags (``fit``'s K, L and rho0 when given; ``sweep`` has none)."""
-    k = getattr(args, "gaussians", None)
-    return fit_options_for(state, n_gaussians=None if k == "auto" else k, n_asym=getattr(args, "asym", None),
-                           rho0=getattr(args, "rho0", None), gmm_init=getattr(args, "gmm_init", None),
-                           warm_starts=args.warm_starts, gmm_seeding=args.gmm_seeding,
-                           random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
-                           rest_radius=_number_or_off(args.rest_radius, "--rest-radius", "a fraction"),
-                           max_iter=args.max_iter, solver=args.solver,
-                           core_spacing=_number_or_off(args.core, "--core", "a block length"),
-                           proximal_weight=_number_or_off(args.proximal, "--proximal", "a weight"),
-                           speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),
-                           decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
-                           control_period=_number_or_off(args.control_period, "--control-period", "a period in s",
-                                                         ("auto",)),
-                           disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
-                           corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
-                           corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),
-                           corridor_pull=_number_or_off(args.pull, "--pull", "a time in s"), p0_floor=args.p0_floor,
-                           pull_saturation=getattr(args, "pull_saturation", None),
-                           rho0_data=_number_or_off(args.rho0_data, "--rho0-data", "a gain in (0, 1)", ("auto",)))
-
-
-def _degrees(text: str | None) -> float | str | None:
-    """``--corridor-heading``: degrees on the command line, radians in the options."""
-    value = _number_or_off(text, "--corridor-heading", "an angle in degrees")
-    if isinstance(value, float):
-        if not 0 < value < 180:
-            raise UsageError(f"--corridor-heading: {text!r} is not an angle in (0, 180) degrees")
-        return math.radians(value)
-    return value
-
-
-def prep_options_of(args: argparse.Namespace) -> PrepOptions:
-    target = numbers(args.target, 2, 3, "--target LAT,LON[,HEADING]") if args.target else None
-    target_xy = numbers(args.target_xy, 2, 3, "--target-xy X,Y[,HEADING]") if args.target_xy else None
-    try:
-        return PrepOptions(**optional(state=args.state, dt=args.dt, window_s=args.window, target_latlon=target,
-                                      target_xy=target_xy, crs=args.crs, blend_s=args.blend))
-    except ValueError as err:
-        raise UsageError(str(err)) from err
 
 
 def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output: str, wall: float,

@@ -17,8 +17,8 @@ from ..plot import save_figure, sweep_figure
 from ..selection import RULE, Selection, grid, write_outputs
 from ..vessel import ARRIVAL_TOLERANCE_M, read_log, select_log
 from ._common import EXIT_OK, dumps, log_columns, parents, require_dask, rounded, scheduler_of
+from ._options import add_common_arguments, fit_options_of, prep_options_of
 from ._progress import Reporter, dashboard_message
-from .fit import add_common_arguments, fit_options_of, prep_options_of
 
 __all__ = ["add", "run", "base_options", "parse_ints", "parse_floats"]
 
