@@ -189,6 +189,14 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "some"]), "xy")
     with pytest.raises(UsageError, match="proximal_weight"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "0"]), "xy")
+    # the local rest: off by default (the offsets' rest), a fraction, refused when not a positive number
+    assert fit_options_of(args, "xy").rest_radius is None
+    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "0.1"]), "xyh").rest_radius == 0.1
+    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "off"]), "xy").rest_radius is None
+    with pytest.raises(UsageError, match="--rest-radius: 'wide' is not a fraction or 'off'"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "wide"]), "xy")
+    with pytest.raises(UsageError, match="rest_radius"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "-0.1"]), "xy")
 
 
 def test_the_em_start_of_each_state_and_its_flags():
