@@ -81,9 +81,15 @@ class FieldParameters:
 
     def gmr_at_target(self) -> Sym:
         """The GMR field at the target, ``v_gmr(0)`` (d, 1), from the parameters themselves
-        (also where :meth:`gmr` is given, as in the C export)."""
+        (also where :meth:`gmr` is given, as in the C export). For numbers, the expression of
+        :meth:`gmr` evaluated at 0 (the same operations as a model's field there, so that the
+        local rest's ``v_gmr(0) - 1 * v_gmr(0)`` is 0 to the bit)."""
         d = int(self.mu_x[0].shape[0])
-        return gmr_field(ca.DM.zeros(d, 1), self.priors, self.mu_x, self.precision_chol, self.gains, self.offsets)
+        args = (self.priors, self.mu_x, self.precision_chol, self.gains, self.offsets)
+        if all(isinstance(a, ca.DM) for a in (self.priors, *self.mu_x, *self.precision_chol, *self.gains, *self.offsets)):
+            x = ca.SX.sym("x", d)
+            return ca.Function("clfgmr_gmr_at_target", [x], [gmr_field(x, *args)])(ca.DM.zeros(d, 1))
+        return gmr_field(ca.DM.zeros(d, 1), *args)
 
     def coverage(self, x: Sym) -> Sym:
         """How close ``x`` is to the GMR's Gaussians, in [0, 1], shape (1, n_points)

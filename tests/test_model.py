@@ -398,6 +398,9 @@ def test_the_local_rest_survives_the_model_file_as_version_7_and_bad_files_are_r
     model = dataclasses.replace(base, rest_radius=0.25)
     assert np.all(model.velocity(np.zeros(2)) == 0.0) and np.all(model.gmr_velocity(np.zeros(2)) == 0.0)
     assert "rests at the target (local, radius 0.25)" in repr(model)
+    for d, k, seed in ((2, 8, 0), (3, 12, 5), (2, 5, 0)):  # where v_gmr(0) by DM arithmetic is not the field's own to the bit
+        other = dataclasses.replace(toy.random_model(d, k, 1, seed=seed), rest_radius=0.25)
+        assert np.all(other.velocity(np.zeros(d)) == 0.0) and np.all(other.gmr_velocity(np.zeros(d)) == 0.0)
     x = np.random.default_rng(1).uniform(-3, 3, (300, 2)) * base.scaling.position_scale
     save_model(model, tmp_path / "m.json")
     doc = json.loads((tmp_path / "m.json").read_text())

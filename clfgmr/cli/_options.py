@@ -31,7 +31,7 @@ def add_common_arguments(p: Any) -> None:
                    help="rest at the berth by a local correction of the learned field, fading within FRACTION of the "
                         "demos' largest distance from the berth (per axis), instead of the offsets' correction, which "
                         "moves the field along the demos' last stretch; off: the offsets' correction (default: "
-                        f"{g.get('rest_radius') or 'off'})")
+                        f"{default_by_state('rest_radius')})")
     p.add_argument("--envelope", default=None, metavar="FACTOR|off",
                    help="bound the speed (and yaw rate) by FACTOR times the demos' largest "
                         f"(default: {g['speed_envelope']:g})")
