@@ -9,6 +9,8 @@ import pytest
 from clfgmr.fit import Layout
 from clfgmr.gmr import gmr_field
 
+from helpers import random_theta
+
 
 @pytest.mark.parametrize(("d", "k", "l"), [(1, 3, 1), (2, 5, 1), (3, 12, 2), (3, 4, 0)])
 def test_symbolic_and_numeric_unpacking_agree(d, k, l):
@@ -92,9 +94,7 @@ def test_the_local_rest_rests_for_any_parameters_and_keeps_the_gmr_away_from_the
 
     local, plain = Layout(d, k, 1, rest_radius=radius), Layout(d, k, 1)
     rng = np.random.default_rng(seed)
-    theta = rng.normal(size=local.size)
-    theta[local.diagonal_mask()] = np.abs(theta[local.diagonal_mask()]) + 0.5
-    theta[local.slices()["priors"]] = np.abs(theta[local.slices()["priors"]]) + 0.1
+    theta = random_theta(local, rng)
     s = ca.MX.sym("s", local.size)
     direction = rng.normal(size=(d, 1))
     near = direction / np.linalg.norm(direction) * np.array([[1e-3, 1e-5, 1e-7]])
