@@ -126,10 +126,8 @@ class GuidanceModel:
         rounding however ill-conditioned the stored covariances are (the joint form's round trip
         to regression form alone loses up to ~1e-6 of the field there).
     rest_radius : float or None
-        The local rest at the target (internal units): the GMR the closed loop starts from is
-        ``v_gmr(x) - exp(-|x|^2 / (2 r^2)) v_gmr(0)`` (:func:`clfgmr.field.local_rest`), which is
-        0 at the target and the stored GMR a few radii away; the offsets are not corrected
-        (``rest_at_target`` is then False). None: no local rest.
+        The local rest's radius ``r`` (internal units; None: none): the closed loop starts from
+        ``v_gmr(x) - exp(-|x|^2 / (2 r^2)) v_gmr(0)`` (:func:`clfgmr.field.local_rest`), offsets uncorrected.
     rho0_data : float or None
         Sontag's gain on the data, ``0 < rho0_data <= rho0``: the gain is ``rho0 - (rho0 -
         rho0_data) psi(x) w(x)``, ``psi`` the coverage of the Gaussians (:func:`clfgmr.gmr.coverage`)
@@ -161,7 +159,6 @@ class GuidanceModel:
     envelope: SpeedEnvelope | None = field(default=None, kw_only=True)
     margin: DisturbanceMargin | None = field(default=None, kw_only=True)
     rest_at_target: bool = field(default=False, kw_only=True)
-    #: the local rest's radius, internal units (None: none), see clfgmr.field.local_rest
     rest_radius: float | None = field(default=None, kw_only=True)
     #: Sontag's gain on the data (rho0 away from it; None: rho0 everywhere), see clfgmr.field
     rho0_data: float | None = field(default=None, kw_only=True)
