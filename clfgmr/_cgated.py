@@ -68,9 +68,10 @@ class GatedGMR:
     ``x -> (m_k, [q_k])``;
     ``experts[k]``: ``x -> A_k x_i + c_k``; ``loop``: ``(x, v_gmr, psi) -> (v, u)``, the model's
     closed loop with the GMR field and the coverage as inputs, and with ``loop_gmr`` a third
-    output, the GMR field the closed loop starts from (the local rest's, which is not the input
-    one); ``velocity_scale``: the model's (``v_gmr`` is returned in physical units). The C between them performs the model's own
-    operations in its order (``e_k = exp(m_k)``, the sums in component order, the division
+    output, the GMR field the closed loop starts from (the local rest's, not the input one);
+    ``velocity_scale``: the model's (``v_gmr`` is returned in physical units). The C between
+    them performs the model's own operations in its order (``e_k = exp(m_k)``, the sums in
+    component order, the division
     ``num / s`` that CasADi makes of ``num * (1 / s)``, the coverage's product), except that a
     Gaussian with ``m_k < SKIP_BELOW`` is left out of the sums (no ``exp``, no expert) and a
     coverage factor with ``q_k < COVERAGE_SKIP_BELOW`` is left out of the product. The second is

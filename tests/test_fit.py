@@ -228,7 +228,9 @@ def test_the_local_rest_makes_the_target_an_equilibrium_without_touching_the_off
     end = model.rollout(np.array([p[0] for p in demos.positions]), 0.04, 1500)[:, -1]
     assert np.all(np.linalg.norm(end, axis=1) < 1e-6)
     with pytest.raises(ValueError, match="rest_radius must be"):
-        quick_options(rest_radius=0.0)
+        quick_options(rest_at_target=True, rest_radius=0.0)
+    with pytest.raises(ValueError, match="give it with rest_at_target=True"):
+        quick_options(rest_at_target=False, rest_radius=0.2)
 
 
 @pytest.mark.parametrize("rest", [False, True, "local"])

@@ -197,6 +197,8 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "wide"]), "xy")
     with pytest.raises(UsageError, match="rest_radius"):
         fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "-0.1"]), "xy")
+    with pytest.raises(UsageError, match="give it with rest_at_target=True"):
+        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "0.1", "--no-rest"]), "xy")
 
 
 def test_the_em_start_of_each_state_and_its_flags():

@@ -364,6 +364,9 @@ class FitOptions:
         if self.rho0_data not in (None, "auto") and float(self.rho0_data) > self.rho0:
             raise ValueError(f"rho0_data must be at most rho0 = {self.rho0:g} (the gain on the data is the weaker one), "
                              f"got {self.rho0_data!r}")
+        if self.rest_radius is not None and not self.rest_at_target:
+            raise ValueError(f"rest_radius={self.rest_radius!r} is the local rest at the target: give it with "
+                             "rest_at_target=True (without the rest it would do nothing)")
         if self.solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
             raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's: give solver='ipopt' with it (the "
                              "Levenberg-Marquardt loop, solver='lm', takes 'gauss-newton' or 'secant')")
