@@ -170,11 +170,10 @@ class FitOptions:
     rest_radius : float or None
         With ``rest_at_target``, rest by a local correction instead of the offsets': the field
         starts from ``v_gmr(x) - exp(-|x|^2 / (2 r^2)) v_gmr(0)`` (:func:`clfgmr.field.local_rest`;
-        ``r`` in internal units, where the largest |position| of the demos per axis is 1), which
-        is exactly 0 at the target and leaves the GMR as it is a few radii away; the same
-        guarantees (``f(0) = 0``, ``|f(x)| <= c |x|``) for any parameters. The offsets' correction
-        moves the field of every Gaussian active at the target, i.e. along the demos' last
-        stretch. None (default): the offsets' correction.
+        ``r`` internal: the demos' largest |position| per axis is 1), 0 at the target and the GMR
+        a few radii away, with the rest's guarantees for any parameters; the offsets' correction
+        moves the field along the demos' last stretch. Refused without ``rest_at_target``. None
+        (default): the offsets' (measured, not a default: docs/benchmarks.md, "The local rest").
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
         means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
