@@ -5,6 +5,7 @@
     python scripts/bench_lasa.py --shapes Angle Sshape --csv out.csv
     python scripts/bench_lasa.py --protocol all-demos [--variant NAME:KEY=VAL,KEY=VAL ...]
     python scripts/bench_lasa.py --variant NAME:KEY=VAL,... [--no-defaults] [--perturb]   # split protocol, side by side
+    python scripts/bench_lasa.py --protocol all-demos --seeds 0 1 2 [--variant ...]   # each fit once per seed
 
 ``--perturb`` adds item 8 of the convergence issue: every variant refitted with seed 1, with every
 100th training sample dropped and with the data moved by 0.01 mm, each scored against the
@@ -60,14 +61,14 @@ QUICK = ("Angle", "Sshape", "GShape", "Snake")
 K = 5
 
 
-def gmr_alone(train, k=K):
-    """The EM GMR warm start of clfgmr, as a model (its closed loop is not used)."""
+def gmr_alone(train, k=K, seed=0):
+    """The EM GMR warm start of clfgmr (EM seeded ``seed``), as a model (its closed loop is not used)."""
     from clfgmr import GuidanceModel, Scaling
     from clfgmr.gmr import fit_gmm
 
     x, v = train.stacked()
     scaling = Scaling.from_data(x, v)
-    gmm = fit_gmm(x / scaling.position_scale, v / scaling.velocity_scale, k, 0)
+    gmm = fit_gmm(x / scaling.position_scale, v / scaling.velocity_scale, k, seed)
     d = train.n_dims
     return GuidanceModel(gmm, np.eye(d), np.zeros((0, d, d)), np.zeros((0, d)), scaling, 0.1)
 
@@ -79,6 +80,8 @@ def score(model, evaluation, field, method="rk4"):
         warnings.simplefilter("ignore")
         scores = evaluate_demos(model, evaluation, field=field, method=method)
         conv = convergence_from_random_starts(model, evaluation, n_starts=1000, field=field, method=method)
+        # the fitted model's own GMR, without the correction: how far the joint fit moved it
+        own = evaluate_demos(model, evaluation, field="gmr", method=method) if field == "closed-loop" else []
     finite = [s for s in scores if math.isfinite(s.sea) and math.isfinite(s.dtw)]
 
     def mean(xs: list[float]) -> float:
@@ -92,6 +95,7 @@ def score(model, evaluation, field, method="rk4"):
         "convergence": conv.fraction,
         # what the guarantee changes in the GMR's velocity at the samples (metrics.correction_ratio)
         "correction": mean([s.correction for s in scores]) if field == "closed-loop" else math.nan,
+        "sea_own_gmr": mean([s.sea for s in own if math.isfinite(s.sea)]) if own else math.nan,
     }
 
 
@@ -203,15 +207,22 @@ def _fit_options(opts, data, k):
     return {"n_gaussians": k, "n_asym": 1, "random_state": 0, **opts}
 
 
-def run_variants(shapes, variants, protocol="all-demos", perturb=False):
+def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=None):
     """One table row per shape, GMR alone and each variant side by side (with ``perturb``, a
-    second table of item 8: each variant's SEA after the :data:`PERTURBATIONS`)."""
+    second table of item 8: each variant's SEA after the :data:`PERTURBATIONS`). With ``seeds``
+    (several), GMR alone and every variant are fitted once per seed (``random_state``), in columns
+    ``NAME@SEED``, and a last table gives each one's mean over the shapes per seed."""
     from clfgmr import fit
 
+    gmr_columns = [("gmr", 0)] if not seeds else [(f"gmr@{s}", s) for s in seeds]
+    if seeds:
+        variants = [(f"{label}@{s}", {**opts, "random_state": s}) for label, opts in variants for s in seeds]
     results, changes = [], []
     for name in shapes:
         train, evaluation, k, method = protocol_data(name, protocol)
-        row = {"shape": name, "gmr": score(gmr_alone(train, k), evaluation, "gmr", method)}
+        row = {"shape": name}
+        for label, seed in gmr_columns:
+            row[label] = score(gmr_alone(train, k, seed), evaluation, "gmr", method)
         moved = {"shape": name}
         for label, opts in variants:
             t0 = time.perf_counter()
@@ -232,11 +243,12 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False):
         changes.append(moved)
         print(f"{name:8s} " + "  ".join(f"{lab} SEA {r['sea']:7.1f} conv {100 * r['convergence']:5.1f} %"
                                         + (f" corr {100 * r['correction']:4.1f} %" if math.isfinite(r["correction"]) else "")
+                                        + (f" own GMR {r['sea_own_gmr']:7.1f}" if math.isfinite(r["sea_own_gmr"]) else "")
                                         for lab, r in row.items() if lab != "shape"), flush=True)
         if perturb:
             print(f"{'':8s} " + "  ".join(f"{lab} refits SEA " + " / ".join(f"{r['sea']:.0f}" for r in refits)
                                            for lab, refits in moved.items() if lab != "shape"), flush=True)
-    labels = ["gmr"] + [lab for lab, _ in variants]
+    labels = [lab for lab, _ in gmr_columns] + [lab for lab, _ in variants]
     head = "| shape | " + " | ".join(f"SEA {lab} [mm²] | conv. {lab}" for lab in labels) + " | " + \
         " | ".join(f"fit {lab}" for lab, _ in variants) + " |"
     lines = [head, "|" + "---|" * (1 + 2 * len(labels) + len(variants))]
@@ -251,6 +263,24 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False):
         lines.append("| " + " | ".join(cells) + " |")
     if perturb:
         lines += ["", perturbation_table(results, changes, [lab for lab, _ in variants])]
+    if seeds:
+        lines += ["", seed_table(results, labels, seeds)]
+    return "\n".join(lines)
+
+
+def seed_table(results, labels, seeds):
+    """Per method (GMR alone, each variant): the mean SEA over the shapes for each seed, their mean
+    and spread, and the fits with fewer than all random starts home: how much of a difference
+    between two variants the seed alone makes."""
+    lines = ["| method | mean SEA over the shapes, seed " + " / ".join(str(s) for s in seeds)
+             + " [mm²] | mean of the seeds | spread (max - min) | fits below 100 % home |",
+             "|---|---|---|---|---|"]
+    for base in dict.fromkeys(lab.rsplit("@", 1)[0] for lab in labels):
+        means = [statistics.fmean(r[f"{base}@{s}"]["sea"] for r in results) for s in seeds]
+        below = sum(r[f"{base}@{s}"]["convergence"] < 1 for r in results for s in seeds)
+        lines.append(f"| {base} | " + " / ".join(f"{m:.0f}" for m in means) + f" | {statistics.fmean(means):.0f} | "
+                     f"{max(means) - min(means):.0f} | " + ("" if base == "gmr" else f"{below} of {len(results) * len(seeds)}")
+                     + " |")
     return "\n".join(lines)
 
 
@@ -327,6 +357,9 @@ def main() -> None:
                              "protocol the run prints a side-by-side table and writes nothing")
     parser.add_argument("--no-defaults", action="store_true",
                         help="with --variant: leave out the library defaults' column (half the fits)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=None, metavar="SEED",
+                        help="with --protocol all-demos or --variant: fit GMR alone and every variant once per seed "
+                             "(random_state) and add each one's mean SEA per seed (how much the seed alone moves it)")
     parser.add_argument("--perturb", action="store_true",
                         help="with --variant or all-demos: also refit each variant with seed 1, every 100th training "
                              "sample dropped and the data moved by 0.01 mm (item 8; 4x the fits)")
@@ -335,15 +368,20 @@ def main() -> None:
         shapes = args.shapes or (list(ALL_DEMOS_SHAPES) if args.protocol == "all-demos" else
                                  list(QUICK) if args.quick else list(SHAPES))
         variants = ([] if args.no_defaults and args.variant else [("clfgmr", {})]) + [variant(v) for v in args.variant]
+        if args.seeds and args.perturb:
+            parser.error("--seeds and --perturb do not go together (--perturb refits with seed 1 itself)")
+        if args.seeds and any("random_state" in opts for _, opts in variants):
+            parser.error("--seeds sets random_state: leave it out of the variants")
         cmd = (f"python scripts/bench_lasa.py --protocol {args.protocol}" + "".join(f" --variant {v}" for v in args.variant)
-               + (" --no-defaults" if args.no_defaults else "") + (" --perturb" if args.perturb else ""))
+               + (" --no-defaults" if args.no_defaults else "") + (" --perturb" if args.perturb else "")
+               + (" --seeds " + " ".join(str(s) for s in args.seeds) if args.seeds else ""))
         t0 = time.perf_counter()
-        md = run_variants(shapes, variants, args.protocol, args.perturb)
+        md = run_variants(shapes, variants, args.protocol, args.perturb, args.seeds)
         print(f"{cmd}  ({time.perf_counter() - t0:.0f} s)")
         print(md)
         return
-    if args.perturb or args.no_defaults:
-        parser.error("--perturb and --no-defaults need --variant (or --protocol all-demos)")
+    if args.perturb or args.no_defaults or args.seeds:
+        parser.error("--perturb, --seeds and --no-defaults need --variant (or --protocol all-demos)")
     shapes = list(QUICK) if args.quick else (args.shapes or list(SHAPES))
     full = shapes == list(SHAPES)
     t0 = time.perf_counter()
