@@ -3,6 +3,7 @@
 * :func:`swept_error_area` -- SEA (Khansari-Zadeh & Billard 2014; the paper's Table 2),
 * :func:`velocity_rms` -- Vrms at the demonstration samples (no rollout),
 * :func:`correction_ratio` -- how much the guidance changes the GMR's velocity at the samples,
+* :func:`climb_fraction` -- at how many samples the demonstrations climb the model's V,
 * :func:`dtw_distance` -- dynamic time warping between reproduction and demo,
 * :func:`reproduce` / :func:`evaluate_demos` -- per-demo figures, final distances,
 * :func:`convergence_from_random_starts` -- fraction of random starts that reach the target.
@@ -17,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -30,6 +32,7 @@ __all__ = [
     "quadrilateral_areas",
     "velocity_rms",
     "correction_ratio",
+    "climb_fraction",
     "dtw_distance",
     "distance_to_target",
     "reproduce",
@@ -127,6 +130,26 @@ def correction_ratio(model: GuidanceModel, demos: Demonstrations) -> float:
     return float(np.sqrt(float(np.sum(change**2)) / speed2))
 
 
+def climb_fraction(model: GuidanceModel, demos: Demonstrations) -> float:
+    """The share of the demonstrations' samples at which the demonstrated velocity climbs the
+    model's Lyapunov function, ``grad V(x_t) . v_t > 0`` (every state component; samples where
+    ``grad V = 0``, the target, are left out; NaN when none is left).
+
+    The guarantee makes V decrease along the closed loop, so where the demonstrations climb V
+    the guidance cannot follow them, whatever the GMR: it measures what the model's family of V
+    could not fit to the demonstrations, not what the fit traded. (On LASA the six shapes whose
+    demos climb the fitted V at more than 20 % of their samples carried most of the gap to GMR
+    alone; docs/benchmarks.md, "Where the gap to GMR alone is".)"""
+    x, v = demos.stacked()
+    xs = ca.SX.sym("x", model.n_dims)
+    grad_v = ca.Function("clfgmr_grad_v", [xs], [ca.gradient(model.expressions(xs)["V"], xs)])
+    grad = np.asarray(grad_v.map(x.shape[0])(ca.DM(np.ascontiguousarray(x.T)))).T
+    counted = np.any(grad != 0, axis=1)
+    if not np.any(counted):
+        return math.nan
+    return float(np.mean(np.sum(grad[counted] * v[counted], axis=1) > 0))
+
+
 def dtw_distance(a: ArrayLike, b: ArrayLike) -> float:
     """Dynamic time warping distance (sum of Euclidean point distances along the best alignment).
 
@@ -187,6 +210,7 @@ class DemoScore:
     final_distance: float  # after the demo's duration
     final_distance_5x: float  # after 5x the demo's duration
     correction: float = math.nan  # correction_ratio on this demo's samples (closed loop; NaN for field="gmr")
+    climb: float = math.nan  # climb_fraction on this demo's samples (closed loop; NaN for field="gmr")
 
 
 def _position_part(model: GuidanceModel) -> list[int] | None:
@@ -210,8 +234,8 @@ def distance_to_target(model: GuidanceModel, x: ArrayLike) -> FloatArray:
 
 def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = "closed-loop",
                    progress: Callable[[int, int], None] | None = None, method: str = "rk4") -> list[DemoScore]:
-    """SEA, Vrms, DTW, final distances and the guidance's correction for every demo (see the
-    module docstring).
+    """SEA, Vrms, DTW, final distances, the guidance's correction and the share of samples that
+    climb V for every demo (see the module docstring).
 
     ``field="gmr"`` scores the GMR field alone (a reproduction that diverges gives inf/NaN
     figures). DTW is measured on the components :func:`distance_to_target` uses (the plane, the
@@ -238,6 +262,7 @@ def evaluate_demos(model: GuidanceModel, demos: Demonstrations, *, field: str = 
             final_distance=float(distance_to_target(model, rep[-1])),
             final_distance_5x=float(distance_to_target(model, long[i][-1])),
             correction=correction_ratio(model, one) if field == "closed-loop" else math.nan,
+            climb=climb_fraction(model, one) if field == "closed-loop" else math.nan,
         ))
         if progress is not None:
             progress(i + 1, demos.n_demos)

@@ -96,6 +96,8 @@ def score(model, evaluation, field, method="rk4"):
         # what the guarantee changes in the GMR's velocity at the samples (metrics.correction_ratio)
         "correction": mean([s.correction for s in scores]) if field == "closed-loop" else math.nan,
         "sea_own_gmr": mean([s.sea for s in own if math.isfinite(s.sea)]) if own else math.nan,
+        # where the demos climb the model's V, which the closed loop cannot follow (metrics.climb_fraction)
+        "climb": mean([s.climb for s in scores]) if field == "closed-loop" else math.nan,
     }
 
 
@@ -244,6 +246,7 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=No
         print(f"{name:8s} " + "  ".join(f"{lab} SEA {r['sea']:7.1f} conv {100 * r['convergence']:5.1f} %"
                                         + (f" corr {100 * r['correction']:4.1f} %" if math.isfinite(r["correction"]) else "")
                                         + (f" own GMR {r['sea_own_gmr']:7.1f}" if math.isfinite(r["sea_own_gmr"]) else "")
+                                        + (f" climbs V {100 * r['climb']:4.1f} %" if math.isfinite(r["climb"]) else "")
                                         for lab, r in row.items() if lab != "shape"), flush=True)
         if perturb:
             print(f"{'':8s} " + "  ".join(f"{lab} refits SEA " + " / ".join(f"{r['sea']:.0f}" for r in refits)

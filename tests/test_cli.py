@@ -93,10 +93,11 @@ def test_evaluate_json_and_text(small_model, small_log):
         assert d["sea_m2"] > 0 and d["sea_km2"] == pytest.approx(d["sea_m2"] / 1e6, rel=1e-5)
         assert d["vrms_mps"] > 0 and d["dtw_m"] > 0 and d["final_distance_m"] >= 0
         assert 0 <= d["correction_percent"] < 100
+        assert 0 <= d["climbs_v_percent"] <= 100  # metrics.climb_fraction, tested against closed forms
     c = rep["convergence"]
     assert 0 <= c["fraction"] <= 1 and c["n_starts"] == 100 and c["tolerance_m"] > 0 and c["wall_time_s"] > 0
     code, out, err = run_cli("evaluate", path, small_log, "--starts", "50")
-    assert code == 0 and "SEA" in out and "random starts" in out and "corr. [%]" in out
+    assert code == 0 and "SEA" in out and "random starts" in out and "corr. [%]" in out and "climbs V [%]" in out
 
 
 def test_plot_and_export_c(small_model, small_log, tmp_path):
@@ -170,6 +171,8 @@ def test_demo_command(tmp_path):
     assert summary["evaluation"]["convergence"]["n_starts"] == 300
     corr = [d["correction_percent"] for d in summary["evaluation"]["demos"]]
     assert all(0 < c < 100 for c in corr) and f"by {min(corr):.1f}-{max(corr):.1f} %" in out
+    climb = [d["climbs_v_percent"] for d in summary["evaluation"]["demos"]]
+    assert f"Lyapunov function V at {min(climb):.1f}-{max(climb):.1f} %" in out
     model = load_model(folder / "model.json")  # the terms named are the model's own
     for name, term in (("the speed envelope", model.envelope), ("the pull", model.pull), ("the current margin", model.margin)):
         assert (name in out) == (term is not None)

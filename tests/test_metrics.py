@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from clfgmr.metrics import (
+    climb_fraction,
     convergence_from_random_starts,
     correction_ratio,
     dtw_distance,
@@ -125,6 +126,41 @@ def test_correction_ratio_uses_the_distance_components_only():
     vertical = Demonstrations.from_arrays([np.column_stack([0 * z, 0 * z, z])], times=[np.arange(6.0)],
                                           velocities=[np.tile([0.0, 0.0, -0.2], (6, 1))])
     assert correction_ratio(model, vertical) == np.inf
+
+
+def test_climb_fraction_closed_form_on_v_equal_x_squared():
+    """V = |x|^2 (grad V = 2x): a demo climbs V exactly where x . v > 0. One demo along a line
+    that first moves away from the target (20 samples, v = +x), then back (40, v = -x), and ends
+    on it (grad V = 0: left out of the count): 20 / 60. The GMR does not enter."""
+    from clfgmr import Demonstrations
+
+    t = np.arange(61.0)
+    r = np.r_[1.0 + 0.1 * t[:20], np.linspace(3.0, 0.0, 41)]
+    pos = np.column_stack([r, 0.5 * r])
+    vel = np.r_[np.tile([1.0], 20), np.tile([-1.0], 41)][:, None] * pos
+    demos = Demonstrations.from_arrays([pos], times=[t], velocities=[vel])
+    for a_mat in (-np.eye(2), np.eye(2), np.array([[0.0, 1.0], [-1.0, 0.0]])):
+        assert climb_fraction(toy.linear_spiral_model(a_mat), demos) == 20 / 60
+    scores = evaluate_demos(toy.linear_spiral_model(-np.eye(2)), demos)
+    assert scores[0].climb == 20 / 60
+    assert np.isnan(evaluate_demos(toy.linear_spiral_model(-np.eye(2)), demos, field="gmr")[0].climb)
+
+
+def test_climb_fraction_against_finite_differences_of_the_energy():
+    """An asymmetric V (the planted model's WSAQF, scaled states): the sign of grad V . v against
+    central differences of ``model.energy`` along v, on random samples away from a = 0."""
+    from clfgmr import Demonstrations, Scaling
+
+    model = dataclasses.replace(toy.planted_model(), scaling=Scaling(np.array([2.0, 0.5]), 0.7))
+    rng = np.random.default_rng(3)
+    x, v = rng.uniform(-2, 2, (400, 2)), rng.normal(size=(400, 2))
+    h = 1e-6
+    a = (model.energy(x + h * v) - model.energy(x - h * v)) / (2 * h)
+    keep = np.abs(a) > 1e-3 * np.abs(a).max()  # the sign is unambiguous there
+    demos = Demonstrations.from_arrays([x[keep]], times=[np.arange(float(keep.sum()))], velocities=[v[keep]])
+    expected = float(np.mean(a[keep] > 0))
+    assert 0.2 < expected < 0.8
+    assert climb_fraction(model, demos) == expected
 
 
 def test_random_start_convergence_of_a_known_stable_model():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 from typing import Any, TextIO
@@ -72,6 +73,11 @@ def run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         listed = ", ".join(terms[:-1]) + " and " + terms[-1] if len(terms) > 1 else terms[0]
         out.write(f"the law changes the GMR's velocity at the pilot's samples by {min(corr):.1f}-{max(corr):.1f} % of "
                   f"the pilot's speed (RMS per run: {listed})\n")
+        climbs = (d["climbs_v_percent"] for d in summary["evaluation"]["demos"])
+        climb = [c for c in climbs if isinstance(c, float) and math.isfinite(c)]
+        if climb:  # (a run that never moves off the target has none)
+            out.write(f"the pilot's runs climb the law's Lyapunov function V at {min(climb):.1f}-{max(climb):.1f} % of their "
+                      "samples (where they do, the law cannot follow them)\n")
         rs = summary["evaluation"]["no_go"]["random_starts"]
         out.write(f"harbour ({example_path('harbour').name}): {100 * rs['fraction_entering']:.0f} % of {rs['n_starts']} random "
                   f"starts on the water enter the land or its {zones.clearance:g} m clearance (this model does not know "

@@ -101,6 +101,7 @@ def evaluation(model: GuidanceModel, demos: Demonstrations, n_starts: int, geode
         row[f"final_distance_{unit_slug(dist_unit)}"] = s.final_distance
         row[f"final_distance_5x_{unit_slug(dist_unit)}"] = s.final_distance_5x
         row["correction_percent"] = 100 * s.correction
+        row["climbs_v_percent"] = 100 * s.climb
         rows.append(row)
     conv_part = None
     if n_starts:
@@ -140,7 +141,7 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
     heads = {"sea_m2": ("SEA [m²]", ".0f", 10), "sea_km2": ("SEA [km²]", ".4f", 10), "vrms_mps": ("Vrms [m/s]", ".3f", 10),
              "vrms_radps": ("Vrms [rad/s]", ".4f", 12), "dtw_m": ("DTW [m]", ".0f", 9), "dtw_per_point_m": ("DTW/pt [m]", ".2f", 10),
              "final_distance_m": ("end 1x [m]", ".2f", 10), "final_distance_5x_m": ("end 5x [m]", ".2f", 10),
-             "correction_percent": ("corr. [%]", ".1f", 9)}
+             "correction_percent": ("corr. [%]", ".1f", 9), "climbs_v_percent": ("climbs V [%]", ".1f", 12)}
     cols = [(k, heads.get(k, (k, ".4g", max(10, len(k))))) for k in keys]
     out.write("  " + f"{'demo':<10s}" + "".join(f" {h:>{w}s}" for _, (h, _, w) in cols) + "\n")
     for d in demos:
@@ -148,6 +149,9 @@ def print_evaluation(report: dict[str, Any], out: TextIO, title: str) -> None:
     if any("correction_percent" in d for d in demos):
         out.write("  corr.: the RMS change the guarantee and the guidance terms make to the GMR's velocity at the "
                   "demo's samples, % of the demo's RMS speed (position part; metrics.correction_ratio)\n")
+    if any("climbs_v_percent" in d for d in demos):
+        out.write("  climbs V: % of the demo's samples where its velocity climbs the model's Lyapunov function V, which "
+                  "the guidance cannot follow (metrics.climb_fraction)\n")
     c = report["convergence"]
     if c:
         tol = next(v for k, v in c.items() if k.startswith("tolerance_"))
