@@ -3,7 +3,7 @@
 
 docs/benchmarks.md ("Where the gap to GMR alone is") found that six LASA shapes, whose
 demonstrations climb the fitted WSAQF at 21-30 % of their samples, carry most of the gap. This
-script keeps EM-GMR (K = 8, seeded 0) fixed and fits only the Lyapunov function, by Ipopt
+script keeps EM-GMR (K = 8, seeded ``--seed``, default 0) fixed and fits only the Lyapunov function, by Ipopt
 (L-BFGS) on the closed-loop velocity error at every 5th sample, with Sontag's formula at a
 constant gain ``rho0`` (no gain on the data, no control step, no rest), for two families:
 
@@ -51,17 +51,18 @@ def _spd(l: ca.MX) -> ca.MX:
     return ca.mtimes(c, c.T)
 
 
-def run_shape(name: str, family: str, layers: int, centres: int, width: float, rho0: float) -> dict[str, float]:
+def run_shape(name: str, family: str, layers: int, centres: int, width: float, rho0: float,
+              seed: int = 0) -> dict[str, float]:
     from problems.lasa import load_shape
 
     data = load_shape(name)
-    gmr = gmr_alone(data, 8)
+    gmr = gmr_alone(data, 8, seed)
     ps, vs = np.asarray(gmr.scaling.position_scale), np.asarray(gmr.scaling.velocity_scale)
     params_gmr = gmr.field_parameters()
     x, v = data.stacked()
     z, w = x / ps, v / vs
     nc = centres if family == "diffeo" else 0
-    cent = KMeans(nc, n_init=4, random_state=0).fit(z).cluster_centers_ if nc else np.zeros((0, 2))
+    cent = KMeans(nc, n_init=4, random_state=seed).fit(z).cluster_centers_ if nc else np.zeros((0, 2))
     n_c = 2 * nc * layers
     th = ca.SX.sym("theta", 3 + 3 + 2 + n_c)  # P0's factor, P1's factor, mu, the bumps' coefficients
     p0r = _spd(th[0:3])
@@ -137,6 +138,7 @@ def main() -> None:
     parser.add_argument("--centres", type=int, default=16)
     parser.add_argument("--width", type=float, default=0.3)
     parser.add_argument("--rho0", type=float, default=0.2)
+    parser.add_argument("--seed", type=int, default=0, help="EM's and the bump centres' k-means seed")
     args = parser.parse_args()
     shapes = args.shapes or list(SHAPES)
     families = ("wsaqf", "diffeo") if args.family == "both" else (args.family,)
@@ -144,7 +146,7 @@ def main() -> None:
     for name in shapes:
         cells = []
         for fam in families:
-            r = run_shape(name, fam, args.layers, args.centres, args.width, args.rho0)
+            r = run_shape(name, fam, args.layers, args.centres, args.width, args.rho0, args.seed)
             rows[fam].append(r)
             cells.append(f"{fam} J {r['J']:.4f} SEA {r['sea']:7.1f} climbs V {100 * r['climb']:4.1f} % "
                          f"home {100 * r['home']:5.1f} % ({r['fit_time']:.0f} s)")
