@@ -150,6 +150,11 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     from clfgmr.cli.fit import fit_options_of
 
     parser = build_parser()
+
+    def options(*flags: str, state: str = "xy"):
+        """The FitOptions of ``clfgmr fit log.csv -o m.json FLAGS`` for a state."""
+        return fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", *flags]), state)
+
     args = parser.parse_args(["fit", "log.csv", "-o", "m.json", "--envelope", "off", "--decay", "0.01", "--margin",
                               "off", "--corridor", "12", "--corridor-time", "5", "--no-rest"])
     opts = fit_options_of(args, "xy")
@@ -159,46 +164,46 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
     with pytest.raises(UsageError, match="--envelope: 'fast' is not a factor or 'off'"):
         fit_options_of(bad, "xy")
     assert isinstance(args, argparse.Namespace)
-    gain = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0", "0.3", "--rho0-data", "0.03"]), "xy")
+    gain = options("--rho0", "0.3", "--rho0-data", "0.03")
     assert (gain.rho0, gain.rho0_data) == (0.3, 0.03) and fit_options_of(args, "xy").rho0_data is None
-    ipopt = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--solver", "ipopt", "--core", "off"]), "xy")
+    ipopt = options("--solver", "ipopt", "--core", "off")
     assert (ipopt.solver, ipopt.core_spacing) == ("ipopt", None)
     assert (fit_options_of(args, "xy").solver, fit_options_of(args, "xyh").core_spacing) == ("lm", 0.005)
     assert (fit_options_of(args, "polar").solver, fit_options_of(args, "polar").core_spacing) == ("lm", 0.005)
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "0.01"]), "xy").core_spacing == 0.01
+    assert options("--core", "0.01").core_spacing == 0.01
     with pytest.raises(UsageError, match="--core: 'fine' is not a block length or 'off'"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "fine"]), "xy")
+        options("--core", "fine")
     with pytest.raises(UsageError, match="core_spacing"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--core", "-1"]), "xy")
-    pulled = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "20", "--p0-floor", "0"]), "xy")
+        options("--core", "-1")
+    pulled = options("--pull", "20", "--p0-floor", "0")
     assert (pulled.corridor_pull, pulled.p0_floor, pulled.pull_saturation) == (20.0, 0.0, "tanh")
-    cheap = fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull-saturation", "rational"]), "xyh")
+    cheap = options("--pull-saturation", "rational", state="xyh")
     assert cheap.pull_saturation == "rational"
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "off"]), "xy").corridor_pull is None
+    assert options("--pull", "off").corridor_pull is None
     with pytest.raises(UsageError, match="--pull: 'soon' is not a time in s or 'off'"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--pull", "soon"]), "xy")
+        options("--pull", "soon")
     with pytest.raises(UsageError, match="p0_floor"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--p0-floor", "1"]), "xy")
+        options("--p0-floor", "1")
     with pytest.raises(UsageError, match="rho0_data must be at most rho0"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rho0-data", "0.5"]), "xy")
+        options("--rho0-data", "0.5")
     # the proximal term: on for the planar states, off for polar (measured worse there), a weight or off
     assert [fit_options_of(args, s).proximal_weight for s in ("xy", "xyh", "polar")] == [0.01, 0.01, None]
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "off"]), "xyh").proximal_weight is None
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "0.1"]), "polar").proximal_weight == 0.1
+    assert options("--proximal", "off", state="xyh").proximal_weight is None
+    assert options("--proximal", "0.1", state="polar").proximal_weight == 0.1
     with pytest.raises(UsageError, match="--proximal: 'some' is not a weight or 'off'"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "some"]), "xy")
+        options("--proximal", "some")
     with pytest.raises(UsageError, match="proximal_weight"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--proximal", "0"]), "xy")
+        options("--proximal", "0")
     # the local rest: off by default (the offsets' rest), a fraction, refused when not a positive number
     assert fit_options_of(args, "xy").rest_radius is None
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "0.1"]), "xyh").rest_radius == 0.1
-    assert fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "off"]), "xy").rest_radius is None
+    assert options("--rest-radius", "0.1", state="xyh").rest_radius == 0.1
+    assert options("--rest-radius", "off").rest_radius is None
     with pytest.raises(UsageError, match="--rest-radius: 'wide' is not a fraction or 'off'"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "wide"]), "xy")
+        options("--rest-radius", "wide")
     with pytest.raises(UsageError, match="rest_radius"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "-0.1"]), "xy")
+        options("--rest-radius", "-0.1")
     with pytest.raises(UsageError, match="give it with rest_at_target=True"):
-        fit_options_of(parser.parse_args(["fit", "log.csv", "-o", "m.json", "--rest-radius", "0.1", "--no-rest"]), "xy")
+        options("--rest-radius", "0.1", "--no-rest")
 
 
 def test_the_em_start_of_each_state_and_its_flags():
