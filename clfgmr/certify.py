@@ -242,6 +242,8 @@ def _facts(model: GuidanceModel) -> dict[str, Any]:
         "p0_eigenvalues": eig0.tolist(),
         "p_asym_eigenvalues": eig_l,
         "spd": bool(eig0.min() > 0 and all(min(e) > 0 for e in eig_l)),
+        # V = W(tau(x)): tau is a diffeomorphism fixing the target when every layer's bound is below 1
+        "warp_lipschitz_bounds": model.warp.lipschitz_bounds() if model.warp is not None else None,
         "rho0": model.rho0,
         "rho0_data": model.rho0_data,
         "rho0_data_rule": model.rho0_data_rule if model.rho0_data is not None else None,

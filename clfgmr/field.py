@@ -40,8 +40,10 @@ from ._typing import FloatArray
 from .clf import energy, energy_curvature, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field, piece_weights
 from .modulation import Modulation
+from .warp import Warp, WarpTrace, pull_back, push_forward, trace
 
-__all__ = ["FieldParameters", "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
+__all__ = ["FieldParameters", "Energy", "energy_terms", "curvature",
+           "Envelope", "Margin", "LoopSettings", "ClosedLoop", "closed_loop", "energy_of",
            "envelope_for", "Pull", "descent_weight", "local_rest", "DESCENT_SPEED", "RHO0_DATA_RULES", "StepGuard"]
 
 #: Where the gain on the data applies: ``"climb"`` (weak on the data where the nominal field goes
@@ -62,7 +64,11 @@ class FieldParameters:
     priors : (K, 1);  mu_x, offsets : K entries of (d, 1);  precision_chol, gains : K of (d, d)
         The GMR in regression form (see :mod:`clfgmr.gmr`).
     p0 : (d, d);  p_asym : L entries of (d, d);  mu_asym : L entries of (d, 1)
-        The WSAQF energy (symmetric positive definite ``P``).
+        The WSAQF energy ``W`` (symmetric positive definite ``P``).
+    rest_radius : float or None
+        The local rest's radius (:func:`local_rest`; None: none).
+    warp : Warp or None
+        The warp ``tau`` of :mod:`clfgmr.warp`: ``V = W(tau(x))`` (None: ``V = W``).
     """
 
     priors: Sym
@@ -74,6 +80,7 @@ class FieldParameters:
     p_asym: list[Sym]
     mu_asym: list[Sym]
     rest_radius: float | None = None
+    warp: Warp | None = None
 
     def gmr(self, x: Sym) -> Sym:
         """The GMR field ``v_gmr(x)``, shape (d, n_points)."""
@@ -178,9 +185,10 @@ class StepGuard:
     step: float
     gain: float
 
-    def term(self, x: Sym, v: Sym, grad: Sym, params: FieldParameters) -> Sym:
-        """``e_h`` at internal states ``x`` (d, n) for the nominal field ``v`` and ``grad V`` (d, n): (1, n)."""
-        e = (0.5 * self.gain * self.step) * energy_curvature(x, v, params.p0, params.p_asym, params.mu_asym)
+    def term(self, x: Sym, v: Sym, grad: Sym, params: FieldParameters, energy: Energy | None = None) -> Sym:
+        """``e_h`` at internal states ``x`` (d, n) for the nominal field ``v`` and ``grad V`` (d, n): (1, n)
+        (``energy``: :func:`energy_terms` at ``x`` if the caller has it)."""
+        e = (0.5 * self.gain * self.step) * curvature(energy_terms(x, params) if energy is None else energy, v, params)
         r2 = ca.sum1(x * x)
         g2 = ca.sum1(grad * grad)
         q = ca.sqrt(g2 * r2 + (g2 * r2 == 0)) * (g2 * r2 > 0) / self.step  # |b| |x| / h, derivative finite at 0
@@ -290,8 +298,8 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     v_gmr = params.gmr(x)
     if params.rest_radius is not None:
         v_gmr = v_gmr - local_rest(x, params.gmr_at_target(), params.rest_radius)
-    grad = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
-    v = energy_of(x, params)
+    terms = energy_terms(x, params)
+    grad, v = terms.grad, terms.value
     decay = None if settings.decay is None else settings.decay * v
     if settings.pull is None:
         pull = None
@@ -306,7 +314,7 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
         rho0 = settings.rho0 - (settings.rho0 - settings.rho0_data) * weak
     extra = decay
     if settings.step is not None:
-        guard = settings.step.term(x, nominal, grad, params)
+        guard = settings.step.term(x, nominal, grad, params, terms)
         extra = guard if extra is None else extra + guard
     u = sontag_control(nominal, grad, rho0, extra)
     if pull is not None:
@@ -377,5 +385,40 @@ def envelope_for(groups: Sequence[Sequence[int]], limits: Sequence[float], veloc
 
 
 def energy_of(x: Sym, params: FieldParameters) -> Sym:
-    """The WSAQF energy ``V(x)``, shape (1, n_points)."""
-    return energy(x, params.p0, params.p_asym, params.mu_asym)
+    """The energy ``V(x) = W(tau(x))`` (``W(x)`` without a warp), shape (1, n_points)."""
+    return energy_terms(x, params).value
+
+
+@dataclass(frozen=True)
+class Energy:
+    """``V`` (1, n) and ``grad V`` (d, n) at some states, and with a warp the warped states
+    ``y = tau(x)``, ``grad W(y)`` (d, n) and the :class:`clfgmr.warp.WarpTrace` (else None)."""
+
+    value: Sym
+    grad: Sym
+    y: Sym
+    grad_w: Sym
+    warp_trace: WarpTrace | None = None
+
+
+def energy_terms(x: Sym, params: FieldParameters) -> Energy:
+    """``V = W(tau(x))`` and ``grad V = D tau^T grad W(tau(x))`` at states ``x`` (d, n)
+    (:mod:`clfgmr.warp`; ``V = W`` without a warp), with what :func:`curvature` needs."""
+    if params.warp is None:
+        g = energy_gradient(x, params.p0, params.p_asym, params.mu_asym)
+        return Energy(energy(x, params.p0, params.p_asym, params.mu_asym), g, x, g)
+    tr = trace(x, params.warp)
+    g_w = energy_gradient(tr.y, params.p0, params.p_asym, params.mu_asym)
+    return Energy(energy(tr.y, params.p0, params.p_asym, params.mu_asym), pull_back(tr, params.warp, g_w), tr.y, g_w, tr)
+
+
+def curvature(terms: Energy, v: Sym, params: FieldParameters) -> Sym:
+    """A continuous bound of the second derivative of ``t -> V(x + t v)`` at 0 (1, n): without a warp
+    :func:`clfgmr.clf.energy_curvature`; with one, ``max(c_W(y, y') + grad W(y) . y'', 0)`` with
+    ``(y', y'')`` the first and second derivatives of ``tau`` along ``v`` (the exact second derivative
+    is ``y'^T hess W y' + grad W . y''``, and ``c_W`` bounds the first term)."""
+    if params.warp is None or terms.warp_trace is None:
+        return energy_curvature(terms.y, v, params.p0, params.p_asym, params.mu_asym)
+    first, second = push_forward(terms.warp_trace, params.warp, v)
+    bound = energy_curvature(terms.y, first, params.p0, params.p_asym, params.mu_asym) + ca.sum1(terms.grad_w * second)
+    return positive_part(bound)

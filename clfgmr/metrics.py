@@ -316,10 +316,16 @@ def settled_level(model: GuidanceModel, tolerance: float) -> float:
     ``V(z) >= z^T P_0 z >= min over the other components = z_p^T S z_p >= lambda_min(S) |z_p|^2``
     (the asymmetric terms are squares), and the distance is at most ``s |z_p|``. ``dV/dt < 0``
     along every trajectory of the closed loop, so a state below ``c`` stays within
-    ``tolerance`` of the target for ever.
+    ``tolerance`` of the target for ever. With a warp ``tau`` (``V = W(tau(z))``, which mixes the
+    components) ``c = lambda_min(P_0) k^2 (tolerance / s)^2`` with ``k = prod_i (1 - L_i)``:
+    ``V >= lambda_min(P_0) |tau(z)|^2 >= lambda_min(P_0) k^2 |z|^2`` (:meth:`clfgmr.warp.EnergyWarp.contraction`).
     """
     p0 = np.asarray(model.p0, dtype=float)
     comps = _distance_components(model)
+    if model.warp is not None:
+        lam = float(np.linalg.eigvalsh((p0 + p0.T) / 2)[0]) * model.warp.contraction() ** 2
+        s = float(np.max(np.asarray(model.scaling.position_scale, dtype=float)[comps]))
+        return max(lam, 0.0) * (tolerance / s) ** 2
     rest = [i for i in range(p0.shape[0]) if i not in comps]
     schur = p0[np.ix_(comps, comps)]
     if rest:

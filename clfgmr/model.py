@@ -28,6 +28,7 @@ from .gmr import GMMParameters, responsibilities
 from .integrate import METHODS, advance, compiled, rollout, step_function
 from .state import StateSpace
 from .terms import ControlStep, CorridorPull, DisturbanceMargin, NoGoModulation, SpeedEnvelope, loop_settings
+from .warp import EnergyWarp
 
 __all__ = ["GuidanceModel", "SpeedEnvelope", "DisturbanceMargin", "CorridorPull", "ControlStep", "NoGoModulation", "FitResult",
            "StageResult", "FIELDS", "STATE_KEYS", "loop_settings"]
@@ -143,6 +144,9 @@ class GuidanceModel:
     no_go : NoGoModulation or None
         No-go zones the guidance keeps out of: near them the plane part of ``f`` is turned away
         from them (:class:`clfgmr.terms.NoGoModulation`; there ``dV/dt < 0`` is not guaranteed).
+    warp : EnergyWarp or None
+        The warp ``tau`` of the energy, ``V = W(tau(x))`` with ``W`` the WSAQF of ``p0, p_asym,
+        mu_asym`` (:mod:`clfgmr.warp`; None: ``V = W``).
     """
 
     gmm: GMMParameters
@@ -169,6 +173,8 @@ class GuidanceModel:
     control_step: ControlStep | None = field(default=None, kw_only=True)
     #: no-go zones the field keeps out of (None: none), see clfgmr.terms.NoGoModulation
     no_go: NoGoModulation | None = field(default=None, kw_only=True)
+    #: the warp of the energy, V = W(tau(x)) (None: V = W), see clfgmr.warp
+    warp: EnergyWarp | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         d = self.gmm.n_dims
@@ -199,6 +205,8 @@ class GuidanceModel:
             raise ValueError(f"pull components {self.pull.components!r} name components beyond the {d} dimensions")
         if self.no_go is not None and max(self.no_go.components) >= d:
             raise ValueError(f"no-go components {self.no_go.components!r} name components beyond the {d} dimensions")
+        if self.warp is not None and self.warp.centres.shape[1] != d:
+            raise ValueError(f"the warp's centres have {self.warp.centres.shape[1]} dimensions, the model {d}")
         if self.margin is not None and max(self.margin.components) >= d:
             raise ValueError(f"margin components {self.margin.components!r} name components beyond the {d} dimensions")
         clash = [k for k in STATE_KEYS if k in self.metadata]
@@ -229,7 +237,8 @@ class GuidanceModel:
                  f"margin {self.margin.speed:g}" if self.margin is not None else "",
                  f"corridor pull {self.pull.time:g} s" if self.pull is not None else "",
                  f"control step {self.control_step.period:g} s" if self.control_step is not None else "",
-                 f"no-go zones ({len(self.no_go.segments)} edges)" if self.no_go is not None else ""]
+                 f"no-go zones ({len(self.no_go.segments)} edges)" if self.no_go is not None else "",
+                 f"warped V ({self.warp.n_layers}x{self.warp.centres.shape[0]})" if self.warp is not None else ""]
         fit = ""
         if self.fit_result is not None:
             fit = f", fit J={self.fit_result.objective:.4g} ({self.fit_result.status}, {self.fit_result.iterations} it)"
@@ -270,6 +279,7 @@ class GuidanceModel:
             [ca.DM(p) for p in self.p_asym],
             [ca.DM(m) for m in self.mu_asym],
             rest_radius=self.rest_radius,
+            warp=None if self.warp is None else self.warp.symbolic(),
         )
 
     def loop_settings(self) -> LoopSettings:

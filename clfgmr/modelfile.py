@@ -12,8 +12,10 @@ it) and ``"control_step"`` (``{"period", "gain"}``, seconds and a factor); versi
 of the local frame, the clearance and the barrier's lengths, the zones' file and sha256); version 6
 adds ``"saturation": "rational"`` to ``"corridor_pull"`` (:class:`clfgmr.terms.CorridorPull`: a
 pull without it is the ``tanh`` of the earlier versions); version 7 adds ``"rest_radius"`` (the
-local rest at the target, internal units: :func:`clfgmr.field.local_rest`); a key this reader
-does not know is refused)::
+local rest at the target, internal units: :func:`clfgmr.field.local_rest`); version 8 adds
+``"energy_warp"`` (``{"width", "centres", "coefficients"}``, internal units: the warp ``tau`` of
+``V = W(tau(x))``, :class:`clfgmr.warp.EnergyWarp`, each layer's Lipschitz bound checked below 1);
+a key this reader does not know is refused)::
 
     {
       "format": "clfgmr-model",
@@ -85,6 +87,7 @@ from .model import (
     NoGoModulation,
     SpeedEnvelope,
 )
+from .warp import EnergyWarp
 
 __all__ = ["save_model", "load_model", "model_document", "model_from_document", "model_hash", "read_key",
            "sign_model_file", "SIGNATURE_ALGORITHM",
@@ -97,8 +100,8 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: the term) are version 3; models with a decay rate, an envelope, a margin, the rest or
 #: ``rho0_data`` (coverage rule) but no pull are version 2, models with none of them version 1,
 #: which every clfgmr reads.
-SCHEMA_VERSION = 7
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
+SCHEMA_VERSION = 8
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 _V3_KEYS = ("corridor_pull",)
 _V4_KEYS = ("rho0_data_rule", "control_step")
@@ -106,10 +109,12 @@ _V4_KEYS = ("rho0_data_rule", "control_step")
 _V5_KEYS = ("no_go",)
 #: the local rest (``"rest_radius"``: readers of versions 1-6 would evaluate the GMR without it)
 _V7_KEYS = ("rest_radius",)
+#: the warp of the energy (``"energy_warp"``: readers of versions 1-7 would evaluate V = W)
+_V8_KEYS = ("energy_warp",)
 #: Every key a model's content may hold (any other is refused: a term this clfgmr does not know
 #: would otherwise be dropped silently and another field evaluated).
 _KNOWN_KEYS = frozenset(("n_dims", "n_gaussians", "n_asym", "rho0", "scaling", "gmm", "clf", "metadata", "fit_result",
-                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS, *_V5_KEYS, *_V7_KEYS))
+                         *_V2_KEYS, *_V3_KEYS, *_V4_KEYS, *_V5_KEYS, *_V7_KEYS, *_V8_KEYS))
 FORMAT = "clfgmr-model"
 
 
@@ -170,6 +175,8 @@ def _content(model: GuidanceModel) -> dict[str, Any]:
         content["control_step"] = model.control_step.to_dict()
     if model.no_go is not None:
         content["no_go"] = model.no_go.to_dict()
+    if model.warp is not None:
+        content["energy_warp"] = model.warp.to_dict()
     out: dict[str, Any] = content
     return out
 
@@ -224,6 +231,8 @@ def _saturated(content: dict[str, Any]) -> bool:
 
 
 def _version_of(content: dict[str, Any]) -> int:
+    if any(k in content for k in _V8_KEYS):
+        return 8
     if any(k in content for k in _V7_KEYS):
         return 7
     if _saturated(content):
@@ -366,6 +375,8 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
              4: _V5_KEYS}.get(version, ())
     if version < 7:
         later = later + _V7_KEYS
+    if version < 8:
+        later = later + _V8_KEYS
     if any(k in content for k in later):
         raise ModelFileError(f"{where}: a version {version} file cannot hold {', '.join(later)}")
     if version < 6 and _saturated(content):
@@ -375,9 +386,9 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
         if number is not None and (not isinstance(number, (int, float)) or isinstance(number, bool)):
             raise ModelFileError(f"{where}: '{key}' must be a number")
     env_doc, margin_doc, pull_doc = content.get("envelope"), content.get("margin"), content.get("corridor_pull")
-    step_doc, no_go_doc = content.get("control_step"), content.get("no_go")
+    step_doc, no_go_doc, warp_doc = content.get("control_step"), content.get("no_go"), content.get("energy_warp")
     for key, value in (("envelope", env_doc), ("margin", margin_doc), ("corridor_pull", pull_doc),
-                       ("control_step", step_doc), ("no_go", no_go_doc)):
+                       ("control_step", step_doc), ("no_go", no_go_doc), ("energy_warp", warp_doc)):
         if value is not None and not isinstance(value, dict):
             raise ModelFileError(f"{where}: '{key}' must be an object")
     rule = content.get("rho0_data_rule", "coverage")
@@ -399,9 +410,10 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
     pull = CorridorPull.from_dict(pull_doc) if pull_doc is not None else None
     step = ControlStep.from_dict(step_doc) if step_doc is not None else None
     no_go = NoGoModulation.from_dict(no_go_doc) if no_go_doc is not None else None
+    warp = EnergyWarp.from_dict(warp_doc) if warp_doc is not None else None
     return GuidanceModel(gmm, p0, p_asym, mu_asym, scaling, rho0, metadata, result, state=state,
                          decay_rate=None if decay is None else float(decay), envelope=envelope, margin=margin,
                          rest_at_target=rest, rest_radius=None if radius is None else float(radius),
                          rho0_data=None if rho0_data is None else float(rho0_data),
                          rho0_data_rule=rule if rho0_data is not None else "climb", pull=pull,
-                         control_step=step, no_go=no_go)
+                         control_step=step, no_go=no_go, warp=warp)

@@ -8,6 +8,9 @@
 * :func:`planted_model` / :func:`planted_demos` - a guidance model with chosen parameters and
   the demonstrations that its own closed loop produces, so a fit with the same K and L can
   reach ``J = 0``.
+* :func:`hook_demos` - demonstrations that head away from the target for their first third
+  before they turn back to it (as LASA's BendedLine and Leaf shapes do): every quadratic V is
+  climbed on that stretch, a warped one need not be.
 """
 
 from __future__ import annotations
@@ -21,8 +24,26 @@ from clfgmr._typing import FloatArray
 from clfgmr.gmr import RegressionGMM
 from clfgmr.integrate import rk4_step
 
-__all__ = ["one_d_three_gaussians", "linear_spiral", "linear_spiral_model", "planted_model", "planted_demos", "random_model"]
+__all__ = ["one_d_three_gaussians", "linear_spiral", "linear_spiral_model", "planted_model", "planted_demos", "random_model",
+           "hook_demos"]
 
+
+
+def hook_demos(n_samples: int = 120, duration: float = 6.0) -> Demonstrations:
+    """Three hooks ``p(t) = r(t) (cos theta(t), sin theta(t))``, ``r = a (1 - t)(0.6 + 2.4 t)`` (out,
+    then in), ``theta = theta_0 + 2.2 t`` over ``t`` in [0, 1] (``a`` = 0.9, 1, 1.1, ``theta_0`` =
+    -0.1, 0, 0.1), sampled ``n_samples`` times over ``duration`` seconds; velocities exact."""
+    t = np.linspace(0.0, 1.0, n_samples)
+    positions, velocities = [], []
+    for a, th0 in ((0.9, -0.1), (1.0, 0.0), (1.1, 0.1)):
+        r = a * (1 - t) * (0.6 + 2.4 * t)
+        dr = a * (1.8 - 4.8 * t)
+        th = th0 + 2.2 * t
+        p = np.c_[r * np.cos(th), r * np.sin(th)]
+        dp = np.c_[dr * np.cos(th) - r * 2.2 * np.sin(th), dr * np.sin(th) + r * 2.2 * np.cos(th)] / duration
+        positions.append(p)
+        velocities.append(dp)
+    return Demonstrations.from_arrays(positions, dt=duration / (n_samples - 1), velocities=velocities)
 
 
 def _rk4(f: Callable[[FloatArray], FloatArray], x0: FloatArray, dt: float, n: int) -> FloatArray:

@@ -65,3 +65,18 @@ def random_theta(layout, rng):
     theta[layout.slices()["priors"]] = rng.uniform(0.1, 1, layout.n_gaussians)
     theta[layout.diagonal_mask()] = 1 + rng.uniform(size=int(layout.diagonal_mask().sum()))
     return theta
+
+
+def random_warp(n_dims, n_layers=2, n_centres=5, seed=0, size=3.0):
+    """A warp with random centres in [-1, 1]^d, width 0.4 and coefficients of free numbers
+    ~ N(0, size²) through the fit's bounded parametrisation (each layer's Lipschitz bound near
+    its limit for large ``size``)."""
+    import casadi as ca
+
+    from clfgmr.warp import EnergyWarp, bounded_coefficients
+
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-1, 1, (n_centres, n_dims))
+    coefficients = [np.array(bounded_coefficients(ca.DM(size * rng.normal(size=(n_dims, n_centres))), 0.4, centres)).T
+                    for _ in range(n_layers)]
+    return EnergyWarp(centres, 0.4, np.array(coefficients))

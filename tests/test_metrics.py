@@ -173,15 +173,21 @@ def test_random_start_convergence_of_a_known_stable_model():
 
 def test_settled_level_is_inside_the_tolerance_on_samples():
     """V(x) < settled_level(tol) => distance < tol, checked on states packed around the level set."""
+    import dataclasses
+
     from clfgmr.metrics import distance_to_target, settled_level
     from problems.toy import random_model
 
-    for d, seed in ((2, 1), (3, 2)):
+    from helpers import random_warp
+
+    for d, seed, warped in ((2, 1, False), (3, 2, False), (2, 3, True), (3, 4, True)):
         model = random_model(d, 4, 2, seed=seed)
+        if warped:  # V = W(tau(x)): the level of the contraction bound of tau
+            model = dataclasses.replace(model, warp=random_warp(d, n_layers=1, n_centres=4, seed=seed, size=0.3))
         tol = 2.0
         level = settled_level(model, tol)
         rng = np.random.default_rng(seed)
-        z = rng.normal(size=(50000, d)) * np.geomspace(1e-3, 0.3, 50000)[:, None]
+        z = rng.normal(size=(50000, d)) * np.geomspace(1e-4, 0.3, 50000)[:, None]
         x = z * model.scaling.position_scale
         inside = model.energy(x) < level
         assert inside.sum() > 100 and (~inside).sum() > 100  # the check is not vacuous

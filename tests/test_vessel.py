@@ -175,6 +175,9 @@ def test_cli_guidance_flags_take_off_and_refuse_junk():
         options("--core", "fine")
     with pytest.raises(UsageError, match="core_spacing"):
         options("--core", "-1")
+    assert (options("--warp", "2").warp_layers, options().warp_layers) == (2, 0)
+    with pytest.raises(UsageError, match="warp_layers"):
+        options("--warp", "-1")
     pulled = options("--pull", "20", "--p0-floor", "0")
     assert (pulled.corridor_pull, pulled.p0_floor, pulled.pull_saturation) == (20.0, 0.0, "tanh")
     cheap = options("--pull-saturation", "rational", state="xyh")

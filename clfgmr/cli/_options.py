@@ -66,6 +66,10 @@ def add_common_arguments(p: Any) -> None:
     p.add_argument("--p0-floor", type=float, default=None, metavar="EPS",
                    help="smallest eigenvalue of the quadratic part P0 of V (trace d): keeps V from flattening along a "
                         f"direction, which makes the correction stiff there (default: {g['p0_floor']:g}; 0: the paper's)")
+    p.add_argument("--warp", type=int, default=None, metavar="LAYERS",
+                   help="warp the Lyapunov function, V = W(tau(x)) with tau a learned diffeomorphism fixing the berth "
+                        "(LAYERS layers of 16 bumps), so that its level sets follow demos that head away from the berth "
+                        f"before they turn back; 0: the WSAQF itself (default: {default_by_state('warp_layers')})")
     p.add_argument("--seed", type=int, default=None,
                    help="random seed of the GMM warm start with --gmm-seeding kmeans, and of the extra --warm-starts "
                         f"(default: {fit_defaults.random_state})")
@@ -130,6 +134,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            warm_starts=args.warm_starts, gmm_seeding=args.gmm_seeding,
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            rest_radius=_number_or_off(args.rest_radius, "--rest-radius", "a fraction"),
+                           warp_layers=args.warp,
                            max_iter=args.max_iter, solver=args.solver,
                            core_spacing=_number_or_off(args.core, "--core", "a block length"),
                            proximal_weight=_number_or_off(args.proximal, "--proximal", "a weight"),

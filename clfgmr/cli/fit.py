@@ -100,6 +100,8 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "gmm_seeding": options.gmm_seeding,
         "rest_at_target": options.rest_at_target,
         "rest_radius": model.rest_radius,
+        "warp_layers": model.warp.n_layers if model.warp is not None else 0,
+        "warp_lipschitz_bounds": model.warp.lipschitz_bounds() if model.warp is not None else None,
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,
         "control_period_s": model.control_step.period if model.control_step is not None else None,
@@ -162,6 +164,8 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               f"a pull back to the demos' course within {s['corridor_pull_s']:g} s ({s['corridor_pull_pieces']} pieces)"
               if s.get("corridor_pull_s") else "",
               f"P0 eigenvalues at least {s['p0_floor']:g}" if s.get("p0_floor") else "",
+              f"V warped by {s['warp_layers']} layers (Lipschitz bounds "
+              f"{', '.join(f'{b:.2f}' for b in s['warp_lipschitz_bounds'])}, each < 1)" if s.get("warp_layers") else "",
               f"keeps out of the no-go zones of {Path(s['no_go']['source']).name} ({s['no_go']['segments']} edges, "
               f"clearance {s['no_go']['clearance']:g} m)" if s.get("no_go") else ""]
     if any(extras):

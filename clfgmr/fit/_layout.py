@@ -3,16 +3,19 @@
 The decision vector of the fit holds, in internal units and in this order::
 
     priors (K) | mu_x (K d) | W_k lower triangles (K t) | A_k (K d d) | c_k (K d)
-    | R_0 lower triangle (t) | R_l lower triangles (L t) | mu_l (L d)
+    | R_0 lower triangle (t) | R_l lower triangles (L t) | mu_l (L d) | r_i (n J d)
 
-with ``t = d (d + 1) / 2``.  ``W_k`` is the lower-triangular factor of the GMR precision
-(``W_k^T W_k = (Sigma_k^x)^-1``) and ``R_l`` the Cholesky factor of ``P_l = R_l R_l^T``; their
-diagonal entries carry positive lower bounds, which makes every ``Sigma_k^x`` and ``P_l``
-symmetric positive definite by construction.
+with ``t = d (d + 1) / 2``; ``r_i`` are the free numbers of the warp's ``n`` layers of ``J``
+bumps (:func:`clfgmr.warp.bounded_coefficients`, ``J`` entries of ``d`` each; none without a
+warp). ``W_k`` is the lower-triangular factor of the GMR precision (``W_k^T W_k =
+(Sigma_k^x)^-1``) and ``R_l`` the Cholesky factor of ``P_l = R_l R_l^T``; their diagonal
+entries carry positive lower bounds, which makes every ``Sigma_k^x`` and ``P_l`` symmetric
+positive definite by construction.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,6 +26,7 @@ from .._sym import Sym
 from .._typing import BoolArray, FloatArray, IntArray
 from ..field import FieldParameters
 from ..gmr import responsibilities
+from ..warp import Warp, bounded_coefficients
 
 __all__ = ["Layout"]
 
@@ -32,7 +36,8 @@ class Layout:
     """Sizes of the model (d, K, L), where each parameter block sits in the decision vector,
     and whether the field rests at the target by construction: by its offsets
     (``rest_at_target``, see :meth:`effective`) or by the local rest of radius ``rest_radius``
-    (:func:`clfgmr.field.local_rest`, internal units; not both)."""
+    (:func:`clfgmr.field.local_rest`, internal units; not both); the warp of the energy: its number
+    of layers, its centres (J entries of d numbers, internal units) and width (:mod:`clfgmr.warp`)."""
 
     n_dims: int
     n_gaussians: int
@@ -40,6 +45,13 @@ class Layout:
     rest_at_target: bool = False
     p0_floor: float = 0.0
     rest_radius: float | None = None
+    warp_layers: int = 0
+    warp_centres: tuple[tuple[float, ...], ...] = ()
+    warp_width: float = 0.3
+
+    @property
+    def n_centres(self) -> int:
+        return len(self.warp_centres) if self.warp_layers else 0
 
     def p0(self, r0: Sym) -> Sym:
         """``P_0 = eps I + (1 - eps) R_0 R_0^T`` (``eps = p0_floor``; CasADi or numpy): with the fit's
@@ -65,6 +77,7 @@ class Layout:
             ("p0_chol", t),
             ("p_chol", l * t),
             ("mu_asym", l * d),
+            ("warp", self.warp_layers * self.n_centres * d),
         ]
 
     def slices(self) -> dict[str, slice]:
@@ -114,6 +127,7 @@ class Layout:
         p0_chol: FloatArray,
         p_chol: FloatArray,
         mu_asym: FloatArray,
+        warp: FloatArray | None = None,
     ) -> FloatArray:
         rows, cols = self.tri_indices()
         parts = [
@@ -125,6 +139,7 @@ class Layout:
             np.asarray(p0_chol)[rows, cols],
             np.concatenate([r[rows, cols] for r in p_chol]) if len(p_chol) else np.zeros(0),
             np.ravel(mu_asym),
+            np.zeros(self.slices()["warp"].stop - self.slices()["warp"].start) if warp is None else np.ravel(warp),
         ]
         out = np.concatenate(parts).astype(float)
         if out.size != self.size:
@@ -152,13 +167,21 @@ class Layout:
             "p0_chol": tri(theta[sl["p0_chol"]], 1)[0],
             "p_chol": tri(theta[sl["p_chol"]], l),
             "mu_asym": theta[sl["mu_asym"]].reshape(l, d),
+            "warp": theta[sl["warp"]].reshape(self.warp_layers, self.n_centres, d),
         }
+
+    def warp_coefficients(self, theta: FloatArray) -> FloatArray:
+        """The warp's coefficients ``c_ij`` (n, J, d) of a numeric ``theta`` (the numbers a model keeps)."""
+        free = self.unpack(theta)["warp"]
+        centres = np.array(self.warp_centres, dtype=float)
+        out = [np.array(bounded_coefficients(ca.DM(r.T), self.warp_width, centres)).T for r in free]
+        return np.array(out).reshape(self.warp_layers, self.n_centres, self.n_dims)
 
     # -- symbolic -----------------------------------------------------------------------------
     @property
     def plain(self) -> Layout:
         """The same sizes without the rest parametrisation (the field of the effective vector)."""
-        return Layout(self.n_dims, self.n_gaussians, self.n_asym, False, self.p0_floor, self.rest_radius)
+        return dataclasses.replace(self, rest_at_target=False)
 
     def effective(self, theta: Sym) -> Sym:
         """The vector the field is built from: ``theta`` itself, or with ``rest_at_target`` its
@@ -192,7 +215,14 @@ class Layout:
             p_asym=[ca.mtimes(r, r.T) for r in sym["p_chol"]],
             mu_asym=sym["mu_asym"],
             rest_radius=self.rest_radius,
+            warp=self._warp(sym["warp"]),
         )
+
+    def _warp(self, free: list[Sym]) -> Warp | None:
+        if not self.warp_layers:
+            return None
+        centres = np.array(self.warp_centres, dtype=float)
+        return Warp(centres, self.warp_width, tuple(bounded_coefficients(r, self.warp_width, centres) for r in free))
 
     def unpack_sym(self, theta: Sym) -> dict[str, Any]:
         """Symbolic views: lists of (d, d) / (d, 1) matrices of theta's type, MX or SX (row-major like numpy)."""
@@ -224,4 +254,5 @@ class Layout:
             "p0_chol": tri("p0_chol", 0),
             "p_chol": [tri("p_chol", i) for i in range(l)],
             "mu_asym": [block("mu_asym", i, d) for i in range(l)],
+            "warp": [ca.reshape(block("warp", i, self.n_centres * d), d, self.n_centres) for i in range(self.warp_layers)],
         }

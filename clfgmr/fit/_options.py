@@ -6,71 +6,14 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Any
 
-from .._checks import Interval, Options, index_groups, indices, validate, validate_fields
-from ..field import SATURATIONS
+from .._checks import Options, index_groups, indices, validate, validate_fields
+from ._constraints import AXIS_WEIGHTS, GMM_SEEDINGS, HESSIAN_MODES, PAPER, SOLVERS, HessianMode
+from ._constraints import CONSTRAINTS as _CONSTRAINTS
 from ._ipopt_options import check_ipopt_options
 
 __all__ = ["FitOptions", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
-
-HessianMode = Literal["gauss-newton", "exact", "limited-memory", "secant"]
-HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory", "secant")
-#: Named loss weightings (a sequence of positive numbers is accepted too).
-AXIS_WEIGHTS: tuple[str, ...] = ("uniform", "balanced")
-#: Where EM starts: k-means (the paper), or pieces of equal path length / duration of the demos.
-GMM_SEEDINGS: tuple[str, ...] = ("kmeans", "phase", "time")
-#: Who solves each stage: Ipopt (interior point) or clfgmr's projected Levenberg-Marquardt loop.
-SOLVERS: tuple[str, ...] = ("ipopt", "lm")
-
-#: The paper's fit (:meth:`FitOptions.paper`), pinned for benchmarks whatever the defaults
-#: become (docs/benchmarks.md, "Candidate defaults").
-PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "solver": "ipopt", "core_spacing": None,
-                                             "control_period": None, "rest_at_target": False})
-
-_CONSTRAINTS: dict[str, tuple[Any, ...]] = {
-    "n_gaussians": (Interval(int, 1, None),),
-    "n_asym": (Interval(int, 0, None),),
-    "gmm_init": (Interval(int, 1, 100),),
-    "warm_starts": (Interval(int, 1, 20),),
-    "gmm_seeding": (Options(GMM_SEEDINGS),),
-    "max_iter": (Interval(int, 1, None),),
-    "stall_iter": (Interval(int, 1, None),),
-    "subsample": (Interval(int, 1, None), None),
-    "subsample_size": (Interval(int, 1, None),),
-    "core_spacing": (Interval(float, 0, None, closed="neither"), None),
-    "rho0": (Interval(float, 0, 1, closed="neither"),),
-    "rho0_data": (Interval(float, 0, 1, closed="neither"), Options(("auto",)), None),
-    "tol": (Interval(float, 0, None, closed="neither"),),
-    "stall_tol": (Interval(float, 0, None),),
-    "proximal_weight": (Interval(float, 0, None, closed="neither"), None),
-    "hessian": (Options(HESSIAN_MODES),),
-    "solver": (Options(SOLVERS),),
-    "lm_acceleration": (Options(("geodesic",)), None),
-    "gn_damping": (Interval(float, 0, None, closed="neither"),),
-    "clf_prefit": (bool,),
-    "refit_experts": (bool,),
-    "rest_at_target": (bool,),
-    "rest_radius": (Interval(float, 0, None, closed="neither"), None),
-    "random_state": (Interval(int, None, None), None),
-    "decay_rate": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
-    "control_period": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
-    "control_gain": (Interval(float, 0, None, closed="neither"),),
-    "speed_envelope": (Interval(float, 1, None), None),
-    "disturbance_margin": (Interval(float, 0, None, closed="neither"), None),
-    "margin_radius": (Interval(float, 0, None, closed="neither"),),
-    "corridor_offset": (Interval(float, 0, None, closed="neither"), None),
-    "rollout_weight": (Interval(float, 0, None, closed="neither"), None),
-    "rollout_window": (Interval(float, 0, None, closed="neither"), None),
-    "rollout_substeps": (Interval(int, 1, 50),),
-    "corridor_time": (Interval(float, 0, None, closed="neither"),),
-    "corridor_pull": (Interval(float, 0, None, closed="neither"), None),
-    "pull_spacing": (Interval(float, 0, None, closed="neither"), None),
-    "pull_saturation": (Options(SATURATIONS),),
-    "p0_floor": (Interval(float, 0, 1, closed="left"),),
-    "corridor_heading": (Interval(float, 0, math.pi, closed="neither"), None),
-    "heading_component": (Interval(int, 0, None), None),
-}
 
 
 @dataclass(frozen=True)
@@ -174,6 +117,19 @@ class FitOptions:
         a few radii away, with the rest's guarantees for any parameters; the offsets' correction
         moves the field along the demos' last stretch. Refused without ``rest_at_target``. None
         (default): the offsets' (measured, not a default: docs/benchmarks.md, "The local rest").
+    warp_layers : int
+        Warp the energy: ``V = W(tau(x))`` with ``W`` the WSAQF and ``tau`` a diffeomorphism that
+        fixes the target, ``warp_layers`` layers of ``warp_centres`` Gaussian bumps of width
+        ``warp_width`` (internal units) at k-means centres of the data (:mod:`clfgmr.warp`), fitted
+        with the rest. The level sets of ``W`` are bent ellipsoids that a demonstration heading away
+        from the target before it turns back must climb, and the closed loop, which descends V,
+        cuts such turns; ``tau`` lets them follow the demonstrations. Every guarantee holds for any
+        coefficients (each layer's Lipschitz bound stays below 0.9 by the parametrisation). 0
+        (default): ``V = W``, the paper's.
+    warp_centres : int
+        ``J``, bumps per layer (default 16).
+    warp_width : float
+        The bumps' width ``s``, internal units (default 0.3).
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
         means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
@@ -319,6 +275,9 @@ class FitOptions:
     rest_at_target: bool = True
     rest_radius: float | None = None
     p0_floor: float = 0.0
+    warp_layers: int = 0
+    warp_centres: int = 16
+    warp_width: float = 0.3
     subsample: int | None = None
     subsample_size: int = 300
     core_spacing: float | None = 0.005
@@ -445,5 +404,8 @@ class FitOptions:
             "pull_saturation": self.pull_saturation,
             "p0_floor": self.p0_floor,
             "core_spacing": self.core_spacing,
+            # only with a warp, so that the records (and hashes) of fits without one stay as they were
+            **({"warp_layers": self.warp_layers, "warp_centres": self.warp_centres, "warp_width": self.warp_width}
+               if self.warp_layers else {}),
         }
 

@@ -18,6 +18,7 @@ from ..demos import Demonstrations
 from ..errors import FitError, FitWarning, UsageError
 from ..gmr import GMMParameters, RegressionGMM, fit_gmm
 from ..model import ControlStep, CorridorPull, DisturbanceMargin, FitResult, GuidanceModel, SpeedEnvelope, StageResult, loop_settings
+from ..warp import EnergyWarp
 from . import _ipopt, _lm, _nlp
 from ._core import block_means
 from ._corridor import corridor_samples, heading_samples, pull_pieces
@@ -113,7 +114,7 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         xs, vs = np.vstack([xs, extra[0]]), np.vstack([vs, extra[1]])
     local = options.rest_at_target and options.rest_radius is not None
     layout = Layout(demos.n_dims, options.n_gaussians, options.n_asym, options.rest_at_target and not local,
-                    options.p0_floor, options.rest_radius if local else None)
+                    options.p0_floor, options.rest_radius if local else None, *_warp_shape(warm, options))
     weights = _nlp.axis_weights(options, warm.v)
     decay_rate, envelope = _rate_and_envelope(demos, options)
     margin = None
@@ -239,6 +240,20 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     x_all, _ = demos.stacked()
     box = {"lo": [float(v) for v in x_all.min(axis=0)], "hi": [float(v) for v in x_all.max(axis=0)]}
     return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
+
+
+def _warp_shape(warm: WarmStart, options: FitOptions) -> tuple[int, tuple[tuple[float, ...], ...], float]:
+    """The warp's layers, centres and width for the :class:`Layout`: ``warp_centres`` k-means
+    centres (seeded ``random_state``) of the demonstrations' internal positions (fewer if there are
+    fewer distinct samples)."""
+    if not options.warp_layers:
+        return 0, (), options.warp_width
+    from sklearn.cluster import KMeans  # heavy import, deferred: only warped fits need it
+
+    x = np.unique(np.asarray(warm.x, dtype=float), axis=0)
+    n = min(options.warp_centres, x.shape[0])
+    centres = KMeans(n, n_init=4, random_state=options.random_state).fit(x).cluster_centers_
+    return options.warp_layers, tuple(tuple(float(v) for v in c) for c in centres), float(options.warp_width)
 
 
 def _core_set(demos: Demonstrations, warm: WarmStart, extra: tuple[FloatArray, FloatArray] | None,
@@ -370,4 +385,11 @@ def _model(layout: Layout, theta: FloatArray, warm: WarmStart, warm_reg: Regress
     return GuidanceModel(reg.to_joint(), layout.p0(r0), p_asym, p["mu_asym"], warm.scaling, options.rho0,
                          {"fit_options": options.provenance()}, result, decay_rate=decay_rate, envelope=envelope,
                          margin=margin, rest_at_target=layout.rest_at_target, rest_radius=layout.rest_radius,
-                         rho0_data=options.gain_on_data, pull=pull, control_step=step)
+                         rho0_data=options.gain_on_data, pull=pull, control_step=step, warp=_energy_warp(layout, theta))
+
+
+def _energy_warp(layout: Layout, theta: FloatArray) -> EnergyWarp | None:
+    """The model's warp of the decision vector ``theta`` (None without one)."""
+    if not layout.warp_layers:
+        return None
+    return EnergyWarp(np.array(layout.warp_centres), layout.warp_width, layout.warp_coefficients(theta))
