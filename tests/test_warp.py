@@ -187,6 +187,10 @@ def test_a_warped_fit_bends_v_to_the_demos_and_keeps_its_guarantees():
     assert max(warped.warp.lipschitz_bounds()) > 0.05  # the fit used the warp
     assert warped.metadata["fit_options"]["warp_layers"] == 2 and "warp_layers" not in plain.metadata["fit_options"]
     assert warped.fit_result.objective < plain.fit_result.objective
+    # the pre-fit runs twice, the WSAQF alone then with the warp: never above the WSAQF's own
+    clf = [st for st in warped.fit_result.stages if st.stage == "clf"]
+    assert len(clf) == 2 and clf[1].objective <= clf[0].objective
+    assert [st.stage for st in plain.fit_result.stages].count("clf") == 1
     assert climb_fraction(warped, demos) < climb_fraction(plain, demos)
     x = ca.SX.sym("x", 2)
     e = warped.expressions(x)

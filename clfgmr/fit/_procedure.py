@@ -171,11 +171,15 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
         records: list[StageResult] = []
         if options.clf_prefit and layout.size > layout.gmr_size:
             xd, vd, counts = datasets[0]
-            stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=layout.gmr_size, counts=counts)
-            record, clf_part = _ipopt.solve(_nlp.build(layout, stage, theta, settings, weights), options, start,
-                                            progress)
-            records.append(record)
-            theta = np.r_[theta[: layout.gmr_size], clf_part]
+            # with a warp, the WSAQF first (the warp at the identity, the warp block last in the
+            # vector), then both from there: started together, Ipopt's pre-fit stalled at a worse V
+            # than the WSAQF's own (LASA Leaf_2: J 0.231 against 0.125)
+            for part in ([dataclasses.replace(layout, warp_layers=0)] if layout.warp_layers else []) + [layout]:
+                stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=part.gmr_size, counts=counts)
+                record, clf_part = _ipopt.solve(_nlp.build(part, stage, theta[: part.size], settings, weights), options,
+                                                start, progress)
+                records.append(record)
+                theta = np.r_[theta[: part.gmr_size], clf_part, theta[part.size:]]
         # the equalities (priors, trace(P0) = d) hold exactly from here on; with rest_at_target the
         # offsets are their projected values (the field is the same: the parametrisation is idempotent)
         theta = _nlp.project(layout, theta)
