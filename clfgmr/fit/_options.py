@@ -124,8 +124,12 @@ class FitOptions:
         with the rest. The level sets of ``W`` are bent ellipsoids that a demonstration heading away
         from the target before it turns back must climb, and the closed loop, which descends V,
         cuts such turns; ``tau`` lets them follow the demonstrations. Every guarantee holds for any
-        coefficients (each layer's Lipschitz bound stays below 0.9 by the parametrisation). 0
-        (default): ``V = W``, the paper's.
+        coefficients (each layer's Lipschitz bound stays below 0.9 by the parametrisation). The
+        pre-fit fits ``W`` first, then the warp from there. 0 (default): ``V = W``, the paper's.
+        Measured, not a default (docs/benchmarks.md, "The warped energy in the library"): 3 layers
+        took LASA's mean SEA over three seeds from 253 to 187 mm² (EM-GMR alone: 177) in ~1.75x
+        the fit time and ~4.5x the exported C's cost; on the port logs, whose demos do not climb
+        V, it did not help.
     warp_centres : int
         ``J``, bumps per layer (default 16).
     warp_width : float
