@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import subprocess
 import sys
 
@@ -57,6 +58,25 @@ def test_fit_text_summary(small_log, tmp_path):
     assert code == 0, err
     for needle in ("run1", "end correction", "K = 4 Gaussians", "J (internal units)", "fit: ", "model written to"):
         assert needle in out
+
+
+def test_fit_with_a_warped_energy_says_so_and_the_file_keeps_it(small_log, tmp_path):
+    """``--warp 1``: the summary names the layers and their Lipschitz bounds (each < 1), the JSON
+    has them, and the model file holds the warp (schema 8) whose V the loaded model evaluates."""
+    out = tmp_path / "m.json"
+    code, text, err = run_cli("fit", small_log, "-o", out, "--gaussians", "3", "--warp", "1", "--max-iter", "40")
+    assert code == 0, err
+    assert "V warped by 1 layers (Lipschitz bounds" in text
+    model = load_model(out)
+    assert model.warp is not None and model.warp.n_layers == 1
+    assert json.loads(out.read_text())["schema_version"] == 8
+    code, stdout, err = run_cli("fit", small_log, "-o", tmp_path / "m2.json", "--gaussians", "3", "--warp", "1",
+                                "--max-iter", "40", "--json")
+    assert code == 0, err
+    summary = strict_json(stdout)
+    assert summary["warp_layers"] == 1  # the JSON rounds its numbers
+    assert summary["warp_lipschitz_bounds"] == pytest.approx(model.warp.lipschitz_bounds(), rel=1e-6)
+    assert 0 < summary["warp_lipschitz_bounds"][0] < 0.9
 
 
 def test_simulate_from_demos_with_current_and_engine_off(small_model, small_log, tmp_path):
