@@ -14,7 +14,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "clfgmr"
 
 #: Lowest layer first. A module may import modules of its own layer or of lower ones.
 LAYERS: tuple[frozenset[str], ...] = (
-    frozenset({"errors", "_sym", "_checks", "_typing", "_version", "_files", "_integrity", "_threads", "_jit", "state", "data"}),
+    frozenset({"errors", "_sym", "_checks", "_typing", "_version", "_files", "_integrity", "_threads", "_jit", "state", "data",
+               "result"}),
     frozenset({"demos", "gmr", "clf", "warp"}),
     frozenset({"field", "modulation", "integrate", "terms"}),
     frozenset({"model"}),
