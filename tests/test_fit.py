@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import warnings
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -482,6 +483,39 @@ def test_the_same_fit_on_any_number_of_blas_threads(small_log, tmp_path):
                              capture_output=True, text=True, env=env, check=True).stdout
         hashes.append(json.loads(out)["model_sha256"])
     assert hashes[0] == hashes[1]
+
+
+def test_k_means_runs_on_one_thread_in_the_first_fit_of_a_process():
+    """The thread limits of fit() reach scikit-learn's OpenMP runtime in the first fit of a fresh
+    interpreter too (k-means adds its threads' partial sums in the order they finish: when the
+    runtime was first loaded inside the limits it ran on every core, and the first warped fit of a
+    process differed from the next at rounding level, J 0.0168832770741 against 0.0168832770736 on
+    LASA's Angle). On a one-core machine this cannot tell; CI has two."""
+    import json
+    import subprocess
+    import sys
+
+    script = """
+import importlib, json
+from threadpoolctl import threadpool_info
+from problems.toy import hook_demos
+import clfgmr
+procedure = importlib.import_module("clfgmr.fit._procedure")
+seen = []
+original = procedure._warp_shape
+def watched(warm, options):
+    out = original(warm, options)  # k-means has run: its OpenMP runtime is loaded
+    seen.extend(i["num_threads"] for i in threadpool_info() if i["user_api"] == "openmp")
+    return out
+procedure._warp_shape = watched
+clfgmr.fit(hook_demos(60), n_gaussians=2, n_asym=0, warp_layers=1, warp_centres=4, max_iter=3)
+print(json.dumps(seen))
+"""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-W", "ignore", "-c", script], capture_output=True, text=True, check=True,
+                         cwd=root).stdout
+    seen = json.loads(out.strip().splitlines()[-1])
+    assert seen and all(n == 1 for n in seen), seen
 
 
 @pytest.mark.filterwarnings("ignore::clfgmr.FitWarning")  # short fits on purpose

@@ -78,6 +78,13 @@ def fit(
     # threads, and Ipopt's path follows such rounding-level differences to another local minimum;
     # on one thread the same data and options give the same model on any machine (and on 2 cores
     # an iteration was faster: 0.039 s against 0.058 s on the bundled log; docs/benchmarks.md).
+    # The limits reach only the libraries loaded when they are set: scikit-learn's OpenMP runtime
+    # (k-means, in EM's start and the warp's centres) is loaded by its import, so it is imported
+    # first. Imported inside, the first fit of a process ran k-means on every core, whose threads
+    # add their partial sums in the order they finish, and the next fit on one: the same warped
+    # fit of LASA's Angle ended at J 0.0168832770741 first and 0.0168832770736 after.
+    import sklearn.mixture  # noqa: F401  (deferred to the first fit: ~1 s)
+
     with threadpool_limits(1):
         return _fit(demos, options, progress)
 
