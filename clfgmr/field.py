@@ -23,6 +23,8 @@ The guidance is ``f = s(x) (v_gmr + u)`` with the correction ``u`` for the WSAQF
 * ``s(x) = (1 + sum_g (|W_g f_g| )^p)^(-1/p)`` in ``(0, 1]`` with an :class:`Envelope`, else 1,
   where ``|W_g f_g|`` is the speed of component group ``g`` over its limit: ``s > 0`` keeps the
   sign of ``dV/dt = s b . (v_gmr + u)`` and ``|f_g| < limit_g`` everywhere;
+* with a :class:`StepGuard` that slows (``slow``), ``f`` is then multiplied by its
+  :meth:`StepGuard.slowdown` ``s_h`` in ``(0, 1]``, another positive factor;
 * with no-go zones (:class:`clfgmr.modulation.Modulation`) the plane part of ``f`` is then turned away from them
   near them (never faster: ``|M f| <= |f|``), so that trajectories cannot enter them; there, and
   only there, ``dV/dt < 0`` is no longer guaranteed.
@@ -179,11 +181,25 @@ class StepGuard:
     already goes down V faster the term changes nothing.
 
     ``step`` is ``h`` in internal time (the period the law will be run at, times the time scale),
-    ``gain`` the factor.
+    ``gain`` the factor; with ``slow`` the closed loop also multiplies the guidance by
+    :meth:`slowdown`, which sees what the term above does not: the growth along the corrected
+    field itself, Sontag's correction included.
     """
 
     step: float
     gain: float
+    slow: bool = False
+
+    def slowdown(self, f: Sym, grad: Sym, terms: Energy, params: FieldParameters) -> Sym:
+        """The step's slowdown ``s_h = 1 / (1 + r)`` (1, n) of the guidance ``f`` (d, n), with
+        ``r = gain (h / 2) c(x, f) / D``, ``D = -grad V . f > 0`` the decrease and ``c`` the
+        curvature bound along ``f`` itself (:func:`curvature`); ``r = 0`` where ``D = 0`` (the
+        target). Along ``s_h f`` a step's second-order growth is ``(h s_h)^2 c / 2 < h s_h D /
+        gain``: at most ``1 / gain`` of its first-order decrease, whatever corrects ``f``."""
+        decrease = -ca.sum1(grad * f)
+        positive = decrease > 0
+        r = (0.5 * self.gain * self.step) * curvature(terms, f, params) / (decrease + (1 - positive)) * positive
+        return 1 / (1 + r)
 
     def term(self, x: Sym, v: Sym, grad: Sym, params: FieldParameters, energy: Energy | None = None) -> Sym:
         """``e_h`` at internal states ``x`` (d, n) for the nominal field ``v`` and ``grad V`` (d, n): (1, n)
@@ -324,6 +340,8 @@ def closed_loop(x: Sym, params: FieldParameters, settings: LoopSettings, pull: S
     f = v_gmr + u
     if settings.envelope is not None:
         f = f * ca.repmat(settings.envelope.scale(f), f.shape[0], 1)
+    if settings.step is not None and settings.step.slow:
+        f = f * ca.repmat(settings.step.slowdown(f, grad, terms, params), f.shape[0], 1)
     if settings.modulation is not None:
         f = settings.modulation.apply(x, f)
     return ClosedLoop(v_gmr, u, f, grad, v)

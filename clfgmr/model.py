@@ -189,7 +189,8 @@ class GuidanceModel:
                  "speed envelope" if self.envelope is not None else "",
                  f"margin {self.margin.speed:g}" if self.margin is not None else "",
                  f"corridor pull {self.pull.time:g} s" if self.pull is not None else "",
-                 f"control step {self.control_step.period:g} s" if self.control_step is not None else "",
+                 (f"control step {self.control_step.period:g} s" + (" (slowed to it)" if self.control_step.slow else ""))
+                 if self.control_step is not None else "",
                  f"no-go zones ({len(self.no_go.segments)} edges)" if self.no_go is not None else "",
                  f"warped V ({self.warp.n_layers}x{self.warp.centres.shape[0]})" if self.warp is not None else ""]
         fit = ""

@@ -15,7 +15,8 @@ pull without it is the ``tanh`` of the earlier versions); version 7 adds ``"rest
 local rest at the target, internal units: :func:`clfgmr.field.local_rest`); version 8 adds
 ``"energy_warp"`` (``{"width", "centres", "coefficients"}``, internal units: the warp ``tau`` of
 ``V = W(tau(x))``, :class:`clfgmr.warp.EnergyWarp`, each layer's Lipschitz bound checked below 1);
-a key this reader does not know is refused)::
+version 9 adds ``"slow": true`` to ``"control_step"`` (the step's slowdown of the guidance,
+:meth:`clfgmr.field.StepGuard.slowdown`); a key this reader does not know is refused)::
 
     {
       "format": "clfgmr-model",
@@ -100,8 +101,8 @@ __all__ = ["save_model", "load_model", "model_document", "model_from_document", 
 #: the term) are version 3; models with a decay rate, an envelope, a margin, the rest or
 #: ``rho0_data`` (coverage rule) but no pull are version 2, models with none of them version 1,
 #: which every clfgmr reads.
-SCHEMA_VERSION = 8
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)
+SCHEMA_VERSION = 9
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9)
 _V2_KEYS = ("decay_rate", "envelope", "margin", "rest_at_target", "rho0_data")
 _V3_KEYS = ("corridor_pull",)
 _V4_KEYS = ("rho0_data_rule", "control_step")
@@ -230,7 +231,16 @@ def _saturated(content: dict[str, Any]) -> bool:
     return isinstance(pull, dict) and "saturation" in pull
 
 
+def _slowed(content: dict[str, Any]) -> bool:
+    """Whether the content's control step slows the guidance (version 9: a reader of versions 4-8
+    would evaluate the step's term without the slowdown)."""
+    step = content.get("control_step")
+    return isinstance(step, dict) and "slow" in step
+
+
 def _version_of(content: dict[str, Any]) -> int:
+    if _slowed(content):
+        return 9
     if any(k in content for k in _V8_KEYS):
         return 8
     if any(k in content for k in _V7_KEYS):
@@ -379,6 +389,8 @@ def _model_from_content(content: dict[str, Any], version: int, where: str) -> Gu
         later = later + _V8_KEYS
     if any(k in content for k in later):
         raise ModelFileError(f"{where}: a version {version} file cannot hold {', '.join(later)}")
+    if version < 9 and _slowed(content):
+        raise ModelFileError(f"{where}: a version {version} file cannot hold control_step.slow")
     if version < 6 and _saturated(content):
         raise ModelFileError(f"{where}: a version {version} file cannot hold corridor_pull.saturation")
     decay, rho0_data = content.get("decay_rate"), content.get("rho0_data")

@@ -94,24 +94,34 @@ class ControlStep:
     second-order growth of V over one step along the nominal field, capped so that ``u`` stays
     continuous at the target), so that the discrete iteration goes down V where the continuous
     one barely does. ``dV/dt`` only gets more negative: every structural property holds with or
-    without it."""
+    without it. With ``slow`` the guidance is also slowed by the step's
+    :meth:`clfgmr.field.StepGuard.slowdown` ``s_h`` in (0, 1] (the sign of ``dV/dt`` kept), so
+    that the second-order growth of a step along the guidance itself, Sontag's correction
+    included, is at most ``1 / gain`` of its first-order decrease."""
 
     period: float
     gain: float = 4.0
+    slow: bool = False
 
     def __post_init__(self) -> None:
         validate("control period", self.period, Interval(float, 0, None, closed="neither"))
         validate("control gain", self.gain, Interval(float, 0, None, closed="neither"))
+        if not isinstance(self.slow, bool):
+            raise ValueError(f"control step 'slow' must be true or false, got {self.slow!r}")
         object.__setattr__(self, "period", float(self.period))
         object.__setattr__(self, "gain", float(self.gain))
 
     def to_dict(self) -> dict[str, Any]:
-        """The model-file (and C manifest) form."""
-        return {"period": self.period, "gain": self.gain}
+        """The model-file (and C manifest) form (``"slow"`` only when on: what files before
+        schema 9 hold)."""
+        return {"period": self.period, "gain": self.gain, **({"slow": True} if self.slow else {})}
 
     @classmethod
     def from_dict(cls, doc: Mapping[str, Any]) -> ControlStep:
-        return cls(float(doc["period"]), float(doc["gain"]))
+        unknown = sorted(set(doc) - {"period", "gain", "slow"})
+        if unknown:  # a term this clfgmr does not know would otherwise be dropped and another field evaluated
+            raise ValueError(f"control step: unknown key(s) {', '.join(map(repr, unknown))}")
+        return cls(float(doc["period"]), float(doc["gain"]), doc.get("slow", False))
 
 
 @dataclass(frozen=True)
@@ -351,7 +361,7 @@ def loop_settings(rho0: float, decay_rate: float | None, envelope: SpeedEnvelope
         internal_pull = Pull((i, j), pull.points, pull.normals, pull.caps, pull.length, pull.time, pull.radius,
                              (float(scaling.position_scale[i]), float(scaling.position_scale[j])),
                              (float(vs[i]), float(vs[j])), pull.saturation)
-    guard = None if step is None else StepGuard(step.period * scaling.time_scale, step.gain)
+    guard = None if step is None else StepGuard(step.period * scaling.time_scale, step.gain, step.slow)
     modulation = None
     if no_go is not None:
         i, j = no_go.components

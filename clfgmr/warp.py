@@ -159,11 +159,13 @@ def at_target(centres: FloatArray, width: float) -> FloatArray:
     return out
 
 
-def bounded_coefficients(free: Sym, width: float, centres: FloatArray) -> Sym:
+def bounded_coefficients(free: Sym, width: float, centres: FloatArray, limit: float = LIPSCHITZ) -> Sym:
     """The coefficients ``c_j = kappa r_j / ((1 + phi_j(0)) sqrt(1 + S^2))`` of one layer from its
-    free numbers ``r`` (d, J) (module docstring): its Lipschitz constant stays below
-    :data:`LIPSCHITZ` for every ``r``."""
-    kappa = LIPSCHITZ * width * math.exp(0.5)
+    free numbers ``r`` (d, J) (module docstring, ``kappa = limit s e^(1/2)``): its Lipschitz
+    constant stays below ``limit`` (in (0, 1); :data:`LIPSCHITZ` by default) for every ``r``."""
+    if not 0 < limit < 1:
+        raise ValueError(f"the warp's Lipschitz limit must be in (0, 1), got {limit!r}")
+    kappa = limit * width * math.exp(0.5)
     total = ca.sum2(ca.sqrt(ca.sum1(free * free) + EPS**2))  # S, a scalar
     weights = ca.DM(1.0 / (1.0 + at_target(centres, width))).T  # (1, J)
     return kappa * free * ca.repmat(weights, free.shape[0], 1) / ca.sqrt(1 + total * total)

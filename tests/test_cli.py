@@ -79,6 +79,27 @@ def test_fit_with_a_warped_energy_says_so_and_the_file_keeps_it(small_log, tmp_p
     assert 0 < summary["warp_lipschitz_bounds"][0] < 0.9
 
 
+def test_fit_with_the_steps_slowdown_says_so_and_needs_a_period(small_log, tmp_path):
+    """``--control-slowdown`` with ``--control-period``: the summary and the JSON say so and the
+    file holds it (schema 9); without a period (the vessel states have none by default) it is a
+    usage error naming both, and nothing is written."""
+    out = tmp_path / "m.json"
+    code, text, err = run_cli("fit", small_log, "-o", out, "--gaussians", "3", "--control-period", "auto",
+                              "--control-slowdown", "--max-iter", "30", "--json")
+    assert code == 0, err
+    assert strict_json(text)["control_slowdown"] is True
+    model = load_model(out)
+    assert model.control_step is not None and model.control_step.slow
+    assert json.loads(out.read_text())["schema_version"] == 9
+    code, text, err = run_cli("fit", small_log, "-o", tmp_path / "m2.json", "--gaussians", "3", "--control-period",
+                              "auto", "--control-slowdown", "--max-iter", "30")
+    assert code == 0, err
+    assert "(and slowed to it)" in text
+    code, text, err = run_cli("fit", small_log, "-o", tmp_path / "m3.json", "--gaussians", "3", "--control-slowdown")
+    assert code == 2 and "control_slowdown" in err and "control_period" in err
+    assert not (tmp_path / "m3.json").exists()
+
+
 def test_simulate_from_demos_with_current_and_engine_off(small_model, small_log, tmp_path):
     path, _ = small_model
     traj = tmp_path / "traj.csv"

@@ -64,10 +64,10 @@ def _build(model, tmp_path, prefix="clfgmr_model"):
 @pytest.fixture(params=["planted-2d", "random-3d-K12", "random-2d-K1", "fitted-2d", "random-3d-envelope-rate-gain",
                         "random-3d-local-rest", "random-3d-no-go", "random-3d-warped"])
 def model(request, planted_fit):
-    if request.param == "random-3d-warped":  # V = W(tau(x)), three layers of 16 bumps, with the step guard
+    if request.param == "random-3d-warped":  # V = W(tau(x)), three layers of 16 bumps, with the step guard and its slowdown
         base = random_model(3, 6, 1, seed=5)
         return dataclasses.replace(base, warp=random_warp(3, n_layers=3, n_centres=16, seed=5),
-                                   control_step=ControlStep(0.1), rho0_data=0.02, rest_at_target=True)
+                                   control_step=ControlStep(0.1, slow=True), rho0_data=0.02, rest_at_target=True)
     if request.param == "planted-2d":
         return planted_model()
     if request.param == "random-2d-K1":  # one Gaussian: the log-sum-exp's largest is its own

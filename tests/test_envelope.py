@@ -398,6 +398,74 @@ def test_the_control_step_makes_euler_go_down_a_circling_field():
     assert ratio < 0.85 and radii[-1] < 1e-7
 
 
+def test_the_slowdown_shortens_the_circling_fields_step_in_closed_form():
+    """Known answer, the rotation of the test above: with the term ``f = (w J - k I) x``, ``k = 2 rho0
+    + extra``; then ``D = -grad V . f = 2 k |x|^2`` and ``f^T hess V f = 2 (w^2 + k^2) |x|^2``, so the
+    slowdown is ``s = 1 / (1 + g h (w^2 + k^2) / (2 k))`` at every state, and an Euler step multiplies
+    ``|x|^2`` by ``(1 - h s k)^2 + (h s w)^2``. At a step where the term alone still lets |x| grow
+    (h = 1: ratio 1.55) the slowed law contracts."""
+    from clfgmr import ControlStep
+
+    w, rho0, h, g = 2.0, 0.1, 1.0, 4.0
+    plain = toy.linear_spiral_model(np.array([[0.0, -w], [w, 0.0]]), rho0=rho0)
+    guarded = dataclasses.replace(plain, control_step=ControlStep(h, g))
+    slowed = dataclasses.replace(plain, control_step=ControlStep(h, g, slow=True))
+    x = np.array([[0.6, -0.8], [3.0, 1.0], [-0.02, 0.05], [1e-7, 3e-8]])
+    k = 2 * rho0 + g * h * w**2 / (g * h**2 * w**2 + 2)
+    s = 1 / (1 + g * h * (w**2 + k**2) / (2 * k))
+    np.testing.assert_allclose(slowed.velocity(x), s * guarded.velocity(x), rtol=1e-12)
+    np.testing.assert_array_equal(slowed.velocity(np.zeros(2)), np.zeros(2))
+    assert np.sqrt((1 - h * k) ** 2 + (h * w) ** 2) > 1.5  # the term alone: |x| grows at this step
+    ratio = np.sqrt((1 - h * s * k) ** 2 + (h * s * w) ** 2)
+    state = np.array([[1.0, 0.0]])
+    for _ in range(50):
+        after = state + h * slowed.velocity(state)
+        np.testing.assert_allclose(np.linalg.norm(after) / np.linalg.norm(state), ratio, rtol=1e-9)
+        state = after
+    assert ratio < 0.99
+
+
+@pytest.mark.parametrize("warped", [False, True])
+def test_the_slowdown_bounds_a_steps_growth_along_the_guidance(warped):
+    """On random models (with a warped V too): the slowed guidance is the guidance
+    times ``s`` in (0, 1] (same direction), ``dV/dt`` keeps its sign, and along it a step's
+    second-order growth ``(h s)^2 f^T hess V f / 2``, the second derivative from finite differences
+    of V (independent of the bound's formulas), is at most ``1 / gain`` of its first-order decrease
+    ``h s D``. Not vacuous: without the slowdown the growth beats the decrease somewhere."""
+    from clfgmr import ControlStep
+
+    from helpers import random_warp
+
+    h, g = 0.05, 4.0
+    base = toy.random_model(2, 5, 1, seed=6, rho0=0.2)
+    if warped:
+        base = dataclasses.replace(base, warp=random_warp(2, n_layers=2, n_centres=6, seed=6))
+    guarded = dataclasses.replace(base, control_step=ControlStep(h, g))
+    slowed = dataclasses.replace(base, control_step=ControlStep(h, g, slow=True))
+    x = _states(base, n=3000, seed=6)
+    f, fs = guarded.velocity(x), slowed.velocity(x)
+    ratio = np.linalg.norm(fs, axis=1) / np.linalg.norm(f, axis=1)
+    assert np.all((ratio > 0) & (ratio <= 1 + 1e-12))
+    np.testing.assert_allclose(fs, ratio[:, None] * f, rtol=1e-9, atol=1e-300)
+    assert np.all(_vdot(slowed, x)[0] < 0)
+    ps, vs, ts = base.scaling.position_scale, base.scaling.velocity_scale, base.scaling.time_scale
+    xi, step = x / ps, h * ts
+
+    def growth_and_decrease(field):
+        fi = field / vs
+        eps = 1e-4 / np.maximum(np.linalg.norm(fi, axis=1, keepdims=True), 1e-12)
+        v0 = base.energy(xi * ps)
+        curv = (base.energy((xi + eps * fi) * ps) - 2 * v0 + base.energy((xi - eps * fi) * ps)) / eps[:, 0] ** 2
+        decrease = -_vdot(slowed if field is fs else guarded, x)[0] / ts
+        return step**2 * curv / 2, step * decrease
+
+    grow, down = growth_and_decrease(fs)
+    assert np.all(grow <= down / g + 1e-6 * down + 1e-12)
+    grow_plain, down_plain = growth_and_decrease(f)
+    assert np.any(grow_plain > down_plain)  # without it a step climbs V somewhere (to second order)
+    assert np.any(ratio < 0.1) and np.any(ratio > 0.9)  # slowed where it must, nearly untouched elsewhere
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_control_step_only_adds_decrease_and_keeps_the_rest(seed):
     """dV/dt <= -e_h(x) - lambda V on random models, e_h from finite differences of V (its
@@ -462,6 +530,8 @@ def test_the_control_step_travels_in_the_model_file_and_the_fit(tmp_path):
     with pytest.raises(ValueError, match="control_gain=2.0 applies to the control step: give control_period"):
         FitOptions(control_period=None, control_gain=2.0)  # a gain alone would be ignored silently
     assert FitOptions(control_period=0.1, control_gain=2.0).control_gain == 2.0
+    with pytest.raises(ValueError, match="control_slowdown=True slows the guidance for the control step"):
+        FitOptions(control_period=None, control_slowdown=True)
     demos = toy.planted_demos()
     fitted = fit(demos, quick_options(n_gaussians=3, control_period="auto"))
     assert fitted.control_step is not None and fitted.control_step.gain == 4.0
@@ -469,6 +539,45 @@ def test_the_control_step_travels_in_the_model_file_and_the_fit(tmp_path):
     assert fitted.metadata["fit_options"]["control_period"] == "auto"
     vdot, _ = _vdot(fitted, _states(fitted, n=2000))
     assert np.all(vdot < 0)
+
+
+def test_the_slowdown_travels_in_the_model_file_and_the_fit(tmp_path):
+    """A slowed step is schema 9 (``"slow": true``; a step without it stays schema 4); a version 8
+    file cannot hold it, a key the step does not know or a ``slow`` that is not a boolean is
+    refused; the fit records it (only when on) and returns the slowed field."""
+    import json
+
+    from clfgmr import ControlStep
+    from clfgmr.errors import ModelFileError
+
+    model = dataclasses.replace(toy.random_model(2, 4, 1, seed=3, rho0=0.3), pull=None,
+                                control_step=ControlStep(0.05, 3.0, slow=True))
+    save_model(model, tmp_path / "m.json")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["schema_version"] == 9 and doc["model"]["control_step"] == {"period": 0.05, "gain": 3.0, "slow": True}
+    back = load_model(tmp_path / "m.json")
+    assert back.control_step == model.control_step and "control step 0.05 s (slowed to it)" in repr(back)
+    x = _states(model, n=200)
+    np.testing.assert_array_equal(back.velocity(x), model.velocity(x))
+    assert not np.array_equal(back.velocity(x), dataclasses.replace(model, control_step=ControlStep(0.05, 3.0)).velocity(x))
+    for change, message in ((lambda d: d.update(schema_version=8), "version 8 file cannot hold control_step.slow"),
+                            (lambda d: d["model"]["control_step"].update(slow="yes"), "'slow' must be true or false"),
+                            (lambda d: d["model"]["control_step"].update(fast=True), "unknown key.*'fast'")):
+        bad = json.loads(json.dumps(doc))
+        change(bad)
+        (tmp_path / "bad.json").write_text(json.dumps(rehash(bad)))
+        with pytest.raises(ModelFileError, match=message):
+            load_model(tmp_path / "bad.json")
+    demos = toy.planted_demos()
+    fitted = fit(demos, quick_options(n_gaussians=3, control_period="auto", control_slowdown=True, max_iter=30))
+    assert fitted.control_step is not None and fitted.control_step.slow
+    assert fitted.metadata["fit_options"]["control_slowdown"] is True
+    xs, v = demos.stacked()
+    vs = fitted.scaling.velocity_scale
+    j_model = 0.5 * float(np.mean(np.sum(((v - fitted.velocity(xs)) / vs) ** 2, axis=1)))
+    assert fitted.fit_result.objective == pytest.approx(j_model, rel=1e-9)  # the fit's field is the model's
+    plain = fit(demos, quick_options(n_gaussians=3, control_period="auto", max_iter=30))
+    assert "control_slowdown" not in plain.metadata["fit_options"]  # records without it are as they were
 
 
 def test_the_fitted_field_is_the_models_with_the_step_and_the_gain_on_the_data():

@@ -50,6 +50,14 @@ def test_every_free_vector_gives_a_layer_below_the_bound_and_tau_fixes_the_targe
     jac = ca.Function("j", [x], [ca.jacobian(trace(x, one.symbolic()).y, x) - ca.DM.eye(2)])
     assert np.linalg.norm(np.array(jac([8.4, 0.0])), 2) == pytest.approx(one.lipschitz_bounds()[0], rel=1e-12)
     assert one.lipschitz_bounds()[0] == pytest.approx(0.8, rel=1e-12)
+    # a smaller limit is kept the same way, for any free numbers; a limit outside (0, 1) is refused
+    free = ca.DM(np.random.default_rng(2).normal(size=(2, 7)) * size)
+    centres = np.random.default_rng(3).uniform(-1, 1, (7, 2))
+    for limit in (0.3, 0.6):
+        c = np.array(bounded_coefficients(free, 0.4, centres, limit)).T
+        assert limit * 0.5 * min(1.0, size) < lipschitz(c, 0.4, centres) < limit
+    with pytest.raises(ValueError, match="Lipschitz limit must be in"):
+        bounded_coefficients(free, 0.4, centres, 1.0)
 
 
 def test_tau_is_the_identity_far_from_the_centres_and_the_target():
@@ -182,10 +190,13 @@ def test_a_warped_fit_bends_v_to_the_demos_and_keeps_its_guarantees():
         warnings.simplefilter("ignore")
         plain = fit(demos, quick_options(n_gaussians=4))
         warped = fit(demos, quick_options(n_gaussians=4, warp_layers=2, warp_centres=8))
+        tight = fit(demos, quick_options(n_gaussians=4, warp_layers=2, warp_centres=8, warp_lipschitz=0.5))
+    assert max(tight.warp.lipschitz_bounds()) < 0.5 and tight.metadata["fit_options"]["warp_lipschitz"] == 0.5
     assert warped.warp is not None and warped.warp.n_layers == 2 and warped.warp.centres.shape == (8, 2)
     assert max(warped.warp.lipschitz_bounds()) < LIPSCHITZ
     assert max(warped.warp.lipschitz_bounds()) > 0.05  # the fit used the warp
     assert warped.metadata["fit_options"]["warp_layers"] == 2 and "warp_layers" not in plain.metadata["fit_options"]
+    assert "warp_lipschitz" not in warped.metadata["fit_options"]  # recorded only when not the default
     assert warped.fit_result.objective < plain.fit_result.objective
     # the pre-fit runs twice, the WSAQF alone then with the warp: never above the WSAQF's own
     clf = [st for st in warped.fit_result.stages if st.stage == "clf"]

@@ -42,6 +42,9 @@ def add_common_arguments(p: Any) -> None:
                         "also beats what such a step adds to V, so the discrete iteration does not cycle where the "
                         "continuous law barely descends; auto: twice the log's sample period (default: "
                         f"{g.get('control_period') or 'off'})")
+    p.add_argument("--control-slowdown", action="store_true", default=None,
+                   help="with --control-period: also slow the guidance where one such step, Sontag's correction "
+                        "included, would add to V more than a quarter of what it takes off (the sign of dV/dt kept)")
     p.add_argument("--margin", default=None, metavar="M_S|off",
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
     p.add_argument("--rho0-data", default=None, metavar="RHO|auto|off",
@@ -142,6 +145,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            decay_rate=_number_or_off(args.decay, "--decay", "a rate in 1/s", ("auto",)),
                            control_period=_number_or_off(args.control_period, "--control-period", "a period in s",
                                                          ("auto",)),
+                           control_slowdown=args.control_slowdown,
                            disturbance_margin=_number_or_off(args.margin, "--margin", "a speed in m/s"),
                            corridor_offset=_number_or_off(args.corridor, "--corridor", "a distance in m"),
                            corridor_time=args.corridor_time, corridor_heading=_degrees(args.corridor_heading),

@@ -105,6 +105,7 @@ def summary(model: GuidanceModel, prep: PreparedLog, options: FitOptions, output
         "speed_envelope": options.speed_envelope,
         "decay_rate_per_s": model.decay_rate,
         "control_period_s": model.control_step.period if model.control_step is not None else None,
+        "control_slowdown": model.control_step is not None and model.control_step.slow,
         "disturbance_margin_m_s": model.margin.speed if model.margin is not None else None,
         "corridor_offset_m": options.corridor_offset,
         "corridor_time_s": options.corridor_time if options.corridor_offset is not None else None,
@@ -156,7 +157,8 @@ def print_summary(s: dict[str, Any], out: TextIO) -> None:
               + f", axis weights {s['axis_weights']}\n")
     extras = [f"speed envelope {s['speed_envelope']:g}x the demos' largest" if s["speed_envelope"] else "",
               f"decay rate {s['decay_rate_per_s']:.3g}/s" if s["decay_rate_per_s"] else "",
-              f"decrease against an Euler step of {s['control_period_s']:.3g} s" if s.get("control_period_s") else "",
+              f"decrease against an Euler step of {s['control_period_s']:.3g} s"
+              + (" (and slowed to it)" if s.get("control_slowdown") else "") if s.get("control_period_s") else "",
               f"current margin {s['disturbance_margin_m_s']:g} m/s" if s["disturbance_margin_m_s"] else "",
               f"corrective samples {s['corridor_offset_m']:g} m beside the demos, back within {s['corridor_time_s']:g} s"
               + (f" and turned {s['corridor_heading_deg']:g} deg off their heading" if s.get("corridor_heading_deg") else "")

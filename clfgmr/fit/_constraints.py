@@ -56,6 +56,7 @@ CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "decay_rate": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
     "control_period": (Interval(float, 0, None, closed="neither"), Options(("auto",)), None),
     "control_gain": (Interval(float, 0, None, closed="neither"),),
+    "control_slowdown": (bool,),
     "speed_envelope": (Interval(float, 1, None), None),
     "disturbance_margin": (Interval(float, 0, None, closed="neither"), None),
     "margin_radius": (Interval(float, 0, None, closed="neither"),),
@@ -73,4 +74,5 @@ CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "warp_layers": (Interval(int, 0, 10),),
     "warp_centres": (Interval(int, 1, 1000),),
     "warp_width": (Interval(float, 0, None, closed="neither"),),
+    "warp_lipschitz": (Interval(float, 0, 1, closed="neither"),),
 }

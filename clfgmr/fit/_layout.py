@@ -26,7 +26,7 @@ from .._sym import Sym
 from .._typing import BoolArray, FloatArray, IntArray
 from ..field import FieldParameters
 from ..gmr import responsibilities
-from ..warp import Warp, bounded_coefficients
+from ..warp import LIPSCHITZ, Warp, bounded_coefficients
 
 __all__ = ["Layout"]
 
@@ -48,6 +48,7 @@ class Layout:
     warp_layers: int = 0
     warp_centres: tuple[tuple[float, ...], ...] = ()
     warp_width: float = 0.3
+    warp_lipschitz: float = LIPSCHITZ
 
     @property
     def n_centres(self) -> int:
@@ -174,7 +175,7 @@ class Layout:
         """The warp's coefficients ``c_ij`` (n, J, d) of a numeric ``theta`` (the numbers a model keeps)."""
         free = self.unpack(theta)["warp"]
         centres = np.array(self.warp_centres, dtype=float)
-        out = [np.array(bounded_coefficients(ca.DM(r.T), self.warp_width, centres)).T for r in free]
+        out = [np.array(bounded_coefficients(ca.DM(r.T), self.warp_width, centres, self.warp_lipschitz)).T for r in free]
         return np.array(out).reshape(self.warp_layers, self.n_centres, self.n_dims)
 
     # -- symbolic -----------------------------------------------------------------------------
@@ -222,7 +223,7 @@ class Layout:
         if not self.warp_layers:
             return None
         centres = np.array(self.warp_centres, dtype=float)
-        return Warp(centres, self.warp_width, tuple(bounded_coefficients(r, self.warp_width, centres) for r in free))
+        return Warp(centres, self.warp_width, tuple(bounded_coefficients(r, self.warp_width, centres, self.warp_lipschitz) for r in free))
 
     def unpack_sym(self, theta: Sym) -> dict[str, Any]:
         """Symbolic views: lists of (d, d) / (d, 1) matrices of theta's type, MX or SX (row-major like numpy)."""

@@ -134,6 +134,12 @@ class FitOptions:
         ``J``, bumps per layer (default 16).
     warp_width : float
         The bumps' width ``s``, internal units (default 0.3).
+    warp_lipschitz : float
+        The bound in (0, 1) that the parametrisation keeps each layer's Lipschitz constant below
+        (default 0.9, :data:`clfgmr.warp.LIPSCHITZ`). ``tau`` can then shrink distances to the
+        target by at most ``(1 - warp_lipschitz)`` per layer, so ``V >= lambda_min(P_0)
+        (1 - warp_lipschitz)^(2 n) |x|^2``: a smaller bound keeps V from being nearly flat, and the
+        closed loop from creeping, far from the target.
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
         means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
@@ -169,6 +175,14 @@ class FitOptions:
         "A fit that knows its step"). ``"auto"``: twice the demonstrations' shortest sample period
         (the step of :func:`clfgmr.metrics.convergence_from_random_starts`; default). None: no such
         term (the paper's; the vessel states' default). ``dV/dt`` only gets more negative with it.
+    control_slowdown : bool
+        With the control step, also slow the guidance by ``s_h = 1 / (1 + r)``, ``r = control_gain
+        (h / 2) c(x, f) / (-grad V . f)`` with ``c`` the second-order growth of V along the guidance
+        ``f`` itself (:meth:`clfgmr.field.StepGuard.slowdown`): where Sontag's correction, which the
+        term above does not see, makes one step cross a narrow valley of V (a 2-cycle of explicit
+        Euler on LASA's WShape with a warped V), the step is shortened until its second-order growth
+        is at most ``1 / control_gain`` of its decrease. ``s_h`` in (0, 1] keeps the sign of
+        ``dV/dt``. Default False.
     speed_envelope : float or None
         Bound the guidance's speed by ``speed_envelope`` times the demonstrations' largest
         speed, per group of components (``speed_groups``), with a smooth positive factor that
@@ -282,11 +296,13 @@ class FitOptions:
     warp_layers: int = 0
     warp_centres: int = 16
     warp_width: float = 0.3
+    warp_lipschitz: float = 0.9
     subsample: int | None = None
     subsample_size: int = 300
     core_spacing: float | None = 0.005
     decay_rate: float | str | None = None
     control_period: float | str | None = "auto"
+    control_slowdown: bool = False
     control_gain: float = 4.0
     speed_envelope: float | None = None
     speed_groups: tuple[tuple[int, ...], ...] | None = None
@@ -338,6 +354,9 @@ class FitOptions:
         if self.solver != "lm" and self.hessian == "secant":
             raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
                              "'gauss-newton', 'exact' or 'limited-memory'")
+        if self.control_period is None and self.control_slowdown:
+            raise ValueError("control_slowdown=True slows the guidance for the control step: give control_period "
+                             "('auto' or seconds) with it")
         if self.control_period is None and self.control_gain != 4.0:
             raise ValueError(f"control_gain={self.control_gain!r} applies to the control step: give control_period "
                              "('auto' or seconds) with it")
@@ -391,6 +410,7 @@ class FitOptions:
             "decay_rate": self.decay_rate,
             "control_period": self.control_period,
             "control_gain": self.control_gain,
+            **({"control_slowdown": True} if self.control_slowdown else {}),  # only when on: older records unchanged
             "speed_envelope": self.speed_envelope,
             "speed_groups": self.speed_groups,
             "disturbance_margin": self.disturbance_margin,
@@ -411,5 +431,6 @@ class FitOptions:
             # only with a warp, so that the records (and hashes) of fits without one stay as they were
             **({"warp_layers": self.warp_layers, "warp_centres": self.warp_centres, "warp_width": self.warp_width}
                if self.warp_layers else {}),
+            **({"warp_lipschitz": self.warp_lipschitz} if self.warp_layers and self.warp_lipschitz != 0.9 else {}),
         }
 

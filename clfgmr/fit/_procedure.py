@@ -253,18 +253,19 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
     return dataclasses.replace(model, metadata={**dict(model.metadata), "data_box": box})
 
 
-def _warp_shape(warm: WarmStart, options: FitOptions) -> tuple[int, tuple[tuple[float, ...], ...], float]:
-    """The warp's layers, centres and width for the :class:`Layout`: ``warp_centres`` k-means
+def _warp_shape(warm: WarmStart, options: FitOptions) -> tuple[int, tuple[tuple[float, ...], ...], float, float]:
+    """The warp's layers, centres, width and Lipschitz limit for the :class:`Layout`: ``warp_centres`` k-means
     centres (seeded ``random_state``) of the demonstrations' internal positions (fewer if there are
     fewer distinct samples)."""
     if not options.warp_layers:
-        return 0, (), options.warp_width
+        return 0, (), options.warp_width, options.warp_lipschitz
     from sklearn.cluster import KMeans  # heavy import, deferred: only warped fits need it
 
     x = np.unique(np.asarray(warm.x, dtype=float), axis=0)
     n = min(options.warp_centres, x.shape[0])
     centres = KMeans(n, n_init=4, random_state=options.random_state).fit(x).cluster_centers_
-    return options.warp_layers, tuple(tuple(float(v) for v in c) for c in centres), float(options.warp_width)
+    return (options.warp_layers, tuple(tuple(float(v) for v in c) for c in centres), float(options.warp_width),
+            float(options.warp_lipschitz))
 
 
 def _core_set(demos: Demonstrations, warm: WarmStart, extra: tuple[FloatArray, FloatArray] | None,
@@ -343,7 +344,7 @@ def _control_step(demos: Demonstrations, options: FitOptions) -> ControlStep | N
         period = 2.0 * demos.shortest_period()
     else:
         period = float(options.control_period)
-    return ControlStep(period, options.control_gain)
+    return ControlStep(period, options.control_gain, options.control_slowdown)
 
 
 #: The most pieces a corridor pull may have (the bundled log has 100; each costs an exponential
