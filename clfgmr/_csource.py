@@ -87,8 +87,8 @@ def _frame_lines(model: GuidanceModel) -> list[str]:
         st = model.control_step
         lines.append(f"Control step: the decrease beats {st.gain:.6g} x the second-order growth of V over an explicit "
                      f"Euler step of {st.period:.6g} s along the nominal field (call velocity at that period)."
-                     + (" The guidance is slowed where such a step along it would add more than 1/gain of what it "
-                        "takes off V." if st.slow else ""))
+                     + (" The guidance is slowed where such a step along it would add to V, to second order, as much "
+                        "as it takes off." if st.slow else ""))
     return [c_comment_text(s) for s in lines]
 
 

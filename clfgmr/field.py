@@ -192,13 +192,15 @@ class StepGuard:
 
     def slowdown(self, f: Sym, grad: Sym, terms: Energy, params: FieldParameters) -> Sym:
         """The step's slowdown ``s_h = 1 / (1 + r)`` (1, n) of the guidance ``f`` (d, n), with
-        ``r = gain (h / 2) c(x, f) / D``, ``D = -grad V . f > 0`` the decrease and ``c`` the
-        curvature bound along ``f`` itself (:func:`curvature`); ``r = 0`` where ``D = 0`` (the
-        target). Along ``s_h f`` a step's second-order growth is ``(h s_h)^2 c / 2 < h s_h D /
-        gain``: at most ``1 / gain`` of its first-order decrease, whatever corrects ``f``."""
+        ``r = (h / 2) c(x, f) / D``, ``D = -grad V . f > 0`` the decrease and ``c`` the curvature
+        bound along ``f`` itself (:func:`curvature`); ``r = 0`` where ``D = 0`` (the target). Along
+        ``s_h f`` a step's second-order growth is ``(h s_h)^2 c / 2 = h s_h D r / (1 + r) < h s_h
+        D``: below its first-order decrease, whatever corrects ``f``, so that a step goes down V to
+        second order. (Not ``gain`` times it, as the term asks along the nominal field: measured
+        on LASA with a warped V, that slowed the field until rollouts crept, Saeghe 62.5 % home.)"""
         decrease = -ca.sum1(grad * f)
         positive = decrease > 0
-        r = (0.5 * self.gain * self.step) * curvature(terms, f, params) / (decrease + (1 - positive)) * positive
+        r = (0.5 * self.step) * curvature(terms, f, params) / (decrease + (1 - positive)) * positive
         return 1 / (1 + r)
 
     def term(self, x: Sym, v: Sym, grad: Sym, params: FieldParameters, energy: Energy | None = None) -> Sym:

@@ -97,7 +97,7 @@ class ControlStep:
     without it. With ``slow`` the guidance is also slowed by the step's
     :meth:`clfgmr.field.StepGuard.slowdown` ``s_h`` in (0, 1] (the sign of ``dV/dt`` kept), so
     that the second-order growth of a step along the guidance itself, Sontag's correction
-    included, is at most ``1 / gain`` of its first-order decrease."""
+    included, is below its first-order decrease."""
 
     period: float
     gain: float = 4.0

@@ -401,7 +401,7 @@ def test_the_control_step_makes_euler_go_down_a_circling_field():
 def test_the_slowdown_shortens_the_circling_fields_step_in_closed_form():
     """Known answer, the rotation of the test above: with the term ``f = (w J - k I) x``, ``k = 2 rho0
     + extra``; then ``D = -grad V . f = 2 k |x|^2`` and ``f^T hess V f = 2 (w^2 + k^2) |x|^2``, so the
-    slowdown is ``s = 1 / (1 + g h (w^2 + k^2) / (2 k))`` at every state, and an Euler step multiplies
+    slowdown is ``s = 1 / (1 + h (w^2 + k^2) / (2 k))`` at every state, and an Euler step multiplies
     ``|x|^2`` by ``(1 - h s k)^2 + (h s w)^2``. At a step where the term alone still lets |x| grow
     (h = 1: ratio 1.55) the slowed law contracts."""
     from clfgmr import ControlStep
@@ -412,7 +412,7 @@ def test_the_slowdown_shortens_the_circling_fields_step_in_closed_form():
     slowed = dataclasses.replace(plain, control_step=ControlStep(h, g, slow=True))
     x = np.array([[0.6, -0.8], [3.0, 1.0], [-0.02, 0.05], [1e-7, 3e-8]])
     k = 2 * rho0 + g * h * w**2 / (g * h**2 * w**2 + 2)
-    s = 1 / (1 + g * h * (w**2 + k**2) / (2 * k))
+    s = 1 / (1 + h * (w**2 + k**2) / (2 * k))
     np.testing.assert_allclose(slowed.velocity(x), s * guarded.velocity(x), rtol=1e-12)
     np.testing.assert_array_equal(slowed.velocity(np.zeros(2)), np.zeros(2))
     assert np.sqrt((1 - h * k) ** 2 + (h * w) ** 2) > 1.5  # the term alone: |x| grows at this step
@@ -430,8 +430,8 @@ def test_the_slowdown_bounds_a_steps_growth_along_the_guidance(warped):
     """On random models (with a warped V too): the slowed guidance is the guidance
     times ``s`` in (0, 1] (same direction), ``dV/dt`` keeps its sign, and along it a step's
     second-order growth ``(h s)^2 f^T hess V f / 2``, the second derivative from finite differences
-    of V (independent of the bound's formulas), is at most ``1 / gain`` of its first-order decrease
-    ``h s D``. Not vacuous: without the slowdown the growth beats the decrease somewhere."""
+    of V (independent of the bound's formulas), is below its first-order decrease ``h s D``, by the
+    factor ``r / (1 + r)``. Not vacuous: without the slowdown the growth beats the decrease somewhere."""
     from clfgmr import ControlStep
 
     from helpers import random_warp
@@ -460,7 +460,8 @@ def test_the_slowdown_bounds_a_steps_growth_along_the_guidance(warped):
         return step**2 * curv / 2, step * decrease
 
     grow, down = growth_and_decrease(fs)
-    assert np.all(grow <= down / g + 1e-6 * down + 1e-12)
+    assert np.all(grow <= down * (1 + 1e-6) + 1e-12)
+    assert np.any(grow > 0.5 * down)  # and not far below it: the factor is r / (1 + r), near 1 where slowed
     grow_plain, down_plain = growth_and_decrease(f)
     assert np.any(grow_plain > down_plain)  # without it a step climbs V somewhere (to second order)
     assert np.any(ratio < 0.1) and np.any(ratio > 0.9)  # slowed where it must, nearly untouched elsewhere

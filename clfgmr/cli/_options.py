@@ -44,7 +44,7 @@ def add_common_arguments(p: Any) -> None:
                         f"{g.get('control_period') or 'off'})")
     p.add_argument("--control-slowdown", action="store_true", default=None,
                    help="with --control-period: also slow the guidance where one such step, Sontag's correction "
-                        "included, would add to V more than a quarter of what it takes off (the sign of dV/dt kept)")
+                        "included, would add to V (to second order) as much as it takes off (the sign of dV/dt kept)")
     p.add_argument("--margin", default=None, metavar="M_S|off",
                    help=f"robustness to a current of up to M_S m/s outside ~5 m of the berth (default: {g['disturbance_margin']:g})")
     p.add_argument("--rho0-data", default=None, metavar="RHO|auto|off",

@@ -176,13 +176,12 @@ class FitOptions:
         (the step of :func:`clfgmr.metrics.convergence_from_random_starts`; default). None: no such
         term (the paper's; the vessel states' default). ``dV/dt`` only gets more negative with it.
     control_slowdown : bool
-        With the control step, also slow the guidance by ``s_h = 1 / (1 + r)``, ``r = control_gain
-        (h / 2) c(x, f) / (-grad V . f)`` with ``c`` the second-order growth of V along the guidance
-        ``f`` itself (:meth:`clfgmr.field.StepGuard.slowdown`): where Sontag's correction, which the
-        term above does not see, makes one step cross a narrow valley of V (a 2-cycle of explicit
-        Euler on LASA's WShape with a warped V), the step is shortened until its second-order growth
-        is at most ``1 / control_gain`` of its decrease. ``s_h`` in (0, 1] keeps the sign of
-        ``dV/dt``. Default False.
+        With the control step, also slow the guidance by ``s_h = 1 / (1 + r)``, ``r = (h / 2)
+        c(x, f) / (-grad V . f)`` with ``c`` the second-order growth of V along the guidance ``f``
+        itself (:meth:`clfgmr.field.StepGuard.slowdown`): where Sontag's correction, which the term
+        above does not see, makes one step cross a narrow valley of V (a 2-cycle of explicit Euler
+        on LASA's WShape with a warped V), the step is shortened until its second-order growth is
+        below its decrease. ``s_h`` in (0, 1] keeps the sign of ``dV/dt``. Default False.
     speed_envelope : float or None
         Bound the guidance's speed by ``speed_envelope`` times the demonstrations' largest
         speed, per group of components (``speed_groups``), with a smooth positive factor that
