@@ -9,6 +9,7 @@ from types import MappingProxyType
 from typing import Any
 
 from .._checks import Options, index_groups, indices, validate, validate_fields
+from ..warp import LIPSCHITZ
 from ._constraints import AXIS_WEIGHTS, GMM_SEEDINGS, HESSIAN_MODES, PAPER, SOLVERS, HessianMode
 from ._constraints import CONSTRAINTS as _CONSTRAINTS
 from ._ipopt_options import check_ipopt_options
@@ -124,7 +125,7 @@ class FitOptions:
         with the rest. The level sets of ``W`` are bent ellipsoids that a demonstration heading away
         from the target before it turns back must climb, and the closed loop, which descends V,
         cuts such turns; ``tau`` lets them follow the demonstrations. Every guarantee holds for any
-        coefficients (each layer's Lipschitz bound stays below 0.9 by the parametrisation). The
+        coefficients (each layer's Lipschitz bound stays below ``warp_lipschitz`` by the parametrisation). The
         pre-fit fits ``W`` first, then the warp from there. 0 (default): ``V = W``, the paper's.
         Measured, not a default (docs/benchmarks.md, "The warped energy in the library"): 3 layers
         took LASA's mean SEA over three seeds from 253 to 187 mm² (EM-GMR alone: 177) in ~1.75x
@@ -297,7 +298,7 @@ class FitOptions:
     warp_layers: int = 0
     warp_centres: int = 16
     warp_width: float = 0.3
-    warp_lipschitz: float = 0.9
+    warp_lipschitz: float = LIPSCHITZ
     subsample: int | None = None
     subsample_size: int = 300
     core_spacing: float | None = 0.005
@@ -432,6 +433,6 @@ class FitOptions:
             # only with a warp, so that the records (and hashes) of fits without one stay as they were
             **({"warp_layers": self.warp_layers, "warp_centres": self.warp_centres, "warp_width": self.warp_width}
                if self.warp_layers else {}),
-            **({"warp_lipschitz": self.warp_lipschitz} if self.warp_layers and self.warp_lipschitz != 0.9 else {}),
+            **({"warp_lipschitz": self.warp_lipschitz} if self.warp_layers and self.warp_lipschitz != LIPSCHITZ else {}),
         }
 
