@@ -130,9 +130,9 @@ class FitOptions:
         Measured, not a default (docs/benchmarks.md, "The warped energy in the library"): 3 layers
         took LASA's mean SEA over three seeds from 253 to 187 mm² (EM-GMR alone: 177) in ~1.75x
         the fit time and ~4.5x the exported C's cost; on the port logs, whose demos do not climb
-        V, it did not help. With ``control_slowdown=True`` and ``p0_floor=0.2`` every one of 78
-        LASA fits (26 shapes, 3 seeds) brought all random starts home, at 181 mm² (docs/benchmarks.md,
-        "The step's slowdown").
+        V, it did not help. With ``control_slowdown=True`` and ``p0_floor=0.1`` every one of 78
+        LASA fits (26 shapes, 3 seeds) brought all random starts home, at 175.5 mm² against EM-GMR
+        alone's 176.7 (docs/benchmarks.md, "The step's slowdown").
     warp_centres : int
         ``J``, bumps per layer (default 16).
     warp_width : float
