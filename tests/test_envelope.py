@@ -451,18 +451,19 @@ def test_the_slowdown_bounds_a_steps_growth_along_the_guidance(warped):
     ps, vs, ts = base.scaling.position_scale, base.scaling.velocity_scale, base.scaling.time_scale
     xi, step = x / ps, h * ts
 
-    def growth_and_decrease(field):
-        fi = field / vs
+    def growth_and_decrease(model):
+        """A step's second-order growth and first-order decrease along ``model``'s guidance, internal units."""
+        fi = model.velocity(x) / vs
         eps = 1e-4 / np.maximum(np.linalg.norm(fi, axis=1, keepdims=True), 1e-12)
         v0 = base.energy(xi * ps)
         curv = (base.energy((xi + eps * fi) * ps) - 2 * v0 + base.energy((xi - eps * fi) * ps)) / eps[:, 0] ** 2
-        decrease = -_vdot(slowed if field is fs else guarded, x)[0] / ts
+        decrease = -_vdot(model, x)[0] / ts
         return step**2 * curv / 2, step * decrease
 
-    grow, down = growth_and_decrease(fs)
+    grow, down = growth_and_decrease(slowed)
     assert np.all(grow <= down * (1 + 1e-6) + 1e-12)
     assert np.any(grow > 0.5 * down)  # and not far below it: the factor is r / (1 + r), near 1 where slowed
-    grow_plain, down_plain = growth_and_decrease(f)
+    grow_plain, down_plain = growth_and_decrease(guarded)
     assert np.any(grow_plain > down_plain)  # without it a step climbs V somewhere (to second order)
     assert np.any(ratio < 0.1) and np.any(ratio > 0.9)  # slowed where it must, nearly untouched elsewhere
 
