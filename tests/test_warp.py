@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from clfgmr import ModelFileError, fit, load_model, save_model
+from clfgmr import FitOptions, ModelFileError, fit, load_model, save_model
 from clfgmr.field import LoopSettings, StepGuard, closed_loop, curvature, energy_terms
 from clfgmr.warp import LIPSCHITZ, EnergyWarp, bounded_coefficients, lipschitz, pull_back, push_forward, trace
 from problems import toy
@@ -148,6 +148,18 @@ def test_a_warp_that_is_not_a_diffeomorphism_or_malformed_is_refused():
         EnergyWarp(centres, 0.0, np.zeros((1, 2, 2)))
     with pytest.raises(ValueError, match="NaN"):
         EnergyWarp(centres, 0.3, np.full((1, 2, 2), np.nan))
+
+
+def test_the_warps_shape_without_layers_is_refused_not_ignored():
+    """warp_centres, warp_width and warp_lipschitz shape a warp that warp_layers=0 does not build:
+    given alone they would change nothing, so they are refused (like control_gain without a
+    control period); with layers, or at their defaults, they are accepted."""
+    with pytest.raises(ValueError, match=r"^warp_width=0.5 shapes the warp of V: give warp_layers"):
+        FitOptions(warp_width=0.5)
+    with pytest.raises(ValueError, match=r"^warp_centres=8, warp_lipschitz=0.5 shape the warp"):
+        FitOptions(warp_centres=8, warp_lipschitz=0.5)
+    assert FitOptions(warp_layers=1, warp_centres=8, warp_width=0.5, warp_lipschitz=0.5).warp_width == 0.5
+    assert FitOptions(warp_centres=16, warp_width=0.3, warp_lipschitz=LIPSCHITZ).warp_layers == 0
 
 
 def test_model_file_round_trip_and_version(tmp_path):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from types import MappingProxyType
 from typing import Any
 
@@ -142,7 +142,8 @@ class FitOptions:
         (default 0.9, :data:`clfgmr.warp.LIPSCHITZ`). ``tau`` can then shrink distances to the
         target by at most ``(1 - warp_lipschitz)`` per layer, so ``V >= lambda_min(P_0)
         (1 - warp_lipschitz)^(2 n) |x|^2``: a smaller bound keeps V from being nearly flat, and the
-        closed loop from creeping, far from the target.
+        closed loop from creeping, far from the target. These three shape the warp only: given
+        away from their defaults without ``warp_layers``, they are refused (a ValueError).
     subsample : int or None
         Solve first on every ``subsample``-th sample of each demo (with ``core_spacing``: on block
         means of ``subsample`` sample periods), then refine on all data (1 = off). ``None``
@@ -362,6 +363,13 @@ class FitOptions:
         if self.control_period is None and self.control_gain != 4.0:
             raise ValueError(f"control_gain={self.control_gain!r} applies to the control step: give control_period "
                              "('auto' or seconds) with it")
+        if not self.warp_layers:
+            given = {f.name: getattr(self, f.name) for f in fields(self)
+                     if f.name in ("warp_centres", "warp_width", "warp_lipschitz") and getattr(self, f.name) != f.default}
+            if given:
+                shown = ", ".join(f"{k}={v!r}" for k, v in given.items())
+                raise ValueError(f"{shown} shape{'s' if len(given) == 1 else ''} the warp of V: give warp_layers "
+                                 "(1 or more) with it")
         if self.corridor_heading is not None and (self.corridor_offset is None or self.heading_component is None):
             raise ValueError("corridor_heading needs corridor_offset (its taper and anchors) and heading_component")
         if self.gmm_init > 1 and self.gmm_seeding != "kmeans":
