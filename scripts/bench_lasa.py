@@ -9,7 +9,8 @@
 
 ``--perturb`` adds item 8 of the convergence issue: every variant refitted with seed 1, with every
 100th training sample dropped and with the data moved by 0.01 mm, each scored against the
-unperturbed evaluation data; a second table gives the SEAs and the largest relative change.
+unperturbed evaluation data; a second table gives the SEAs and the largest relative change,
+EM-GMR alone's too (refitted under the same changes: what its own fit moves by, the reference).
 
 Protocol ``all-demos`` (the convergence issue's): 6 shapes (Angle, CShape, GShape, Sshape, Worm,
 Snake), trained on all 7 demos at full resolution, K = 8, L = 1; each demo reproduced by explicit
@@ -148,17 +149,18 @@ def _value(text):
 
 
 def variant(spec):
-    """``NAME:KEY=VAL,KEY=VAL`` -> (NAME, fit options); ``paper`` as a key (no value, anywhere in the
-    list) starts from the paper's fit (``clfgmr.fit.PAPER``) and the other keys apply on top,
-    ``none`` as a value is None."""
-    from clfgmr.fit import PAPER
+    """``NAME:KEY=VAL,KEY=VAL`` -> (NAME, fit options); ``paper`` or ``faithful`` as a key (no
+    value, anywhere in the list) starts from the paper's fit (``clfgmr.fit.PAPER``) or the
+    faithful one (``clfgmr.fit.FAITHFUL``) and the other keys apply on top, ``none`` as a value is
+    None."""
+    from clfgmr.fit import FAITHFUL, PAPER
 
     name, _, rest = spec.partition(":")
     base, opts = {}, {}
     for item in filter(None, rest.split(",")):
         key, _, val = item.partition("=")
-        if key.strip() == "paper" and not val:
-            base = dict(PAPER)
+        if key.strip() in ("paper", "faithful") and not val:
+            base = dict(PAPER if key.strip() == "paper" else FAITHFUL)
             continue
         opts[key.strip()] = _value(val.strip())
     return name, {**base, **opts}
@@ -223,9 +225,12 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=No
     for name in shapes:
         train, evaluation, k, method = protocol_data(name, protocol)
         row = {"shape": name}
+        moved = {"shape": name}
         for label, seed in gmr_columns:
             row[label] = score(gmr_alone(train, k, seed), evaluation, "gmr", method)
-        moved = {"shape": name}
+            if perturb:  # EM-GMR alone under the same changes: item 8's reference
+                moved[label] = [score(gmr_alone(data, k, over.get("random_state", seed)), evaluation, "gmr", method)
+                                for data, over in (perturbed(train, kind) for kind in PERTURBATIONS)]
         for label, opts in variants:
             t0 = time.perf_counter()
             with warnings.catch_warnings():
@@ -265,7 +270,7 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=No
         cells += [f"{agg(r[lab]['fit_time'] for r in results):.1f} s" for lab, _ in variants]
         lines.append("| " + " | ".join(cells) + " |")
     if perturb:
-        lines += ["", perturbation_table(results, changes, [lab for lab, _ in variants])]
+        lines += ["", perturbation_table(results, changes, [lab for lab, _ in gmr_columns + variants])]
     if seeds:
         lines += ["", seed_table(results, labels, seeds)]
     return "\n".join(lines)
@@ -290,8 +295,11 @@ def seed_table(results, labels, seeds):
 def perturbation_table(results, changes, labels):
     """Item 8: per shape and variant, the SEA of the base fit and of each refit (in brackets the
     random starts home where fewer than all) and the largest relative change of SEA."""
-    def cell(r):
-        return f"{r['sea']:.0f}" + (f" ({100 * r['convergence']:.1f} %)" if r["convergence"] < 1 else "")
+    def cell(r, lab):
+        return f"{r['sea']:.0f}" + (f" ({100 * r['convergence']:.1f} %)" if r["convergence"] < 1 and not gmr(lab) else "")
+
+    def gmr(lab):  # EM-GMR alone: its field does not converge, so only its SEA is item 8's reference
+        return lab.rsplit("@", 1)[0] == "gmr"
 
     head = "| shape | " + " | ".join(f"{lab}: base / {' / '.join(PERTURBATIONS)} | largest change" for lab in labels) + " |"
     lines = [head, "|" + "---|" * (1 + 2 * len(labels))]
@@ -304,11 +312,12 @@ def perturbation_table(results, changes, labels):
             worst = max(abs(x["sea"] - base["sea"]) / base["sea"] for x in moved[lab])
             largest[lab].append(worst)
             lost[lab] += sum(x["convergence"] < 1 for x in moved[lab])
-            cells += [" / ".join(cell(x) for x in [base, *moved[lab]]), f"{100 * worst:.0f} %"]
+            cells += [" / ".join(cell(x, lab) for x in [base, *moved[lab]]), f"{100 * worst:.0f} %"]
         lines.append("| " + " | ".join(cells) + " |")
     cells = ["**median largest change; refits with fewer than all random starts home**"]
     for lab in labels:
-        cells += ["", f"{100 * statistics.median(largest[lab]):.0f} %; {lost[lab]} of {len(PERTURBATIONS) * len(results)}"]
+        cells += ["", f"{100 * statistics.median(largest[lab]):.0f} %"
+                  + ("" if gmr(lab) else f"; {lost[lab]} of {len(PERTURBATIONS) * len(results)}")]
     lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

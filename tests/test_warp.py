@@ -162,6 +162,24 @@ def test_the_warps_shape_without_layers_is_refused_not_ignored():
     assert FitOptions(warp_centres=16, warp_width=0.3, warp_lipschitz=LIPSCHITZ).warp_layers == 0
 
 
+def test_the_faithful_preset_is_the_measured_configuration_on_top_of_the_defaults():
+    """FitOptions.faithful() is the defaults with exactly the three options benchmarks.md measured
+    (warp, slowdown, floor); a fit with it builds that model: three warp layers, a slowed control
+    step, and every eigenvalue of P0 at least the floor."""
+    names = [f.name for f in dataclasses.fields(FitOptions)]
+    faithful, defaults = FitOptions.faithful(), FitOptions()
+    changed = {k: getattr(faithful, k) for k in names if getattr(faithful, k) != getattr(defaults, k)}
+    assert changed == {"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1}
+    assert faithful.control_period == "auto"  # the slowdown's control step: the defaults'
+    assert FitOptions.faithful(warp_layers=2, random_state=3).warp_layers == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = fit(toy.hook_demos(60), FitOptions.faithful(n_gaussians=2, n_asym=0, warp_centres=4, max_iter=3))
+    assert model.warp is not None and model.warp.n_layers == 3
+    assert model.control_step is not None and model.control_step.slow
+    assert np.linalg.eigvalsh(model.p0).min() >= 0.1 - 1e-9
+
+
 def test_model_file_round_trip_and_version(tmp_path):
     model = dataclasses.replace(random_model(2, 3, 1, seed=1), warp=random_warp(2, seed=1))
     path = tmp_path / "m.json"

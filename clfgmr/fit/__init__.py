@@ -29,7 +29,7 @@ from ..errors import FitError, FitWarning
 from ..model import FitResult, StageResult
 from ._layout import Layout
 from ._nlp import objective_function
-from ._options import GMM_SEEDINGS, PAPER, SOLVERS, FitOptions
+from ._options import FAITHFUL, GMM_SEEDINGS, PAPER, SOLVERS, FitOptions
 from ._procedure import fit
 from ._progress import FitProgress
 from ._warm_start import phase_mixture
@@ -38,6 +38,7 @@ __all__ = [
     "fit",
     "FitOptions",
     "PAPER",
+    "FAITHFUL",
     "FitProgress",
     "FitResult",
     "StageResult",

@@ -10,7 +10,7 @@ from typing import Any, Literal
 from .._checks import Interval, Options
 from ..field import SATURATIONS
 
-__all__ = ["CONSTRAINTS", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
+__all__ = ["CONSTRAINTS", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER", "FAITHFUL"]
 
 HessianMode = Literal["gauss-newton", "exact", "limited-memory", "secant"]
 HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory", "secant")
@@ -25,6 +25,11 @@ SOLVERS: tuple[str, ...] = ("ipopt", "lm")
 #: become (docs/benchmarks.md, "Candidate defaults").
 PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "solver": "ipopt", "core_spacing": None,
                                              "control_period": None, "rest_at_target": False})
+#: The most faithful fit measured on LASA (:meth:`FitOptions.faithful`): the warped energy, the
+#: step's slowdown and a floor on P0, on top of the defaults (their control step included); every
+#: one of 78 all-demos fits (26 shapes, 3 seeds) brought all random starts home, at a mean SEA at
+#: EM-GMR alone's (docs/benchmarks.md, "The step's slowdown"), in 3-4x the defaults' fit time.
+FAITHFUL: Mapping[str, Any] = MappingProxyType({"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1})
 
 
 

@@ -10,11 +10,11 @@ from typing import Any
 
 from .._checks import Options, index_groups, indices, validate, validate_fields
 from ..warp import LIPSCHITZ
-from ._constraints import AXIS_WEIGHTS, GMM_SEEDINGS, HESSIAN_MODES, PAPER, SOLVERS, HessianMode
+from ._constraints import AXIS_WEIGHTS, FAITHFUL, GMM_SEEDINGS, HESSIAN_MODES, PAPER, SOLVERS, HessianMode
 from ._constraints import CONSTRAINTS as _CONSTRAINTS
 from ._ipopt_options import check_ipopt_options
 
-__all__ = ["FitOptions", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER"]
+__all__ = ["FitOptions", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER", "FAITHFUL"]
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,9 @@ class FitOptions:
     ``fit()``"): ``rho0=0.2`` with a tenth of it on the data, the rest at the target, the control
     step of the data's rate, a core set and the Levenberg-Marquardt loop. :meth:`paper` (and
     :data:`PAPER`) is the paper's fit: Ipopt on every sample, ``rho0=0.1`` everywhere, no rest
-    constraint, no control step. The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
+    constraint, no control step. :meth:`faithful` (and :data:`FAITHFUL`) adds the warped energy,
+    the step's slowdown and a floor on P0 to the defaults: the most faithful fit measured on LASA,
+    at 3-4x the fit time. The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
 
     Parameters
     ----------
@@ -400,6 +402,18 @@ class FitOptions:
         everywhere, no control step (today's defaults; benchmarks compare candidates against it,
         docs/benchmarks.md "Candidate defaults"); ``overrides`` are further options."""
         return cls(**{**PAPER, **overrides})
+
+    @classmethod
+    def faithful(cls, **overrides: Any) -> FitOptions:
+        """The defaults plus ``warp_layers=3, control_slowdown=True, p0_floor=0.1``
+        (:data:`FAITHFUL`): the configuration that met the convergence issue's LASA fidelity
+        condition, a mean SEA at most EM-GMR alone's with every random start home (all-demos
+        protocol, 26 shapes, seeds 0-2: 175.5 against 176.7 mm², 78 of 78 fits at 100 %;
+        docs/benchmarks.md, "The step's slowdown"). Measured, not the default: the fit takes 3-4x
+        the defaults' time, a C call ~7x, and on the port logs a warp cost fidelity (the basin's
+        heading model: SEA 0.0161 against 0.0104 km² on one demo). The slowdown needs the control
+        step (the defaults' ``control_period="auto"``); ``overrides`` are further options."""
+        return cls(**{**FAITHFUL, **overrides})
 
     def provenance(self) -> dict[str, Any]:
         """The options a model records about its fit (its metadata's ``fit_options``)."""
