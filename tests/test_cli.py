@@ -79,6 +79,21 @@ def test_fit_with_a_warped_energy_says_so_and_the_file_keeps_it(small_log, tmp_p
     assert 0 < summary["warp_lipschitz_bounds"][0] < 0.9
 
 
+def test_fit_with_the_pre_fit_by_the_loop_records_it(small_log, tmp_path):
+    """``--prefit-solver lm`` reaches the fit: the file records the option (without the flag the
+    record has none: Ipopt, the default); an unknown solver is a usage error and writes nothing."""
+    code, _, err = run_cli("fit", small_log, "-o", tmp_path / "m.json", "--gaussians", "3", "--prefit-solver", "lm",
+                           "--max-iter", "20")
+    assert code == 0, err
+    model = load_model(tmp_path / "m.json")
+    assert model.metadata["fit_options"]["prefit_solver"] == "lm"
+    code, _, err = run_cli("fit", small_log, "-o", tmp_path / "n.json", "--gaussians", "3", "--max-iter", "20")
+    assert code == 0, err
+    assert "prefit_solver" not in load_model(tmp_path / "n.json").metadata["fit_options"]
+    code, _, err = run_cli("fit", small_log, "-o", tmp_path / "o.json", "--prefit-solver", "newton")
+    assert code == 2 and "--prefit-solver" in err and not (tmp_path / "o.json").exists()
+
+
 def test_fit_with_the_steps_slowdown_says_so_and_needs_a_period(small_log, tmp_path):
     """``--control-slowdown`` with ``--control-period``: the summary and the JSON say so and the
     file holds it (schema 9); without a period (the vessel states have none by default) it is a

@@ -631,6 +631,29 @@ def test_the_levenberg_marquardt_loop_fits_a_planted_model_and_keeps_the_constra
         quick_options(solver="newton")
 
 
+def test_the_pre_fit_by_the_loop_only_descends_and_is_recorded():
+    """prefit_solver="lm": the CLF pre-fit is the Levenberg-Marquardt loop's: on demos that head
+    away from the target before turning back (V must bend) it ends elsewhere than Ipopt's, its J
+    history never rises (only steps that lower J are kept), it lowers J from the warm start, the
+    option is recorded only when not the default, and an Ipopt curvature model with it is refused."""
+    demos = toy.hook_demos()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ipopt = fit(demos, quick_options(max_iter=5))
+        lm = fit(demos, quick_options(max_iter=5, prefit_solver="lm"))
+    first, second = ipopt.fit_result.stages[0], lm.fit_result.stages[0]
+    assert first.stage == second.stage == "clf"
+    assert first.history[0] == pytest.approx(second.history[0], rel=1e-12)  # the same start
+    assert second.objective != first.objective  # another solver's iterates: the option is not ignored
+    assert all(b <= a for a, b in zip(second.history, second.history[1:]))
+    assert second.objective < 0.2 * second.history[0]
+    assert lm.metadata["fit_options"]["prefit_solver"] == "lm" and "prefit_solver" not in ipopt.metadata["fit_options"]
+    with pytest.raises(ValueError, match="prefit_solver='lm' takes 'gauss-newton' or 'secant'"):
+        quick_options(hessian="exact", prefit_solver="lm")
+    with pytest.raises(ValueError, match="prefit_solver"):
+        quick_options(prefit_solver="newton")
+
+
 def test_the_levenberg_marquardt_statuses_name_their_solver():
     from clfgmr.fit._ipopt import LIMIT, MESSAGES, SUCCESS
     from clfgmr.model import FitResult

@@ -85,6 +85,9 @@ def add_common_arguments(p: Any) -> None:
     p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="who solves the joint stages: ipopt, or a projected Levenberg-Marquardt loop that only takes "
                         f"steps that lower J (default: {default_by_state('solver')}, with --core; docs/benchmarks.md)")
+    p.add_argument("--prefit-solver", choices=SOLVERS, default=None,
+                   help="who solves the CLF pre-fit (V alone, the GMR fixed): ipopt, or the Levenberg-Marquardt "
+                        f"loop (default: {default_by_state('prefit_solver')}; docs/benchmarks.md, \"Item 8 on LASA\")")
     p.add_argument("--core", default=None, metavar="SPACING|off",
                    help="solve the full-data stage on means of consecutive samples over blocks about SPACING long "
                         "(internal units, where the data span [-1, 1]), each weighted by its count, and the "
@@ -138,7 +141,7 @@ def fit_options_of(args: argparse.Namespace, state: str) -> FitOptions:
                            random_state=args.seed, axis_weights=args.weights, rest_at_target=args.rest,
                            rest_radius=_number_or_off(args.rest_radius, "--rest-radius", "a fraction"),
                            warp_layers=args.warp,
-                           max_iter=args.max_iter, solver=args.solver,
+                           max_iter=args.max_iter, solver=args.solver, prefit_solver=args.prefit_solver,
                            core_spacing=_number_or_off(args.core, "--core", "a block length"),
                            proximal_weight=_number_or_off(args.proximal, "--proximal", "a weight"),
                            speed_envelope=_number_or_off(args.envelope, "--envelope", "a factor"),

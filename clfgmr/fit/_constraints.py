@@ -51,6 +51,7 @@ CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "proximal_weight": (Interval(float, 0, None, closed="neither"), None),
     "hessian": (Options(HESSIAN_MODES),),
     "solver": (Options(SOLVERS),),
+    "prefit_solver": (Options(SOLVERS),),
     "lm_acceleration": (Options(("geodesic",)), None),
     "gn_damping": (Interval(float, 0, None, closed="neither"),),
     "clf_prefit": (bool,),

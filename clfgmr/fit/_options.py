@@ -79,13 +79,20 @@ class FitOptions:
         the same Gauss-Newton matrix (:mod:`clfgmr.fit._lm`: steps in the tangent space of the
         scale constraint, projected onto the equalities and clipped to the bounds; same stall
         rule; ``gn_damping`` does not apply there, ``hessian`` is ``"gauss-newton"`` or
-        ``"secant"``). The CLF pre-fit stays with
-        Ipopt (the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
+        ``"secant"``). The CLF pre-fit is ``prefit_solver``'s
+        (Ipopt by default: the loop stopped there at J 0.044 against Ipopt's 0.030 on the bundled log).
         Measured in docs/benchmarks.md ("A Levenberg-Marquardt loop"): faster and steadier on
         one port model, slower and worse on another alone; with ``core_spacing`` it is the
         vessel default for every state ("A core set and the Levenberg-Marquardt loop") and, with
         the other defaults, ``fit()``'s. Ipopt's own Hessians (``"exact"``, ``"limited-memory"``)
         need ``solver="ipopt"``.
+    prefit_solver : {"ipopt", "lm"}
+        Who solves the CLF pre-fit (V's parameters with the GMR fixed; with a warp, both of its
+        parts): Ipopt (default) or the Levenberg-Marquardt loop, whatever ``solver`` is. Ipopt's
+        path there is erratic (J jumping by orders of magnitude between iterations) and the
+        pre-fit returns the lowest iterate at its stall, so a change of the data by 0.01 mm can
+        start the joint stages in another basin; the loop only takes steps that lower J
+        (docs/benchmarks.md, "The CLF pre-fit by the loop").
     lm_acceleration : None or "geodesic"
         With ``solver="lm"``: ``"geodesic"`` adds Transtrum and Sethna's geodesic acceleration to
         each step (the second-order path along a curved valley, from two more residual
@@ -290,6 +297,7 @@ class FitOptions:
     stall_iter: int = 20
     hessian: HessianMode = "gauss-newton"
     solver: str = "lm"
+    prefit_solver: str = "ipopt"
     lm_acceleration: str | None = None
     proximal_weight: float | None = None
     gn_damping: float = 1e-2
@@ -359,6 +367,9 @@ class FitOptions:
         if self.solver != "lm" and self.hessian == "secant":
             raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
                              "'gauss-newton', 'exact' or 'limited-memory'")
+        if self.prefit_solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
+            raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's: prefit_solver='lm' takes 'gauss-newton' "
+                             "or 'secant'")
         if self.control_period is None and self.control_slowdown:
             raise ValueError("control_slowdown=True slows the guidance for the control step: give control_period "
                              "('auto' or seconds) with it")
@@ -426,6 +437,7 @@ class FitOptions:
             "gmm_seeding": self.gmm_seeding,
             "hessian": self.hessian,
             "solver": self.solver,
+            **({"prefit_solver": self.prefit_solver} if self.prefit_solver != "ipopt" else {}),  # older records unchanged
             "lm_acceleration": self.lm_acceleration,
             "proximal_weight": self.proximal_weight,
             "axis_weights": self.axis_weights,

@@ -183,8 +183,9 @@ def _fit(demos: Demonstrations, options: FitOptions, progress: Callable[[FitProg
             # than the WSAQF's own (LASA Leaf_2: J 0.231 against 0.125)
             for part in ([dataclasses.replace(layout, warp_layers=0)] if layout.warp_layers else []) + [layout]:
                 stage = _nlp.Stage("clf", xd, vd, CLF_PREFIT_MAX_ITER, free_from=part.gmr_size, counts=counts)
-                record, clf_part = _ipopt.solve(_nlp.build(part, stage, theta[: part.size], settings, weights), options,
-                                                start, progress)
+                prefit = _lm.solve if options.prefit_solver == "lm" else _ipopt.solve
+                record, clf_part = prefit(_nlp.build(part, stage, theta[: part.size], settings, weights), options,
+                                          start, progress)
                 records.append(record)
                 theta = np.r_[theta[: part.gmr_size], clf_part, theta[part.size:]]
         # the equalities (priors, trace(P0) = d) hold exactly from here on; with rest_at_target the
