@@ -26,10 +26,12 @@ SOLVERS: tuple[str, ...] = ("ipopt", "lm")
 PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "solver": "ipopt", "core_spacing": None,
                                              "control_period": None, "rest_at_target": False})
 #: The most faithful fit measured on LASA (:meth:`FitOptions.faithful`): the warped energy, the
-#: step's slowdown and a floor on P0, on top of the defaults (their control step included); every
-#: one of 78 all-demos fits (26 shapes, 3 seeds) brought all random starts home, at a mean SEA at
-#: EM-GMR alone's (docs/benchmarks.md, "The step's slowdown"), in 3-4x the defaults' fit time.
-FAITHFUL: Mapping[str, Any] = MappingProxyType({"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1})
+#: step's slowdown, a floor on P0 and the pre-fit by the loop, on top of the defaults (their
+#: control step included); every one of 78 all-demos fits (26 shapes, 3 seeds) brought all random
+#: starts home, at a mean SEA below EM-GMR alone's (docs/benchmarks.md, "Item 8 on LASA"), in
+#: 3-4x the defaults' fit time.
+FAITHFUL: Mapping[str, Any] = MappingProxyType({"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1,
+                                                "prefit_solver": "lm"})
 
 
 

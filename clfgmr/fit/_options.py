@@ -26,8 +26,8 @@ class FitOptions:
     step of the data's rate, a core set and the Levenberg-Marquardt loop. :meth:`paper` (and
     :data:`PAPER`) is the paper's fit: Ipopt on every sample, ``rho0=0.1`` everywhere, no rest
     constraint, no control step. :meth:`faithful` (and :data:`FAITHFUL`) adds the warped energy,
-    the step's slowdown and a floor on P0 to the defaults: the most faithful fit measured on LASA,
-    at 3-4x the fit time. The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
+    the step's slowdown, a floor on P0 and the pre-fit by the loop to the defaults: the most
+    faithful fit measured on LASA, at 3-4x the fit time. The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
 
     Parameters
     ----------
@@ -141,7 +141,8 @@ class FitOptions:
         the fit time and ~4.5x the exported C's cost; on the port logs, whose demos do not climb
         V, it did not help. With ``control_slowdown=True`` and ``p0_floor=0.1`` every one of 78
         LASA fits (26 shapes, 3 seeds) brought all random starts home, at 175.5 mm² against EM-GMR
-        alone's 176.7 (docs/benchmarks.md, "The step's slowdown").
+        alone's 176.7 (docs/benchmarks.md, "The step's slowdown"), and with ``prefit_solver="lm"``
+        too at 170.6 (:meth:`FitOptions.faithful`).
     warp_centres : int
         ``J``, bumps per layer (default 16).
     warp_width : float
@@ -416,14 +417,16 @@ class FitOptions:
 
     @classmethod
     def faithful(cls, **overrides: Any) -> FitOptions:
-        """The defaults plus ``warp_layers=3, control_slowdown=True, p0_floor=0.1``
-        (:data:`FAITHFUL`): the configuration that met the convergence issue's LASA fidelity
-        condition, a mean SEA at most EM-GMR alone's with every random start home (all-demos
-        protocol, 26 shapes, seeds 0-2: 175.5 against 176.7 mm², 78 of 78 fits at 100 %;
-        docs/benchmarks.md, "The step's slowdown"). Measured, not the default: the fit takes 3-4x
-        the defaults' time, a C call ~7x, and on the port logs a warp cost fidelity (the basin's
-        heading model: SEA 0.0161 against 0.0104 km² on one demo). The slowdown needs the control
-        step (the defaults' ``control_period="auto"``); ``overrides`` are further options."""
+        """The defaults plus ``warp_layers=3, control_slowdown=True, p0_floor=0.1,
+        prefit_solver="lm"`` (:data:`FAITHFUL`): the configuration that meets the convergence
+        issue's LASA fidelity condition, a mean SEA at most EM-GMR alone's with every random start
+        home (all-demos protocol, 26 shapes, seeds 0-2: 170.6 against 176.7 mm², 78 of 78 fits at
+        100 %), and whose refits under item 8's changes move least (six shapes: median largest SEA
+        change 7 %, the defaults' 44 %; Worm and Snake still 51 % and 44 %); docs/benchmarks.md,
+        "Item 8 on LASA". Measured, not the default: the fit takes 3-4x the defaults' time, a C
+        call ~7x, and on the port logs a warp cost fidelity (the basin's heading model: SEA 0.0161
+        against 0.0104 km² on one demo). The slowdown needs the control step (the defaults'
+        ``control_period="auto"``); ``overrides`` are further options."""
         return cls(**{**FAITHFUL, **overrides})
 
     def provenance(self) -> dict[str, Any]:
