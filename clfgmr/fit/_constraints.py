@@ -1,16 +1,18 @@
-"""The fit options' vocabularies and constraints, written as data (:mod:`clfgmr._checks`)."""
+"""The fit options' vocabularies and constraints, written as data (:mod:`clfgmr._checks`), and the rules between them."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import fields
 from types import MappingProxyType
 from typing import Any, Literal
 
 from .._checks import Interval, Options
 from ..field import SATURATIONS
 
-__all__ = ["CONSTRAINTS", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER", "FAITHFUL"]
+__all__ = ["CONSTRAINTS", "HessianMode", "HESSIAN_MODES", "AXIS_WEIGHTS", "GMM_SEEDINGS", "SOLVERS", "PAPER", "FAITHFUL",
+           "check_combinations"]
 
 HessianMode = Literal["gauss-newton", "exact", "limited-memory", "secant"]
 HESSIAN_MODES: tuple[str, ...] = ("gauss-newton", "exact", "limited-memory", "secant")
@@ -84,3 +86,45 @@ CONSTRAINTS: dict[str, tuple[Any, ...]] = {
     "warp_width": (Interval(float, 0, None, closed="neither"),),
     "warp_lipschitz": (Interval(float, 0, 1, closed="neither"),),
 }
+
+
+def check_combinations(options: Any) -> None:
+    """The rules between a :class:`FitOptions`' fields (each field's own values are in
+    :data:`CONSTRAINTS`): an option that another makes meaningless, or that needs another, is a
+    ValueError naming both, never silently ignored."""
+    if options.rho0_data not in (None, "auto") and float(options.rho0_data) > options.rho0:
+        raise ValueError(f"rho0_data must be at most rho0 = {options.rho0:g} (the gain on the data is the weaker one), "
+                         f"got {options.rho0_data!r}")
+    if options.rest_radius is not None and not options.rest_at_target:
+        raise ValueError(f"rest_radius={options.rest_radius!r} is the local rest at the target: give it with "
+                         "rest_at_target=True (without the rest it would do nothing)")
+    if options.solver == "lm" and options.hessian not in ("gauss-newton", "secant"):
+        raise ValueError(f"hessian={options.hessian!r} is one of Ipopt's: give solver='ipopt' with it (the "
+                         "Levenberg-Marquardt loop, solver='lm', takes 'gauss-newton' or 'secant')")
+    if options.solver != "lm" and options.lm_acceleration is not None:
+        raise ValueError(f"lm_acceleration={options.lm_acceleration!r} is the Levenberg-Marquardt loop's: give "
+                         "solver='lm' with it")
+    if options.solver != "lm" and options.hessian == "secant":
+        raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
+                         "'gauss-newton', 'exact' or 'limited-memory'")
+    if options.prefit_solver == "lm" and options.hessian not in ("gauss-newton", "secant"):
+        raise ValueError(f"hessian={options.hessian!r} is one of Ipopt's: prefit_solver='lm' takes 'gauss-newton' "
+                         "or 'secant'")
+    if options.control_period is None and options.control_slowdown:
+        raise ValueError("control_slowdown=True slows the guidance for the control step: give control_period "
+                         "('auto' or seconds) with it")
+    if options.control_period is None and options.control_gain != 4.0:
+        raise ValueError(f"control_gain={options.control_gain!r} applies to the control step: give control_period "
+                         "('auto' or seconds) with it")
+    if not options.warp_layers:
+        given = {f.name: getattr(options, f.name) for f in fields(options)
+                 if f.name in ("warp_centres", "warp_width", "warp_lipschitz") and getattr(options, f.name) != f.default}
+        if given:
+            shown = ", ".join(f"{k}={v!r}" for k, v in given.items())
+            raise ValueError(f"{shown} shape{'s' if len(given) == 1 else ''} the warp of V: give warp_layers "
+                             "(1 or more) with it")
+    if options.corridor_heading is not None and (options.corridor_offset is None or options.heading_component is None):
+        raise ValueError("corridor_heading needs corridor_offset (its taper and anchors) and heading_component")
+    if options.gmm_init > 1 and options.gmm_seeding != "kmeans":
+        raise ValueError(f"gmm_init={options.gmm_init} asks for EM runs from as many k-means starts, but gmm_seeding is "
+                         f"{options.gmm_seeding!r} (one deterministic start); use gmm_seeding='kmeans' with it")

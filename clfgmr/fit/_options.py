@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
 from .._checks import Options, index_groups, indices, validate, validate_fields
 from ..warp import LIPSCHITZ
-from ._constraints import AXIS_WEIGHTS, FAITHFUL, GMM_SEEDINGS, HESSIAN_MODES, PAPER, SOLVERS, HessianMode
+from ._constraints import AXIS_WEIGHTS, FAITHFUL, GMM_SEEDINGS, HESSIAN_MODES, PAPER, SOLVERS, HessianMode, check_combinations
 from ._constraints import CONSTRAINTS as _CONSTRAINTS
 from ._ipopt_options import check_ipopt_options
 
@@ -353,42 +353,7 @@ class FitOptions:
                 raise ValueError(f"axis weights must be finite and > 0, got {self.axis_weights!r}")
             object.__setattr__(self, "axis_weights", weights)
         validate_fields(self, _CONSTRAINTS)
-        if self.rho0_data not in (None, "auto") and float(self.rho0_data) > self.rho0:
-            raise ValueError(f"rho0_data must be at most rho0 = {self.rho0:g} (the gain on the data is the weaker one), "
-                             f"got {self.rho0_data!r}")
-        if self.rest_radius is not None and not self.rest_at_target:
-            raise ValueError(f"rest_radius={self.rest_radius!r} is the local rest at the target: give it with "
-                             "rest_at_target=True (without the rest it would do nothing)")
-        if self.solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
-            raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's: give solver='ipopt' with it (the "
-                             "Levenberg-Marquardt loop, solver='lm', takes 'gauss-newton' or 'secant')")
-        if self.solver != "lm" and self.lm_acceleration is not None:
-            raise ValueError(f"lm_acceleration={self.lm_acceleration!r} is the Levenberg-Marquardt loop's: give "
-                             "solver='lm' with it")
-        if self.solver != "lm" and self.hessian == "secant":
-            raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
-                             "'gauss-newton', 'exact' or 'limited-memory'")
-        if self.prefit_solver == "lm" and self.hessian not in ("gauss-newton", "secant"):
-            raise ValueError(f"hessian={self.hessian!r} is one of Ipopt's: prefit_solver='lm' takes 'gauss-newton' "
-                             "or 'secant'")
-        if self.control_period is None and self.control_slowdown:
-            raise ValueError("control_slowdown=True slows the guidance for the control step: give control_period "
-                             "('auto' or seconds) with it")
-        if self.control_period is None and self.control_gain != 4.0:
-            raise ValueError(f"control_gain={self.control_gain!r} applies to the control step: give control_period "
-                             "('auto' or seconds) with it")
-        if not self.warp_layers:
-            given = {f.name: getattr(self, f.name) for f in fields(self)
-                     if f.name in ("warp_centres", "warp_width", "warp_lipschitz") and getattr(self, f.name) != f.default}
-            if given:
-                shown = ", ".join(f"{k}={v!r}" for k, v in given.items())
-                raise ValueError(f"{shown} shape{'s' if len(given) == 1 else ''} the warp of V: give warp_layers "
-                                 "(1 or more) with it")
-        if self.corridor_heading is not None and (self.corridor_offset is None or self.heading_component is None):
-            raise ValueError("corridor_heading needs corridor_offset (its taper and anchors) and heading_component")
-        if self.gmm_init > 1 and self.gmm_seeding != "kmeans":
-            raise ValueError(f"gmm_init={self.gmm_init} asks for EM runs from as many k-means starts, but gmm_seeding is "
-                             f"{self.gmm_seeding!r} (one deterministic start); use gmm_seeding='kmeans' with it")
+        check_combinations(self)
         if self.speed_groups is not None:
             object.__setattr__(self, "speed_groups", index_groups("speed_groups", self.speed_groups))
         if self.margin_components is not None:
