@@ -635,7 +635,8 @@ def test_the_pre_fit_by_the_loop_only_descends_and_is_recorded():
     """prefit_solver="lm": the CLF pre-fit is the Levenberg-Marquardt loop's: on demos that head
     away from the target before turning back (V must bend) it ends elsewhere than Ipopt's, its J
     history never rises (only steps that lower J are kept), it lowers J from the warm start, the
-    option is recorded only when not the default, and an Ipopt curvature model with it is refused."""
+    option is recorded only when not the default, and an Ipopt curvature model or no pre-fit with it
+    is refused."""
     demos = toy.hook_demos()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -652,6 +653,8 @@ def test_the_pre_fit_by_the_loop_only_descends_and_is_recorded():
         quick_options(hessian="exact", prefit_solver="lm")
     with pytest.raises(ValueError, match="prefit_solver"):
         quick_options(prefit_solver="newton")
+    with pytest.raises(ValueError, match="prefit_solver='lm' solves the CLF pre-fit, which clf_prefit=False turns off"):
+        quick_options(prefit_solver="lm", clf_prefit=False)
 
 
 def test_the_levenberg_marquardt_statuses_name_their_solver():

@@ -107,6 +107,9 @@ def check_combinations(options: Any) -> None:
     if options.solver != "lm" and options.hessian == "secant":
         raise ValueError("hessian='secant' is the Levenberg-Marquardt loop's (solver='lm'); Ipopt takes "
                          "'gauss-newton', 'exact' or 'limited-memory'")
+    if options.prefit_solver != "ipopt" and not options.clf_prefit:
+        raise ValueError(f"prefit_solver={options.prefit_solver!r} solves the CLF pre-fit, which clf_prefit=False "
+                         "turns off")
     if options.prefit_solver == "lm" and options.hessian not in ("gauss-newton", "secant"):
         raise ValueError(f"hessian={options.hessian!r} is one of Ipopt's: prefit_solver='lm' takes 'gauss-newton' "
                          "or 'secant'")

@@ -92,7 +92,7 @@ class FitOptions:
         path there is erratic (J jumping by orders of magnitude between iterations) and the
         pre-fit returns the lowest iterate at its stall, so a change of the data by 0.01 mm can
         start the joint stages in another basin; the loop only takes steps that lower J
-        (docs/benchmarks.md, "The CLF pre-fit by the loop").
+        (docs/benchmarks.md, "Item 8 on LASA"; refused with ``clf_prefit=False``).
     lm_acceleration : None or "geodesic"
         With ``solver="lm"``: ``"geodesic"`` adds Transtrum and Sethna's geodesic acceleration to
         each step (the second-order path along a curved valley, from two more residual
