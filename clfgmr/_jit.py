@@ -20,6 +20,13 @@ the user and be writable by no one else (the libraries are loaded as code), else
 libraries; ``$CLFGMR_JIT_CACHE=0`` keeps libraries for the process only. Deleting the folder is
 always safe.
 
+A long function compiles slowly at ``-O1`` (the register allocator: the warped fit's per-sample
+Jacobian, 21 000 instructions, takes 5.4 s) and quickly without optimisation (0.8 s at
+:data:`QUICK_FLAGS`, running ~1.6x slower). :func:`tiered` gives such a function compiled without
+optimisation at once and starts the optimised compilation in the background (a compiler process;
+nothing of CasADi runs off the main thread), for the caller to switch to when it is ready; every
+tier computes the same doubles.
+
 ``$CLFGMR_JIT=0`` turns compilation off (every call returns the Function itself); so does the
 absence of a working C compiler (``$CC``, ``cc``, ``gcc``, ``clang``) — the virtual machine then
 computes the same numbers, only slower.
@@ -39,11 +46,14 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["FLAGS", "JIT_ENV", "CACHE_ENV", "CACHE_MAX_BYTES", "cache_folder", "compiled", "compiler", "enabled", "lookup"]
+__all__ = ["FLAGS", "QUICK_FLAGS", "TIERED_MIN_INSTRUCTIONS", "JIT_ENV", "CACHE_ENV", "CACHE_MAX_BYTES", "cache_folder",
+           "compiled", "compiler", "enabled", "lookup", "tiered"]
 
 logger = logging.getLogger("clfgmr.jit")
 
@@ -55,6 +65,14 @@ JIT_ENV = "CLFGMR_JIT"
 #: 1.24 vs 1.28 s for 51 200 steps; the 3-D fit's per-sample Jacobian 2.1 vs 2.3 s, 0.026 vs 0.033 s
 #: per evaluation; the same doubles at -O1, -O2 and -O3).
 FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
+#: The quick tier of :func:`tiered`: no optimisation, the same doubles (the tests check it).
+#: Measured here on the warped fit's per-sample Jacobian (LASA CShape, ``FitOptions.faithful()``,
+#: 21 227 instructions): 0.77 s to compile against 5.4 s at :data:`FLAGS`, 57 against 38 ms a
+#: stage iteration (docs/benchmarks.md, "Compiling in two tiers").
+QUICK_FLAGS = ("-O0", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
+#: :func:`tiered` compiles functions of at least this many instructions in two tiers (below it
+#: the optimised compilation takes about a second or less: not worth a second library).
+TIERED_MIN_INSTRUCTIONS = 8000
 
 #: Environment variable: the folder of the libraries kept between processes; ``0`` keeps none.
 CACHE_ENV = "CLFGMR_JIT_CACHE"
@@ -68,6 +86,33 @@ _LIBRARIES: dict[str, ca.Function] = {}  # source hash -> loaded Function
 _FAILED: set[str] = set()  # source hashes the compiler refused (not retried)
 _FOLDER: list[Path] = []
 _REFUSED: set[str] = set()  # cache folders already reported as unusable
+_PENDING: dict[str, _Pending] = {}  # source hash -> its optimised compilation, running in the background
+
+
+@dataclass
+class _Pending:
+    """An optimised compilation started by :func:`tiered`: the compiler's process, its output files."""
+
+    process: subprocess.Popen[bytes]
+    library: Path
+    errors: Path
+
+    def done(self) -> bool:
+        return self.process.poll() is not None
+
+
+def _stop_pending() -> None:
+    """At exit: stop the compilations still running (their folder is about to be removed)."""
+    for pending in list(_PENDING.values()):
+        with contextlib.suppress(OSError):
+            pending.process.kill()
+            pending.process.wait(timeout=5)
+    _PENDING.clear()
+
+
+atexit.register(_stop_pending)
+if hasattr(os, "register_at_fork"):  # a forked child cannot wait for its parent's compilers
+    os.register_at_fork(after_in_child=_PENDING.clear)
 
 
 def enabled() -> bool:
@@ -96,8 +141,8 @@ def _source(fn: ca.Function) -> str:
     return str(gen.dump())
 
 
-def _key(source: str, cc: str) -> str:
-    text = "\0".join([source, cc, _compiler_version(cc), *FLAGS, ca.CasadiMeta.version(), platform.machine()])
+def _key(source: str, cc: str, flags: tuple[str, ...] = FLAGS) -> str:
+    text = "\0".join([source, cc, _compiler_version(cc), *flags, ca.CasadiMeta.version(), platform.machine()])
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -219,33 +264,105 @@ def _known(key: str, name: str) -> ca.Function | None:
 
 
 def compiled(fn: ca.Function) -> ca.Function:
-    """``fn`` compiled to machine code (the same results; see the module), or ``fn`` itself when
-    compilation is off, there is no compiler, or the compiler fails (logged once per source)."""
+    """``fn`` compiled to machine code (the same results; see the module), or, when compilation
+    is off, there is no compiler, or the compiler fails (logged once per source), ``fn`` itself
+    (its quick tier if :func:`tiered` compiled one). Waits for the optimised compilation
+    :func:`tiered` started, if there is one."""
     cc = _usable_compiler()
     if cc is None:
         return fn
     source = _source(fn)
     key = _key(source, cc)
     with _LOCK:
+        fallback = _LIBRARIES.get(_key(source, cc, QUICK_FLAGS), fn)  # the quick tier: the same doubles
+        instead = "CasADi's virtual machine" if fallback is fn else "the unoptimised library"
         if key in _FAILED:
-            return fn
+            return fallback
         known = _known(key, fn.name())
         if known is not None:
             return known
-        folder = _folder()
-        c_file, library = folder / f"{key}.c", folder / f"{key}.so"
-        c_file.write_text(source)
-        proc = subprocess.run([cc, *FLAGS, str(c_file), "-o", str(library), "-lm"], capture_output=True, text=True,
-                              check=False)
-        if proc.returncode != 0:
-            return _failed(key, fn, f"compiling failed ({cc}): {proc.stderr.strip()[:500]}")
-        try:
-            out = ca.external(fn.name(), str(library))
-        except RuntimeError as err:  # a library the loader refuses: the compiler's fault, not the fit's
-            return _failed(key, fn, f"loading {library.name} failed ({cc}): {str(err).strip()[:500]}")
+        pending = _PENDING.pop(key, None)
+        if pending is None:
+            library = _write(source, key)
+            proc = subprocess.run([cc, *FLAGS, str(library.with_suffix(".c")), "-o", str(library), "-lm"],
+                                  capture_output=True, text=True, check=False)
+            returncode, stderr = proc.returncode, proc.stderr
+        else:
+            library, returncode = pending.library, pending.process.wait()
+            stderr = pending.errors.read_text(errors="replace")
+        if returncode != 0:
+            return _failed(key, fallback, f"compiling failed ({cc}): {stderr.strip()[:500]}", instead)
+        out = _load(key, fn, library, cc, instead)
+        if out is fn:
+            return fallback
         _LIBRARIES[key] = out
         _keep(library, key)
         return out
+
+
+def tiered(fn: ca.Function, optimise: bool = True) -> tuple[ca.Function, Callable[[], bool] | None]:
+    """``fn`` compiled for use now, and a test of whether its optimised form is ready.
+
+    ``(compiled(fn), None)`` when that needs no compiling (this process or the cache folder has
+    the library), when ``fn`` has fewer than :data:`TIERED_MIN_INSTRUCTIONS` instructions, or
+    when compilation is off. Otherwise the optimised compilation starts in the background and
+    ``fn`` is compiled at once with :data:`QUICK_FLAGS` (``fn`` itself if that fails); the test
+    turns true when the background compiler has finished, after which :func:`compiled` returns
+    the optimised library without waiting. ``optimise=False``: only the quick form (for a
+    function used too briefly to pay for the optimised compilation), and no test. Every form
+    computes the same doubles."""
+    cc = _usable_compiler()
+    if cc is None:
+        return fn, None
+    if fn.n_instructions() < TIERED_MIN_INSTRUCTIONS:
+        return (compiled(fn) if optimise else lookup(fn) or fn), None
+    source = _source(fn)
+    key = _key(source, cc)
+    with _LOCK:
+        known = None if key in _FAILED else _known(key, fn.name())
+        if known is not None:
+            return known, None
+        pending = _PENDING.get(key)
+        if optimise and key not in _FAILED:
+            if pending is None:
+                library = _write(source, key)
+                errors = library.with_suffix(".err")
+                with errors.open("wb") as sink:
+                    process = subprocess.Popen([cc, *FLAGS, str(library.with_suffix(".c")), "-o", str(library), "-lm"],
+                                               stdout=subprocess.DEVNULL, stderr=sink)
+                pending = _PENDING[key] = _Pending(process, library, errors)
+    quick_key = _key(source, cc, QUICK_FLAGS)
+    with _LOCK:
+        quick = _LIBRARIES.get(quick_key)
+        if quick is None and quick_key not in _FAILED:
+            library = _write(source, quick_key)
+            proc = subprocess.run([cc, *QUICK_FLAGS, str(library.with_suffix(".c")), "-o", str(library), "-lm"],
+                                  capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                _FAILED.add(quick_key)
+                logger.info("%s: the quick compilation failed (%s); the virtual machine evaluates it until the "
+                            "optimised one is ready", fn.name(), proc.stderr.strip()[:300])
+            else:
+                loaded = _load(quick_key, fn, library, cc)  # refused: marked failed, said once
+                if loaded is not fn:
+                    quick = _LIBRARIES[quick_key] = loaded  # for this process only: the optimised one is kept
+    return (fn if quick is None else quick), (pending.done if optimise and pending is not None else None)
+
+
+def _write(source: str, key: str) -> Path:
+    """Write ``source`` as ``<key>.c`` in the private folder; the path of its library ``<key>.so``."""
+    folder = _folder()
+    (folder / f"{key}.c").write_text(source)
+    return folder / f"{key}.so"
+
+
+def _load(key: str, fn: ca.Function, library: Path, cc: str, instead: str = "CasADi's virtual machine") -> ca.Function:
+    """The library compiled from ``fn``'s source, loaded; ``fn`` (and ``key`` marked failed) when
+    the loader refuses it (``instead``: what evaluates it then, for the message)."""
+    try:
+        return ca.external(fn.name(), str(library))
+    except RuntimeError as err:  # a library the loader refuses: the compiler's fault, not the fit's
+        return _failed(key, fn, f"loading {library.name} failed ({cc}): {str(err).strip()[:500]}", instead)
 
 
 def _keep(library: Path, key: str) -> None:
@@ -265,8 +382,9 @@ def _keep(library: Path, key: str) -> None:
     _prune(folder)
 
 
-def _failed(key: str, fn: ca.Function, why: str) -> ca.Function:
-    """Remember that ``key`` cannot be compiled, say so once, and hand back ``fn``."""
+def _failed(key: str, fn: ca.Function, why: str, instead: str = "CasADi's virtual machine") -> ca.Function:
+    """Remember that ``key`` cannot be compiled, say so once (``instead``: what evaluates it),
+    and hand back ``fn``."""
     _FAILED.add(key)
-    logger.warning("%s: %s; CasADi's virtual machine evaluates it (the same numbers, slower)", fn.name(), why)
+    logger.warning("%s: %s; %s evaluates it (the same numbers, slower)", fn.name(), why, instead)
     return fn

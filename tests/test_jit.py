@@ -251,3 +251,125 @@ def test_the_cache_folder_drops_the_least_recently_used_libraries_beyond_its_siz
     (kept,) = tmp_path.glob("*.so")
     assert kept != old
     assert sorted(tmp_path.glob(".*partial")) == [writing]
+
+
+def _wait(ready, timeout=120.0):
+    """Poll ``ready()`` until it is true (the background compiler finished) or ``timeout`` s."""
+    import time
+
+    end = time.monotonic() + timeout
+    while not ready():
+        assert time.monotonic() < end, "the optimised compilation did not finish"
+        time.sleep(0.05)
+
+
+@needs_cc
+def test_a_long_function_comes_in_two_tiers_that_compute_the_same_doubles(monkeypatch, tmp_path):
+    """tiered(): the quick library at once (compiled with QUICK_FLAGS), the optimised one from a
+    background compiler; the virtual machine, both tiers and what compiled() returns after agree
+    bit for bit, the optimised library is the one kept, and asked again nothing compiles."""
+    import subprocess
+
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(_jit, "TIERED_MIN_INSTRUCTIONS", 1)
+    fn = _function("clfgmr_test_jit_tiers", scale=2.7)
+    commands = []
+    run, popen = subprocess.run, subprocess.Popen
+    monkeypatch.setattr(subprocess, "run", lambda args, **kw: commands.append(("now", args[1])) or run(args, **kw))
+    monkeypatch.setattr(subprocess, "Popen", lambda args, **kw: commands.append(("background", args[1])) or popen(args, **kw))
+    quick, ready = _jit.tiered(fn)
+    assert ready is not None and quick is not fn and quick.name() == fn.name()
+    # subprocess.run starts a Popen too: the optimised level is compiled by a Popen alone
+    assert [c for c in commands if c[0] == "now" and c[1].startswith("-O")] == [("now", _jit.QUICK_FLAGS[0])]
+    assert [c for c in commands if c[1] == _jit.FLAGS[0]] == [("background", _jit.FLAGS[0])]
+    _wait(ready)
+    commands.clear()
+    optimised = _jit.compiled(fn)
+    assert optimised is not quick and optimised is not fn and not [c for c in commands if c[1].startswith("-O")]
+    assert len(list(tmp_path.glob("*.so"))) == 1  # the optimised library, not the quick one
+    assert _jit.tiered(fn) == (optimised, None)
+    rng = np.random.default_rng(1)
+    xs, ps = rng.normal(size=(3, 300)) * 3, rng.normal(size=(4, 300)) * 2
+    reference = [np.asarray(a) for a in fn.map(300)(xs, ps)]
+    for tier in (quick, optimised):
+        for a, b in zip(reference, tier.map(300, "thread", 2)(xs, ps)):
+            np.testing.assert_array_equal(a, np.asarray(b))
+
+
+@needs_cc
+def test_a_short_use_of_a_long_function_gets_the_quick_tier_alone(monkeypatch, tmp_path):
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(_jit, "TIERED_MIN_INSTRUCTIONS", 1)
+    fn = _function("clfgmr_test_jit_quick_only", scale=2.9)
+    quick, ready = _jit.tiered(fn, optimise=False)
+    assert quick is not fn and ready is None
+    assert _jit._key(_jit._source(fn), _jit.compiler()) not in _jit._PENDING  # no background compiler
+    assert list(tmp_path.glob("*.so")) == []  # the quick library is not kept between processes
+    monkeypatch.setattr(_jit, "TIERED_MIN_INSTRUCTIONS", 10**9)  # a short function: one tier, as compiled()
+    short = _function("clfgmr_test_jit_one_tier", scale=3.1)
+    one, none = _jit.tiered(short)
+    assert none is None and one is _jit.compiled(short) and one is not short
+
+
+@needs_cc
+def test_when_the_optimised_compilation_fails_the_quick_tier_stays(monkeypatch, tmp_path, caplog):
+    """A compiler that fails at FLAGS' optimisation level but not at QUICK_FLAGS': compiled()
+    says so once and hands back the quick library (the same doubles), not the virtual machine."""
+    import shutil
+
+    real = shutil.which("cc") or shutil.which("gcc")
+    _fake_compiler(monkeypatch, tmp_path, "half-cc",
+                   f'if [ "$1" = "{_jit.FLAGS[0]}" ]; then echo "half-cc: will not optimise" >&2; exit 1; fi\n'
+                   f'exec {real} "$@"\n')
+    monkeypatch.setenv(_jit.CACHE_ENV, "0")
+    monkeypatch.setattr(_jit, "TIERED_MIN_INSTRUCTIONS", 1)
+    fn = _function("clfgmr_test_jit_half", scale=3.3)
+    quick, ready = _jit.tiered(fn)
+    assert quick is not fn and ready is not None
+    _wait(ready)
+    with caplog.at_level(logging.WARNING, logger="clfgmr.jit"):
+        assert _jit.compiled(fn) is quick
+        assert _jit.compiled(fn) is quick
+    assert caplog.text.count("will not optimise") == 1 and "the unoptimised library evaluates it" in caplog.text
+
+
+@needs_cc
+def test_a_stage_switches_to_the_optimised_jacobian_when_its_compiler_is_done(monkeypatch):
+    """A large stage with a long per-sample Jacobian starts on the quick tier and switches to the
+    optimised library once the background compiler is done; the numbers never change."""
+    import time
+
+    from clfgmr.fit import _jacobian, _nlp
+    from clfgmr.fit._layout import Layout
+    from clfgmr.model import loop_settings
+    from problems import toy
+
+    from helpers import random_theta
+
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, "0")
+    monkeypatch.setattr(_jit, "TIERED_MIN_INSTRUCTIONS", 1)
+    rng = np.random.default_rng(9)
+    lay = Layout(2, 3, 1, True)
+    n = -(-_jacobian.JIT_MIN_EVALUATIONS // _jacobian.EXPECTED_ITERATIONS["joint"])
+    x, v = rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 2))
+    settings = loop_settings(0.27, None, None, toy.random_model(2, 3, 1, seed=11).scaling, None)  # a source of its own
+    factors = _nlp.residual_jacobian(lay, x, v, settings, None)
+    assert factors.upgrade is not None and factors.upgrade.after == 0
+    normal = _nlp.NormalEquations(factors, lay.size, n)
+    monkeypatch.setenv(_jit.JIT_ENV, "0")
+    reference = _nlp.NormalEquations(_nlp.residual_jacobian(lay, x, v, settings, None), lay.size, n)
+    monkeypatch.delenv(_jit.JIT_ENV)
+    r = rng.normal(size=2 * n)
+    end = time.monotonic() + 120
+    evaluations = 0
+    while normal.upgrade_pending or evaluations < 2:
+        assert time.monotonic() < end, "never switched to the optimised library"
+        theta = random_theta(lay, rng)
+        h, g = normal.with_gradient(theta, r)
+        h0, g0 = reference.with_gradient(theta, r)
+        np.testing.assert_array_equal(h, h0)
+        np.testing.assert_array_equal(g, g0)
+        evaluations += 1

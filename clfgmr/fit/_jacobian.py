@@ -27,7 +27,7 @@ from ._layout import Layout
 from ._residual import Windows, _pull_at, residuals
 
 __all__ = ["Upgrade", "Piece", "ResidualJacobian", "NormalEquations", "residual_jacobian", "JIT_MIN_EVALUATIONS",
-           "EXPECTED_ITERATIONS", "PIECE_BYTES", "GRAM_SPLIT_FLOPS", "gram"]
+           "EXPECTED_ITERATIONS", "QUICK_MIN_EVALUATIONS", "PIECE_BYTES", "GRAM_SPLIT_FLOPS", "gram"]
 
 #: The Jacobian is evaluated in pieces of at most about this many bytes (rows x parameters x 8):
 #: a stage below it (every benchmark case: the 3-D case, 27 000 x 279, is 60 MB) has one piece,
@@ -59,13 +59,20 @@ class Piece:
         return np.asarray(self.function(*args)).T
 
 
+def _always() -> bool:
+    return True
+
+
 @dataclass(frozen=True)
 class Upgrade:
     """A compiled form of a :class:`ResidualJacobian`'s pieces (the same doubles), to switch to
-    after ``after`` evaluations on the virtual machine; ``build`` compiles what is not yet."""
+    after ``after`` evaluations on the virtual machine and once ``ready()`` (the optimised
+    libraries that :func:`clfgmr._jit.tiered` compiles in the background are done); ``build``
+    compiles what is not yet."""
 
     after: int
     build: Callable[[], tuple[Piece, ...]]
+    ready: Callable[[], bool] = _always
 
 
 @dataclass(frozen=True)
@@ -170,7 +177,7 @@ class NormalEquations:
         """The matrix at ``x`` and the gradient ``J_r^T r / N`` for the residual ``r`` there
         (``vec`` of the (d, n) residuals, samples' then windows'; None: an empty gradient)."""
         self._x[:] = np.asarray(x).reshape(-1)
-        if self._upgrade is not None and self.evaluations >= self._upgrade.after:
+        if self._upgrade is not None and self.evaluations >= self._upgrade.after and self._upgrade.ready():
             self._bind(self._upgrade.build())  # the same doubles from here on, faster
             self._upgrade = None
         self.evaluations += 1
@@ -302,15 +309,18 @@ def residual_jacobian(layout: Layout, x: FloatArray, v: FloatArray, settings: Lo
             offset += sum(parts[i].width * (stop - start) for i, start, stop in group)
         return tuple(out)
 
-    first = [part.first() for part in parts]
+    started = [part.first() for part in parts]
+    first = [f for f, _ in started]
+    waiting = [ready for _, ready in started if ready is not None]  # optimised forms compiling in the background
     slow = [part for part, f in zip(parts, first) if f is part.vm]
     upgrade = None
-    if slow and _jit.enabled():
+    if (slow or waiting) and _jit.enabled():
         # ski rental: compile once the evaluations made on the virtual machine have cost what
         # compiling costs (both in proportion to the instructions), i.e. at most twice the best
         # whatever the number of iterations; the same doubles before and after
-        after = math.ceil(JIT_MIN_EVALUATIONS * sum(p.size for p in slow) / sum(p.size * p.rows for p in slow))
-        upgrade = Upgrade(after, lambda: pieces([_jit.compiled(p.vm) for p in parts]))
+        after = math.ceil(JIT_MIN_EVALUATIONS * sum(p.size for p in slow) / sum(p.size * p.rows for p in slow)) if slow else 0
+        upgrade = Upgrade(after, lambda: pieces([_jit.compiled(p.vm) for p in parts]),
+                          (lambda: all(ready() for ready in waiting)) if waiting else _always)
     jac = pieces(first)
     if not rest:
         return ResidualJacobian(jac, upgrade=upgrade)
@@ -357,8 +367,8 @@ class _Part:
         """Residual rows per sample or window (the one-sample Jacobian's columns)."""
         return int(self.vm.size2_out(0))
 
-    def first(self) -> ca.Function:
-        """The Function to start the stage with (:func:`_fast`)."""
+    def first(self) -> tuple[ca.Function, Callable[[], bool] | None]:
+        """The Function to start the stage with, and whether its optimised form is ready (:func:`_fast`)."""
         return _fast(self.vm, self.rows, self.kind)
 
 
@@ -373,11 +383,21 @@ JIT_MIN_EVALUATIONS = 150_000
 #: the same source in both (compiled once, ~60-300 iterations in all); the CLF pre-fit's has the
 #: GMR's numbers in it (its own source) and usually stops at the stall rule's burn-in (60).
 EXPECTED_ITERATIONS = {"joint": 150, "clf": 60}
+#: The same break-even for the quick tier of a long function (:data:`clfgmr._jit.QUICK_FLAGS`,
+#: from :data:`clfgmr._jit.TIERED_MIN_INSTRUCTIONS` on): compiling it costs ~36 us an instruction
+#: (0.77 s for 21 227), the virtual machine ~3 ns an instruction and row, so ~12 000.
+QUICK_MIN_EVALUATIONS = 15_000
 
 
-def _fast(one: ca.Function, rows: int, kind: str = "joint") -> ca.Function:
+def _fast(one: ca.Function, rows: int, kind: str = "joint") -> tuple[ca.Function, Callable[[], bool] | None]:
     """``one`` compiled when ``rows`` evaluations per call over a stage's expected iterations pay
-    for the compiler (:data:`JIT_MIN_EVALUATIONS`), or when it is compiled already; else ``one``."""
-    if rows * EXPECTED_ITERATIONS[kind] >= JIT_MIN_EVALUATIONS:
-        return _jit.compiled(one)
-    return _jit.lookup(one) or one
+    for the compiler (:data:`JIT_MIN_EVALUATIONS`), or when it is compiled already; else ``one``.
+    A long function comes in two tiers (:func:`clfgmr._jit.tiered`): with it, the test of whether
+    its optimised form is ready (None: this is the last form); below that count it is compiled
+    without optimisation when :data:`QUICK_MIN_EVALUATIONS` pay for that."""
+    evaluations = rows * EXPECTED_ITERATIONS[kind]
+    if evaluations >= JIT_MIN_EVALUATIONS:
+        return _jit.tiered(one)
+    if evaluations >= QUICK_MIN_EVALUATIONS and one.n_instructions() >= _jit.TIERED_MIN_INSTRUCTIONS:
+        return _jit.tiered(one, optimise=False)
+    return _jit.lookup(one) or one, None
