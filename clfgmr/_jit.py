@@ -110,7 +110,6 @@ def _stop_pending() -> None:
     _PENDING.clear()
 
 
-atexit.register(_stop_pending)
 if hasattr(os, "register_at_fork"):  # a forked child cannot wait for its parent's compilers
     os.register_at_fork(after_in_child=_PENDING.clear)
 
@@ -237,6 +236,7 @@ def _folder() -> Path:
     if not _FOLDER:
         folder = Path(tempfile.mkdtemp(prefix="clfgmr-jit-"))
         atexit.register(shutil.rmtree, folder, True)
+        atexit.register(_stop_pending)  # runs first (last in, first out): no compiler writes in the folder as it goes
         _FOLDER.append(folder)
     return _FOLDER[0]
 

@@ -373,3 +373,32 @@ def test_a_stage_switches_to_the_optimised_jacobian_when_its_compiler_is_done(mo
         np.testing.assert_array_equal(h, h0)
         np.testing.assert_array_equal(g, g0)
         evaluations += 1
+
+
+@needs_cc
+def test_a_process_that_ends_stops_its_background_compiler_and_removes_its_folder(tmp_path):
+    """A process that exits while the optimised compilation runs: the compiler is stopped (not
+    left running, orphaned, in a folder being removed) and the private folder is gone."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = (
+        "import sys\n"
+        "sys.path.insert(0, sys.argv[1])\n"
+        "from test_jit import _function\n"
+        "from clfgmr import _jit\n"
+        "_jit.TIERED_MIN_INSTRUCTIONS = 1\n"
+        "quick, ready = _jit.tiered(_function('clfgmr_test_jit_exit', scale=3.7))\n"
+        "(pending,) = _jit._PENDING.values()\n"
+        "print(pending.process.pid, _jit._folder())\n"
+    )
+    env = {**os.environ, _jit.CACHE_ENV: "0"}
+    env.pop(_jit.JIT_ENV, None)
+    out = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent)], capture_output=True, text=True,
+                         check=False, env=env)
+    assert out.returncode == 0, out.stderr
+    pid, folder = out.stdout.split()
+    assert not Path(folder).exists()
+    assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
