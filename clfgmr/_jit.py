@@ -309,8 +309,9 @@ def tiered(fn: ca.Function, optimise: bool = True) -> tuple[ca.Function, Callabl
     ``fn`` is compiled at once with :data:`QUICK_FLAGS` (``fn`` itself if that fails); the test
     turns true when the background compiler has finished, after which :func:`compiled` returns
     the optimised library without waiting. ``optimise=False``: only the quick form (for a
-    function used too briefly to pay for the optimised compilation), and no test. Every form
-    computes the same doubles."""
+    function used too briefly to pay for the optimised compilation), and no test; a function
+    below :data:`TIERED_MIN_INSTRUCTIONS` is then compiled only if it is already (as
+    :func:`lookup`). Every form computes the same doubles."""
     cc = _usable_compiler()
     if cc is None:
         return fn, None
