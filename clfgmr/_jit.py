@@ -102,11 +102,18 @@ class _Pending:
 
 
 def _stop_pending() -> None:
-    """At exit: stop the compilations still running (their folder is about to be removed)."""
-    for pending in list(_PENDING.values()):
-        with contextlib.suppress(OSError):
-            pending.process.kill()
-            pending.process.wait(timeout=5)
+    """At exit: stop the compilations still running (their folder is about to be removed), and
+    keep in the cache folder those that finished but were never asked for (a stage that ended
+    before its optimised library was ready): the next process of the same structure loads it
+    instead of compiling it again (a library the loader refuses is deleted there, see
+    :func:`_from_cache`)."""
+    for key, pending in list(_PENDING.items()):
+        if pending.process.poll() is None:
+            with contextlib.suppress(OSError, subprocess.TimeoutExpired):
+                pending.process.kill()
+                pending.process.wait(timeout=5)
+        elif pending.process.returncode == 0 and pending.library.is_file():
+            _keep(pending.library, key)
     _PENDING.clear()
 
 

@@ -402,3 +402,49 @@ def test_a_process_that_ends_stops_its_background_compiler_and_removes_its_folde
     pid, folder = out.stdout.split()
     assert not Path(folder).exists()
     assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+
+
+@needs_cc
+def test_an_optimised_library_that_finished_unasked_is_kept_at_exit(monkeypatch, tmp_path):
+    """A process whose background compilation finished but was never asked for (the stage ended
+    first) leaves the optimised library in the cache folder at exit, and the next process loads
+    it from there without compiling; one still running at exit is not kept (the test above)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = (
+        "import sys, time\n"
+        "sys.path.insert(0, sys.argv[1])\n"
+        "from test_jit import _function\n"
+        "from clfgmr import _jit\n"
+        "_jit.TIERED_MIN_INSTRUCTIONS = 1\n"
+        "quick, ready = _jit.tiered(_function('clfgmr_test_jit_keep', scale=4.1))\n"
+        "end = time.monotonic() + 120\n"
+        "while not ready() and time.monotonic() < end:\n"
+        "    time.sleep(0.05)\n"
+        "print(ready())\n"
+    )
+    env = {**os.environ, _jit.CACHE_ENV: str(tmp_path)}
+    env.pop(_jit.JIT_ENV, None)
+    out = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent)], capture_output=True, text=True,
+                         check=False, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True"]
+    fn = _function("clfgmr_test_jit_keep", scale=4.1)
+    cc = _jit.compiler()
+    (kept,) = tmp_path.glob("*.so")
+    assert kept.stem == _jit._key(_jit._source(fn), cc)  # the optimised level's key, not the quick one's
+    monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(_jit, "TIERED_MIN_INSTRUCTIONS", 1)
+    started = []
+    monkeypatch.setattr(subprocess, "run", lambda *a, **kw: started.append(a))
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **kw: started.append(a))
+    loaded, ready = _jit.tiered(fn)
+    assert ready is None and loaded is not fn and not started
+    rng = np.random.default_rng(2)
+    xs, ps = rng.normal(size=(3, 50)) * 3, rng.normal(size=(4, 50)) * 2
+    for a, b in zip(fn.map(50)(xs, ps), loaded.map(50)(xs, ps)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
