@@ -25,7 +25,8 @@ Jacobian, 21 000 instructions, takes 5.4 s) and quickly without optimisation (0.
 :data:`QUICK_FLAGS`, running ~1.6x slower). :func:`tiered` gives such a function compiled without
 optimisation at once and starts the optimised compilation in the background (a compiler process;
 nothing of CasADi runs off the main thread), for the caller to switch to when it is ready; every
-tier computes the same doubles.
+tier computes the same doubles. Only the optimised library goes to the cache folder, also when it
+finished unasked before the process exits (one still compiling then is stopped).
 
 ``$CLFGMR_JIT=0`` turns compilation off (every call returns the Function itself); so does the
 absence of a working C compiler (``$CC``, ``cc``, ``gcc``, ``clang``) — the virtual machine then
