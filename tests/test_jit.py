@@ -408,7 +408,7 @@ def test_a_process_that_ends_stops_its_background_compiler_and_removes_its_folde
 def test_an_optimised_library_that_finished_unasked_is_kept_at_exit(monkeypatch, tmp_path):
     """A process whose background compilation finished but was never asked for (the stage ended
     first) leaves the optimised library in the cache folder at exit, and the next process loads
-    it from there without compiling; one still running at exit is not kept (the test above)."""
+    it from there without compiling (that one still running at exit is stopped is the test above)."""
     import os
     import subprocess
     import sys
