@@ -71,7 +71,7 @@ from clfgmr import GuidanceModel
 from clfgmr.certify import data_box
 from clfgmr.data import example_path
 from clfgmr.integrate import rk4_step
-from clfgmr.metrics import distance_to_target, evaluate_demos, swept_error_area
+from clfgmr.metrics import distance_to_target, dtw_distance, evaluate_demos, swept_error_area
 from clfgmr.simulate import Disturbance, simulate
 from clfgmr.vessel import PreparedLog, PrepOptions, VesselLog, fit_log, fit_options_for, read_log
 from problems.port.generator import SCENES, generate
@@ -355,6 +355,38 @@ def perturbed(log: VesselLog, prep: PreparedLog, kind: str) -> tuple[VesselLog, 
     return VesselLog(tuple(tracks), log.sources), {}
 
 
+def law_gap(base: GuidanceModel, refit: GuidanceModel, prep: PreparedLog, shift: float = 0.0) -> float:
+    """How far apart two fitted laws lead the boat, in metres: from each demo's start (``prep``'s,
+    the base fit's), RK4 of both models over the demo's duration at its period, and the worst demo's
+    mean separation of the two paths: the swept area between them over the demo's length on the
+    plane, or for a polar state the DTW per point between the two distance series. ``shift`` is
+    the refit's target east of the base's (m): its states are the base's minus that (a polar
+    state's distance moves by at most that much and is left as it is)."""
+    p = prep.dt
+    plane = base.state.plane
+    offset = np.zeros(base.n_dims)
+    if plane is not None:
+        offset[plane[0]] = shift
+    worst = 0.0
+    for q in prep.demos.positions:
+        n = len(q) - 1
+        a = base.rollout(q[0], p, n)
+        with np.errstate(all="ignore"):
+            b = refit.rollout(q[0] - offset, p, n) + offset
+        if not np.all(np.isfinite(b)):
+            return math.inf
+        if plane is not None:
+            length = float(np.sum(np.linalg.norm(np.diff(q[:, list(plane)], axis=0), axis=1)))
+            gap = swept_error_area(a[:, list(plane)], b[:, list(plane)]) / max(length, 1e-9)
+        else:
+            radial = base.state.radial
+            if radial is None:
+                raise ValueError("a state with neither a plane nor a distance has no path to compare")
+            gap = dtw_distance(a[:, [radial]], b[:, [radial]]) / len(a)
+        worst = max(worst, gap)
+    return worst
+
+
 def _option(item: str) -> tuple[str, Any]:
     """``KEY=VALUE`` -> (key, bool / int / float / str value)."""
     key, _, text = item.partition("=")
@@ -421,9 +453,11 @@ def run_case(scene: str, state: str, settings: list[str], starts: int, perturb: 
                 change = float(np.max(np.abs(np.array(pm[key]) - base_sea) / base_sea))
                 held = "".join(k for k, v in verdicts(pm).items() if v and k != "6") or "none"
                 what = "SEA" if key == "sea" else "DTW"
-                say(f"  8 {kind}: {what} change {100 * change:.0f} %, items holding: {held}")
-                lines.append(f"| 8 {kind}: largest {what} change; items {'1-5' if key == 'sea' else '1-3'} holding | "
-                             f"{100 * change:.0f} %; {held} | "
+                gap = law_gap(model, pmodel, prep, 0.01 if kind == "target +1 cm" else 0.0)
+                say(f"  8 {kind}: {what} change {100 * change:.0f} %, items holding: {held}, the two laws' paths "
+                    f"{gap:.2f} m apart")
+                lines.append(f"| 8 {kind}: largest {what} change; items {'1-5' if key == 'sea' else '1-3'} holding; "
+                             f"the two laws' paths apart [m] | {100 * change:.0f} %; {held}; {gap:.2f} | "
                              f"{'yes' if change < 0.1 else '**no**'} |")
         say(f"  (measured in {time.perf_counter() - t0:.0f} s)")
         lines.append("")
