@@ -99,7 +99,9 @@ _LAND_COLOUR = "#d9c8a0"
 
 def _draw_zones(ax: Axes, model: GuidanceModel, zones: NoGoZones | None) -> None:
     """The zones filled (holes left open) and the keep-out region's outline (the clearance),
-    without changing the axes' limits."""
+    without changing the axes' limits: fixed limits stay as they are, and autoscaled ones keep
+    autoscaling over the data drawn before the zones (fixing them would make an equal aspect
+    with ``adjustable="datalim"`` override them at draw time, and matplotlib log a warning)."""
     if zones is None:
         return
     if model.state.plane != (0, 1):
@@ -109,6 +111,8 @@ def _draw_zones(ax: Axes, model: GuidanceModel, zones: NoGoZones | None) -> None
     from shapely.geometry.polygon import orient  # deferred: ~0.1 s
 
     xlim, ylim = ax.get_xlim(), ax.get_ylim()
+    autoscaled = ax.get_autoscalex_on() and ax.get_autoscaley_on()
+    data_limits = ax.dataLim.frozen()
     for geometry, face in ((zones.zones, True), (zones.keep_out, False)):
         polys: list[Any] = list(geometry.geoms) if hasattr(geometry, "geoms") else [geometry]
         for i, poly in enumerate(p for p in polys if p.geom_type == "Polygon" and not p.is_empty):
@@ -122,8 +126,12 @@ def _draw_zones(ax: Axes, model: GuidanceModel, zones: NoGoZones | None) -> None
                 elif zones.clearance > 0:
                     ax.add_patch(PathPatch(path, facecolor="none", edgecolor="#7a6a48", lw=0.8, ls="--", zorder=3,
                                            label=f"clearance {zones.clearance:g} m" if first else None))
-    ax.set_xlim(*xlim)
-    ax.set_ylim(*ylim)
+    if autoscaled:  # the zones out of the data limits, the view still autoscaled over the rest
+        ax.dataLim.set(data_limits)
+        ax.autoscale_view()
+    else:
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
 
 
 def _legend(ax: Axes) -> None:

@@ -494,6 +494,33 @@ def test_plot_draws_the_zones(small_model):
     assert not land.get_path().contains_point((0.0, 0.0)) and land.get_path().contains_point((0.0, -200.0))
 
 
+def test_the_zones_keep_an_autoscaled_picture_quiet_and_its_view_on_the_data(small_model, small_log, tmp_path, caplog):
+    """The SEA panel autoscales to the demos and keeps an equal aspect by its data limits: the zones
+    drawn into it neither widen the view nor fix the limits, which made matplotlib override them
+    at draw time and log "Ignoring fixed x limits" on every `clfgmr demo` (2026-12-25)."""
+    import logging
+
+    from clfgmr.plot import save_figure, sea_figure
+    from clfgmr.vessel import PrepOptions, local_frame, prepare_log, read_log, read_no_go
+
+    model = load_model(small_model[0])
+    zones = read_no_go(example_path("harbour"), local_frame(model))
+    demos = prepare_log(read_log([small_log]), PrepOptions(state="xy")).demos
+    fig = sea_figure(model, demos, zones=zones)
+    ax = fig.axes[0]
+    with caplog.at_level(logging.INFO, logger="matplotlib"):
+        save_figure(fig, tmp_path / "sea.png", dpi=40)
+    assert not [r for r in caplog.records if r.name.startswith("matplotlib")], [r.getMessage() for r in caplog.records]
+    assert ax.get_autoscalex_on() and ax.get_autoscaley_on() and ax.get_aspect() == 1.0
+    x_all, _ = demos.stacked()
+    (zx0, zy0, zx1, zy1) = zones.zones.bounds
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    span = max(x_all[:, 0].max() - x_all[:, 0].min(), x_all[:, 1].max() - x_all[:, 1].min())
+    # the view covers the demos, and not the harbour's land far beyond them
+    assert x0 <= x_all[:, 0].min() and x1 >= x_all[:, 0].max() and y0 <= x_all[:, 1].min() and y1 >= x_all[:, 1].max()
+    assert max(x1 - x0, y1 - y0) < 1.5 * span < max(zx1 - zx0, zy1 - zy0)
+
+
 def test_fit_with_no_go_zones_keeps_the_model_out_of_them(small_log, tmp_path):
     """fit --no-go stores the zones in the model: evaluate and simulate use them without the
     flag, a run that heads into the land slides along it to the entrance, the C export holds
