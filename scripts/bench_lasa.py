@@ -10,7 +10,9 @@
 ``--perturb`` adds item 8 of the convergence issue: every variant refitted with seed 1, with every
 100th training sample dropped and with the data moved by 0.01 mm, each scored against the
 unperturbed evaluation data; a second table gives the SEAs and the largest relative change,
-EM-GMR alone's too (refitted under the same changes: what its own fit moves by, the reference).
+EM-GMR alone's too (refitted under the same changes: what its own fit moves by, the reference),
+and how far apart the base fit and its refits lead the demos (``law_gap``: the worst demo's
+mean separation of the two laws' paths from its start, in mm).
 
 Protocol ``all-demos`` (the convergence issue's): 6 shapes (Angle, CShape, GShape, Sshape, Worm,
 Snake), trained on all 7 demos at full resolution, K = 8, L = 1; each demo reproduced by explicit
@@ -201,6 +203,35 @@ def perturbed(train, kind):
     raise ValueError(f"unknown perturbation {kind!r}")
 
 
+def law_gap(base, refit, evaluation, shift, field="closed-loop", method="euler"):
+    """How far apart two fitted laws lead a shape's demos, in mm: from each demo's start, the
+    protocol's integrator at the demo's own dt over its duration for both models, and the worst
+    demo's mean separation of the two paths (the swept area between them over the demo's
+    length). ``shift`` (d,) is what the refit's data were moved by: its states are the base's plus
+    that."""
+    from clfgmr.metrics import swept_error_area
+
+    worst = 0.0
+    for q, t in zip(evaluation.positions, evaluation.times):
+        n, dt = len(q) - 1, float(t[1] - t[0])
+        with np.errstate(all="ignore"):
+            a = base.rollout(q[0], dt, n, field=field, method=method)
+            b = refit.rollout(q[0] + shift, dt, n, field=field, method=method) - shift
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            return math.inf
+        length = float(np.sum(np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1)))
+        worst = max(worst, swept_error_area(a[:, :2], b[:, :2]) / max(length, 1e-12))
+    return worst
+
+
+def _shift(kind, d):
+    """What a perturbation moved the training data by (the refit's states are the base's plus it)."""
+    shift = np.zeros(d)
+    if kind == "data +0.01 mm":
+        shift[0] = 0.01
+    return shift
+
+
 def _fit_options(opts, data, k):
     """A variant's fit options for one shape (the keys relative to the shape's demos resolved)."""
     opts = dict(opts)
@@ -227,10 +258,15 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=No
         row = {"shape": name}
         moved = {"shape": name}
         for label, seed in gmr_columns:
-            row[label] = score(gmr_alone(train, k, seed), evaluation, "gmr", method)
+            alone = gmr_alone(train, k, seed)
+            row[label] = score(alone, evaluation, "gmr", method)
             if perturb:  # EM-GMR alone under the same changes: item 8's reference
-                moved[label] = [score(gmr_alone(data, k, over.get("random_state", seed)), evaluation, "gmr", method)
-                                for data, over in (perturbed(train, kind) for kind in PERTURBATIONS)]
+                moved[label] = []
+                for kind in PERTURBATIONS:
+                    data, over = perturbed(train, kind)
+                    other = gmr_alone(data, k, over.get("random_state", seed))
+                    moved[label].append({**score(other, evaluation, "gmr", method),
+                                         "gap": law_gap(alone, other, evaluation, _shift(kind, train.n_dims), "gmr", method)})
         for label, opts in variants:
             t0 = time.perf_counter()
             with warnings.catch_warnings():
@@ -244,7 +280,8 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=No
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         refit = fit(data, **{**_fit_options(opts, data, k), **over})
-                    refits.append(score(refit, evaluation, "closed-loop", method))
+                    refits.append({**score(refit, evaluation, "closed-loop", method),
+                                   "gap": law_gap(model, refit, evaluation, _shift(kind, train.n_dims), "closed-loop", method)})
                 moved[label] = refits
         results.append(row)
         changes.append(moved)
@@ -255,6 +292,7 @@ def run_variants(shapes, variants, protocol="all-demos", perturb=False, seeds=No
                                         for lab, r in row.items() if lab != "shape"), flush=True)
         if perturb:
             print(f"{'':8s} " + "  ".join(f"{lab} refits SEA " + " / ".join(f"{r['sea']:.0f}" for r in refits)
+                                           + " paths apart " + " / ".join(f"{r['gap']:.2f}" for r in refits) + " mm"
                                            for lab, refits in moved.items() if lab != "shape"), flush=True)
     labels = [lab for lab, _ in gmr_columns] + [lab for lab, _ in variants]
     head = "| shape | " + " | ".join(f"SEA {lab} [mm²] | conv. {lab}" for lab in labels) + " | " + \
@@ -301,9 +339,11 @@ def perturbation_table(results, changes, labels):
     def gmr(lab):  # EM-GMR alone: its field does not converge, so only its SEA is item 8's reference
         return lab.rsplit("@", 1)[0] == "gmr"
 
-    head = "| shape | " + " | ".join(f"{lab}: base / {' / '.join(PERTURBATIONS)} | largest change" for lab in labels) + " |"
-    lines = [head, "|" + "---|" * (1 + 2 * len(labels))]
+    head = "| shape | " + " | ".join(f"{lab}: base / {' / '.join(PERTURBATIONS)} | largest change | paths apart [mm]"
+                                    for lab in labels) + " |"
+    lines = [head, "|" + "---|" * (1 + 3 * len(labels))]
     largest = {lab: [] for lab in labels}
+    apart = {lab: [] for lab in labels}
     lost = {lab: 0 for lab in labels}
     for r, moved in zip(results, changes):
         cells = [r["shape"]]
@@ -312,12 +352,15 @@ def perturbation_table(results, changes, labels):
             worst = max(abs(x["sea"] - base["sea"]) / base["sea"] for x in moved[lab])
             largest[lab].append(worst)
             lost[lab] += sum(x["convergence"] < 1 for x in moved[lab])
-            cells += [" / ".join(cell(x, lab) for x in [base, *moved[lab]]), f"{100 * worst:.0f} %"]
+            gap = max(x["gap"] for x in moved[lab])
+            apart[lab].append(gap)
+            cells += [" / ".join(cell(x, lab) for x in [base, *moved[lab]]), f"{100 * worst:.0f} %", f"{gap:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     cells = ["**median largest change; refits with fewer than all random starts home**"]
     for lab in labels:
         cells += ["", f"{100 * statistics.median(largest[lab]):.0f} %"
-                  + ("" if gmr(lab) else f"; {lost[lab]} of {len(PERTURBATIONS) * len(results)}")]
+                  + ("" if gmr(lab) else f"; {lost[lab]} of {len(PERTURBATIONS) * len(results)}"),
+                  f"{statistics.median(apart[lab]):.2f}"]
     lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
