@@ -540,6 +540,9 @@ def test_several_warm_starts_finish_the_one_that_reproduces_best(caplog):
         assert len(errors) == 3 and kept == int(np.argmin(errors))
         np.testing.assert_array_equal(several.gmm.means, singles[kept].gmm.means)
         np.testing.assert_array_equal(several.p0, singles[kept].p0)
+        # the model records the starts it chose among; a one-start fit's record is as it always was
+        assert several.metadata["fit_options"]["warm_starts"] == 3
+        assert "warm_starts" not in singles[0].metadata["fit_options"]
         if kept != 0:
             kept_other = True
             break

@@ -163,13 +163,15 @@ def test_the_warps_shape_without_layers_is_refused_not_ignored():
 
 
 def test_the_faithful_preset_is_the_measured_configuration_on_top_of_the_defaults():
-    """FitOptions.faithful() is the defaults with exactly the four options benchmarks.md measured
-    (warp, slowdown, floor, the loop's pre-fit); a fit with it builds that model: three warp
-    layers, a slowed control step, every eigenvalue of P0 at least the floor, the option recorded."""
+    """FitOptions.faithful() is the defaults with exactly the five options benchmarks.md measured
+    (warp, slowdown, floor, the loop's pre-fit, three warm starts); a fit with it builds that
+    model: three warp layers, a slowed control step, every eigenvalue of P0 at least the floor,
+    the options recorded."""
     names = [f.name for f in dataclasses.fields(FitOptions)]
     faithful, defaults = FitOptions.faithful(), FitOptions()
     changed = {k: getattr(faithful, k) for k in names if getattr(faithful, k) != getattr(defaults, k)}
-    assert changed == {"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1, "prefit_solver": "lm"}
+    assert changed == {"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1, "prefit_solver": "lm",
+                       "warm_starts": 3}
     assert faithful.control_period == "auto"  # the slowdown's control step: the defaults'
     assert FitOptions.faithful(warp_layers=2, random_state=3).warp_layers == 2
     with warnings.catch_warnings():
@@ -179,6 +181,7 @@ def test_the_faithful_preset_is_the_measured_configuration_on_top_of_the_default
     assert model.control_step is not None and model.control_step.slow
     assert np.linalg.eigvalsh(model.p0).min() >= 0.1 - 1e-9
     assert model.metadata["fit_options"]["prefit_solver"] == "lm"
+    assert model.metadata["fit_options"]["warm_starts"] == 3
 
 
 def test_model_file_round_trip_and_version(tmp_path):

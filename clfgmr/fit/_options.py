@@ -26,8 +26,9 @@ class FitOptions:
     step of the data's rate, a core set and the Levenberg-Marquardt loop. :meth:`paper` (and
     :data:`PAPER`) is the paper's fit: Ipopt on every sample, ``rho0=0.1`` everywhere, no rest
     constraint, no control step. :meth:`faithful` (and :data:`FAITHFUL`) adds the warped energy,
-    the step's slowdown, a floor on P0 and the pre-fit by the loop to the defaults: the most
-    faithful fit measured on LASA, at 3-4x the fit time. The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
+    the step's slowdown, a floor on P0, the pre-fit by the loop and three warm starts to the
+    defaults: the most faithful and steadiest fit measured on LASA, at about 4x the fit time.
+    The vessel states set their own (:mod:`clfgmr.vessel.defaults`).
 
     Parameters
     ----------
@@ -383,15 +384,19 @@ class FitOptions:
     @classmethod
     def faithful(cls, **overrides: Any) -> FitOptions:
         """The defaults plus ``warp_layers=3, control_slowdown=True, p0_floor=0.1,
-        prefit_solver="lm"`` (:data:`FAITHFUL`): the configuration that meets the convergence
-        issue's LASA fidelity condition, a mean SEA at most EM-GMR alone's with every random start
-        home (all-demos protocol, 26 shapes, seeds 0-2: 170.6 against 176.7 mm², 78 of 78 fits at
-        100 %), and whose refits under item 8's changes move least (six shapes: median largest SEA
-        change 7 %, the defaults' 44 %; Worm and Snake still 51 % and 44 %); docs/benchmarks.md,
-        "Item 8 on LASA". Measured, not the default: the fit takes 3-4x the defaults' time, a C
-        call ~7x, and on the port logs a warp cost fidelity (the basin's heading model: SEA 0.0161
-        against 0.0104 km² on one demo). The slowdown needs the control step (the defaults'
-        ``control_period="auto"``); ``overrides`` are further options."""
+        prefit_solver="lm", warm_starts=3`` (:data:`FAITHFUL`): the configuration that meets the
+        convergence issue's LASA fidelity condition with the most room, a mean SEA at most EM-GMR
+        alone's with every random start home (all-demos protocol, 26 shapes, seeds 0-2: 151.8
+        against 176.7 mm², 78 of 78 fits at 100 %), and whose refits under item 8's changes move
+        least (six shapes: median largest SEA change 6 %, at most 14 %, the defaults' 44 %; every
+        refit's reproductions within 0.6 mm of the base fit's, EM-GMR alone's within 2.1 mm);
+        docs/benchmarks.md, "The faithful preset's cost". Three EM starts (seeds ``random_state``
+        and the next two) go through the pre-fit and the subsampled stage and the one whose closed
+        loop reproduces the demos best is finished. Measured, not the default: the fit takes about
+        4x the defaults' time (1.7x the same preset with ``warm_starts=1``, its form until
+        2026-12-25), a C call ~7x, and on the port logs a warp cost fidelity (the basin's heading
+        model: SEA 0.0161 against 0.0104 km² on one demo). The slowdown needs the control step
+        (the defaults' ``control_period="auto"``); ``overrides`` are further options."""
         return cls(**{**FAITHFUL, **overrides})
 
     def provenance(self) -> dict[str, Any]:
@@ -436,5 +441,7 @@ class FitOptions:
             **({"warp_layers": self.warp_layers, "warp_centres": self.warp_centres, "warp_width": self.warp_width}
                if self.warp_layers else {}),
             **({"warp_lipschitz": self.warp_lipschitz} if self.warp_layers and self.warp_lipschitz != LIPSCHITZ else {}),
+            # only with several: the records of one-start fits stay as they were
+            **({"warm_starts": self.warm_starts} if self.warm_starts > 1 else {}),
         }
 
