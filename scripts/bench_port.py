@@ -370,10 +370,10 @@ def law_gap(base: GuidanceModel, refit: GuidanceModel, prep: PreparedLog, shift:
     worst = 0.0
     for q in prep.demos.positions:
         n = len(q) - 1
-        a = base.rollout(q[0], p, n)
         with np.errstate(all="ignore"):
+            a = base.rollout(q[0], p, n)
             b = refit.rollout(q[0] - offset, p, n) + offset
-        if not np.all(np.isfinite(b)):
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
             return math.inf
         if plane is not None:
             length = float(np.sum(np.linalg.norm(np.diff(q[:, list(plane)], axis=0), axis=1)))
