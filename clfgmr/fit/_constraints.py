@@ -30,9 +30,10 @@ PAPER: Mapping[str, Any] = MappingProxyType({"rho0": 0.1, "rho0_data": None, "so
 #: The most faithful fit measured on LASA (:meth:`FitOptions.faithful`): the warped energy, the
 #: step's slowdown, a floor on P0, the pre-fit by the loop and three warm starts, on top of the
 #: defaults (their control step included); every one of 78 all-demos fits (26 shapes, 3 seeds)
-#: brought all random starts home, at a mean SEA 14 % below EM-GMR alone's, and on six shapes its
-#: refits under item 8's changes lead the demos within 0.6 mm of it, in about 4x the defaults'
-#: fit time (docs/benchmarks.md, "The faithful preset's cost"). Until 2026-12-25 (659ac6e) it had
+#: brought all random starts home, at a mean SEA 14 % below EM-GMR alone's, and its refits under
+#: item 8's changes move less than the one-start preset's (12 shapes: median largest SEA change
+#: 11.5 % against 24 %, their paths a median 0.68 mm from the base fit's against 1.49), in about
+#: 4x the defaults' fit time (docs/benchmarks.md, "The faithful preset's cost"). Until 2026-12-25 (659ac6e) it had
 #: one warm start.
 FAITHFUL: Mapping[str, Any] = MappingProxyType({"warp_layers": 3, "control_slowdown": True, "p0_floor": 0.1,
                                                 "prefit_solver": "lm", "warm_starts": 3})

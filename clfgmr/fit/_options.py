@@ -388,8 +388,9 @@ class FitOptions:
         convergence issue's LASA fidelity condition with the most room, a mean SEA at most EM-GMR
         alone's with every random start home (all-demos protocol, 26 shapes, seeds 0-2: 151.8
         against 176.7 mm², 78 of 78 fits at 100 %), and whose refits under item 8's changes move
-        least (six shapes: median largest SEA change 6 %, at most 14 %, the defaults' 44 %; every
-        refit's reproductions within 0.6 mm of the base fit's, EM-GMR alone's within 2.1 mm);
+        least (on the issue's six shapes a median largest SEA change of 6 %, at most 14 %, every
+        refit's reproductions within 0.6 mm of the base fit's; on six more 18.5 %, heee 48 % and
+        6.5 mm; over the twelve 11.5 % against the one-start preset's 24 % and EM-GMR alone's 1 %);
         docs/benchmarks.md, "The faithful preset's cost". Three EM starts (seeds ``random_state``
         and the next two) go through the pre-fit and the subsampled stage and the one whose closed
         loop reproduces the demos best is finished. Measured, not the default: the fit takes about
