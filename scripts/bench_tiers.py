@@ -7,7 +7,9 @@ fresh process with an empty compiled-function cache (a first fit of its structur
     python scripts/bench_tiers.py --repeat 1 --shapes Worm --options faithful
 
 Each fit is LASA's all-demos protocol of ``scripts/bench_lasa.py`` (all 7 demos, K = 8, L = 1,
-seed 0) with ``FitOptions.faithful()`` (``--options faithful``, the default) or ``fit()``'s
+seed 0) with ``FitOptions.faithful(warm_starts=1)`` (``--options faithful``, the default: the
+preset with one warm start, as benchmarks.md's figures were measured; the starts do not change
+the Jacobian the tiers compile) or ``fit()``'s
 defaults (``--options defaults``: no function is long enough for two tiers, the control). Printed
 per shape and mode: the median wall time of the fit (``fit()`` alone, inside the process), the
 median time of each stage, and whether the final J is the same double in every run (the tiers
@@ -36,7 +38,7 @@ from clfgmr.fit import FitOptions
 from problems.lasa import load_shape
 if sys.argv[3] == "one":
     _jit.TIERED_MIN_INSTRUCTIONS = 10**12  # nothing is long enough: the optimised compiler alone
-base = FitOptions.faithful() if sys.argv[4] == "faithful" else FitOptions()
+base = FitOptions.faithful(warm_starts=1) if sys.argv[4] == "faithful" else FitOptions()
 import dataclasses
 options = dataclasses.replace(base, n_gaussians=8, n_asym=1, random_state=0)
 data = load_shape(sys.argv[2])
