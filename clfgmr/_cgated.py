@@ -37,8 +37,9 @@ class GateTables:
     :func:`gate_source` writes them as arrays padded to a multiple of :data:`GATE_LANES` and the
     exponents as loops over the Gaussians, which compilers vectorise (GCC from 12 at ``-O2``);
     each value is the model's own operations in its order (``z = W_k (x_i - mu_k)`` accumulated
-    by columns, ``|z|^2`` by rows, ``c_k - |z|^2 / 2``, the running maximum and the floor of
-    :func:`clfgmr._sym.maximum`), so the exponents are :func:`clfgmr.gmr.shifted_exponents` and
+    by columns, ``|z|^2`` by rows, ``c_k - |z|^2 / 2``; the maximum and the floor exact, as
+    :func:`clfgmr._sym.larger` takes them, the maximum as a tree, which leaves an exact maximum
+    unchanged), so the exponents are :func:`clfgmr.gmr.shifted_exponents` and
     :func:`clfgmr.gmr.coverage_exponents` bit for bit. Where the model's expression left out an
     operation (a product by an entry of ``W_k`` that is 0, a mean of 0), the loop performs it on
     an exact 0, which changes at most the sign of a zero before it is squared."""
@@ -100,6 +101,26 @@ def _table(name: str, values: Sequence[float], width: int) -> str:
     return f"    {{{', '.join(repr(float(v)) for v in padded)}}}, /* {name} */\n"
 
 
+def _tree_maximum(k_total: int) -> str:
+    """C that sets ``top`` to the largest of ``lw[0..k_total)`` by halving: ``t[i] = max(t[i],
+    t[i + h])`` over the upper half ``h`` of what is left, each level one loop that compilers
+    vectorise (``maxpd``), ceil(log2 K) levels deep where a running maximum is K - 1 dependent
+    steps. Every step is an exact maximum, so ``top`` is the running one's value
+    (:func:`clfgmr._sym.larger`; the values are never NaN: the state is finite and ``|z|^2 >=
+    0``)."""
+    if k_total == 1:
+        return "    top = lw[0];\n"
+    lines = [f"    for (k = 0; k < {k_total}; ++k) t[k] = lw[k];\n"]
+    left = k_total
+    while left > 1:
+        half = left // 2
+        keep = left - half
+        lines.append(f"    for (k = 0; k < {half}; ++k) t[k] = t[k] > t[k + {keep}] ? t[k] : t[k + {keep}];\n")
+        left = keep
+    lines.append("    top = t[0];\n")
+    return "".join(lines)
+
+
 def gate_source(prefix: str, tables: GateTables, coverage: bool) -> str:
     """``PREFIX_gate(xs, m, q)``: the floored shifted exponents ``m_k`` (and with ``coverage`` the
     coverage's ``q_k``) at the state ``xs`` from ``tables`` (see :class:`GateTables`)."""
@@ -124,7 +145,7 @@ def gate_source(prefix: str, tables: GateTables, coverage: bool) -> str:
     q_doc = ", and q[k]: the coverage's floored exponents" if coverage else ""
     scaled = "".join(f"    const casadi_real x{j} = xs[{j}] * {float(v)!r};\n" for j, v in enumerate(tables.scale))
     cover = (f"    for (k = 0; k < {k_total}; ++k) {{\n        a = -0.5 * n[k];\n"
-             f"        q[k] = 0.5 * ((a + {floor}) + fabs(a - {floor}));\n    }}\n") if coverage else ""
+             f"        q[k] = a > {floor} ? a : {floor};\n    }}\n") if coverage else ""
     return f"""/* The Gaussians' parameters (internal units), one row per quantity, one column per Gaussian,
  * padded with zeros to {width} columns (the padding's values are computed and never read). */
 static const casadi_real {prefix}_gate_tables[{len(rows)}][{width}] = {{
@@ -135,17 +156,15 @@ static const casadi_real {prefix}_gate_tables[{len(rows)}][{width}] = {{
 static void {prefix}_gate(const casadi_real *xs, casadi_real *m, casadi_real *q)
 {{
     const casadi_real (*T)[{width}] = {prefix}_gate_tables;
-{scaled}    casadi_real n[{width}], lw[{width}], top, a;
+{scaled}    casadi_real n[{width}], lw[{width}],{f" t[{width}]," if k_total > 1 else ""} top, a;
     int k;
     for (k = 0; k < {width}; ++k) {{
 {"".join(f"        const casadi_real d{j} = x{j} - T[{j}][k];{chr(10)}" for j in range(d))}{"".join(z_lines)}        n[k] = {norm};
         lw[k] = T[{len(rows) - 1}][k] - 0.5 * n[k];
     }}
-    top = lw[0];
-    for (k = 1; k < {k_total}; ++k) top = 0.5 * ((top + lw[k]) + fabs(top - lw[k]));
-    for (k = 0; k < {k_total}; ++k) {{
+{_tree_maximum(k_total)}    for (k = 0; k < {k_total}; ++k) {{
         a = lw[k] - top;
-        m[k] = 0.5 * ((a + {floor}) + fabs(a - {floor}));
+        m[k] = a > {floor} ? a : {floor};
     }}
 {cover}{"" if coverage else "    (void)q;" + chr(10)}}}
 

@@ -1,9 +1,10 @@
-"""Two symbolic primitives shared by the GMR field and the Lyapunov controller, and the options
+"""Three symbolic primitives shared by the GMR field and the Lyapunov controller, and the options
 of the CasADi Functions that evaluate and export a model.
 
-Both are written with ``fabs`` instead of ``fmax`` on purpose: C compilers inline ``fabs`` (one
-bit mask) but must call ``fmax`` from libm (its NaN rules forbid the ``maxsd`` instruction), and
-the exported C of a 3-D, K=12 model calls max ~15 times per evaluation.
+None of them is written with ``fmax`` on purpose: C compilers inline ``fabs`` (one bit mask) and
+a comparison with two selects, but must call ``fmax`` from libm (its NaN rules forbid the
+``maxsd`` instruction), and the exported C of a 3-D, K=12 model takes a max ~15 times per
+evaluation.
 """
 
 from __future__ import annotations
@@ -32,6 +33,19 @@ def positive_part(y: Sym) -> Sym:
 
 def maximum(a: Sym, b: Sym) -> Sym:
     """``max(a, b)`` to within one rounding (used where any value this close to the max serves,
-    e.g. the shift of a log-sum-exp or a normalising scale)."""
+    e.g. a normalising scale)."""
     return 0.5 * (a + b + ca.fabs(a - b))
+
+
+def larger(a: Sym, b: Sym) -> Sym:
+    """``max(a, b)`` exactly: ``a`` where ``a > b``, else ``b`` (so ``b`` where either is NaN,
+    the C expression ``a > b ? a : b``). CasADi writes it inline as a comparison, two selects
+    and an exact addition of 0 (which turns a chosen -0.0 into +0.0).
+
+    Used for the log-sum-exps' shifts and floors (:mod:`clfgmr.gmr`): being exact, a maximum over
+    many values does not depend on the order in which they are taken, so the exported C takes it
+    as a tree that compilers vectorise (:func:`clfgmr._cgated.gate_source`) where
+    :func:`maximum`'s running form is a chain of dependent roundings, and it is still the model's
+    value bit for bit."""
+    return ca.if_else(a > b, a, b)
 

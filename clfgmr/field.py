@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from ._sym import Sym, maximum, positive_part
+from ._sym import Sym, larger, positive_part
 from ._typing import FloatArray
 from .clf import energy, energy_curvature, energy_gradient, sontag_control
 from .gmr import EXP_FLOOR, coverage, gmr_field, piece_weights
@@ -258,7 +258,7 @@ class Pull:
         xe, xn = x[i, :] * self.position_scale[0], x[j, :] * self.position_scale[1]
         k = len(self.points)
         e, top = piece_weights(xe, xn, self.points, self.length)  # softmax numerators, the largest 1
-        g: Sym = e * ca.repmat(ca.exp(maximum(top, EXP_FLOOR)), k, 1)  # exp(q_j): each piece's own reach
+        g: Sym = e * ca.repmat(ca.exp(larger(top, EXP_FLOOR)), k, 1)  # exp(q_j): each piece's own reach
         reach: Sym = 1
         for r in range(k):
             reach = reach * (1 - g[r, :])

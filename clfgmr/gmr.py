@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 
 from ._checks import check_spd
-from ._sym import Sym, maximum
+from ._sym import Sym, larger
 from ._typing import FloatArray
 
 #: The floor of every exponent (see :func:`_shifted_exp`).
@@ -239,8 +239,8 @@ def shifted_exponents(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list
     k = lw.shape[0]
     top = lw[0, :]
     for i in range(1, k):
-        top = maximum(top, lw[i, :])
-    return maximum(lw - ca.repmat(top, k, 1), EXP_FLOOR)
+        top = larger(top, lw[i, :])
+    return larger(lw - ca.repmat(top, k, 1), EXP_FLOOR)
 
 
 def responsibilities(x: Sym, priors: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sym:
@@ -270,7 +270,7 @@ def coverage_exponents(x: Sym, mu_x: list[Sym], precision_chol: list[Sym]) -> Sy
     rows = []
     for mu, w in zip(mu_x, precision_chol):
         z = ca.mtimes(w, x - ca.repmat(mu, 1, n))
-        rows.append(maximum(-0.5 * ca.sum1(z * z), EXP_FLOOR))
+        rows.append(larger(-0.5 * ca.sum1(z * z), EXP_FLOOR))
     return ca.vertcat(*rows)
 
 
@@ -311,5 +311,5 @@ def piece_weights(xe: Sym, xn: Sym, points: Sequence[tuple[float, float]], lengt
     q = ca.vertcat(*[-((xe - p[0]) ** 2 + (xn - p[1]) ** 2) / (2 * length**2) for p in points])
     top = q[0, :]
     for r in range(1, k):
-        top = maximum(top, q[r, :])
-    return ca.exp(maximum(q - ca.repmat(top, k, 1), EXP_FLOOR)), top
+        top = larger(top, q[r, :])
+    return ca.exp(larger(q - ca.repmat(top, k, 1), EXP_FLOOR)), top
