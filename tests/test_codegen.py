@@ -163,7 +163,7 @@ int main(void)
 """
 
 
-@pytest.mark.parametrize("n_dims, n_gaussians", [(3, 3), (2, 5), (1, 4)])
+@pytest.mark.parametrize("n_dims, n_gaussians", [(3, 3), (2, 5), (1, 4), (3, 12)])
 def test_the_c_gate_loops_give_the_models_exponents_bit_for_bit(tmp_path, n_dims, n_gaussians):
     """The C's gate (clfgmr._cgated.gate_source: loops over tables padded to an even number of
     Gaussians) against the model's own expressions, clfgmr.gmr.shifted_exponents and

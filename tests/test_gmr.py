@@ -125,3 +125,31 @@ def test_coverage_is_one_minus_the_product_of_the_gaussians_misses():
     assert centre[0] == pytest.approx(1.0, abs=1e-15)  # at a centre one factor vanishes
     far = np.array(coverage(ca.DM([[1e6], [1e6]]), [ca.DM(m) for m in reg.mu_x], [ca.DM(w) for w in reg.precision_chol]))
     assert far.item() == 0.0
+
+
+def test_the_log_sum_exp_shift_is_the_exact_maximum_whatever_the_order():
+    """_sym.larger is max(a, b) exactly (b where either is NaN, as C's ``a > b ? a : b``), so the
+    largest shifted exponent of every point is exactly 0 and the floor exactly -500: the exported
+    C takes the same maximum as a tree (clfgmr._cgated) and still has the model's bits. The
+    running form 0.5 (a + b + |a - b|) misses by a rounding on such values (checked here too)."""
+    from clfgmr._sym import larger, maximum
+    from clfgmr.gmr import EXP_FLOOR, shifted_exponents
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=2000) * 10.0 ** rng.integers(-3, 4, 2000)
+    b = a + rng.normal(size=2000) * 10.0 ** rng.integers(-17, 1, 2000)
+    sa, sb = ca.SX.sym("a"), ca.SX.sym("b")
+    exact = ca.Function("larger", [sa, sb], [larger(sa, sb)]).map(a.size)
+    running = ca.Function("maximum", [sa, sb], [maximum(sa, sb)]).map(a.size)
+    np.testing.assert_array_equal(np.array(exact(a, b)).ravel(), np.maximum(a, b))
+    assert np.any(np.array(running(a, b)).ravel() != np.maximum(a, b))  # what the exact form removes
+    one = ca.Function("larger", [sa, sb], [larger(sa, sb)])
+    assert float(one(float("nan"), 1.0)) == 1.0 and np.isnan(float(one(1.0, float("nan"))))
+
+    params = random_gmm(12, 3, 4).to_regression()
+    x = rng.normal(size=(3, 4000)) * np.repeat([2.0, 40.0], 2000)  # near the Gaussians and far (at the floor)
+    xs = ca.MX.sym("x", 3, x.shape[1])
+    m = np.array(ca.Function("m", [xs], [shifted_exponents(xs, ca.DM(params.priors), [ca.DM(c) for c in params.mu_x],
+                                                          [ca.DM(w) for w in params.precision_chol])])(x))
+    assert np.all(m.max(axis=0) == 0.0) and m.min() >= EXP_FLOOR
+    assert np.mean(np.any(m == EXP_FLOOR, axis=0)) > 0.1  # the floor is reached, exactly
