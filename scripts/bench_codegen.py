@@ -2,6 +2,7 @@
 
     python scripts/bench_codegen.py [--repeat 101] [--calls 20000] [--fitted] [--instructions]
     python scripts/bench_codegen.py --model a.json b.json     # model files, e.g. with and without a term
+    python scripts/bench_codegen.py --model a.json --baseline /path/to/other/checkout [--rounds 20]
 
 Prints, per model (2-D K=5 L=1 and 3-D K=12 L=1), the median time of one ``PREFIX_velocity``
 call measured inside a C loop (compiled with the Makefile's ``-O2`` and with ``-O3
@@ -81,15 +82,7 @@ def instructions_c(model, tmp: Path, flags: list[str], tag: str, states: np.ndar
     if shutil.which("valgrind") is None:
         return None
     exe, data = _harness(model, tmp, flags, tag, states)
-    counts = []
-    for calls in (1024, 2048):
-        run = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp / tag / 'callgrind.out'}",
-                              str(exe), str(calls), "1", str(data)], capture_output=True, text=True, check=True)
-        found = re.search(r"Collected\s*:\s*(\d+)", run.stderr)
-        if found is None:
-            return None
-        counts.append(int(found.group(1)))
-    return (counts[1] - counts[0]) / 1024
+    return _instructions_of(exe, data, tmp / tag)
 
 
 
@@ -128,7 +121,16 @@ def main() -> None:
                         help="also count machine instructions per velocity call (-O2) under valgrind's callgrind")
     parser.add_argument("--model", nargs="+", type=Path, metavar="FILE",
                         help="time these model files instead (C and the CasADi batch; states in their data box + 20 %%)")
+    parser.add_argument("--baseline", type=Path, metavar="CHECKOUT",
+                        help="with --model: also export each file with the clfgmr of this other checkout (e.g. a "
+                             "`git worktree` of the previous commit) and time both C files alternately")
+    parser.add_argument("--rounds", type=int, default=20, help="with --baseline: alternating rounds (default 20)")
     args = parser.parse_args()
+    if args.baseline is not None:
+        if not args.model:
+            parser.error("--baseline needs --model")
+        compare_checkouts(args.model, args.baseline, args.calls, args.rounds, args.instructions)
+        return
     if args.model:
         time_files(args.model, args.calls, args.repeat, args.instructions)
         return
@@ -215,6 +217,73 @@ def time_files(paths: list[Path], calls: int, repeat: int, instructions: bool = 
                 model.velocity(xb)
                 batch.append((time.perf_counter() - t0) / len(xb))
             print(f"{str(path)[-40:]:40s} {o2:7.1f}ns {o3:11.1f}ns {1e9 * statistics.median(batch):14.1f}ns")
+
+
+EXPORT_WITH = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from clfgmr import load_model
+from clfgmr.codegen import export_c
+export_c(load_model(sys.argv[2]), sys.argv[3], prefix="bench_model", force=True)
+"""
+
+
+def compare_checkouts(paths: list[Path], baseline: Path, calls: int, rounds: int, instructions: bool) -> None:
+    """Each model file exported by this checkout's clfgmr and by ``baseline``'s, both compiled at
+    ``-O2`` with the timing harness and run in alternation (``rounds`` x 7 repeats of ``calls``
+    calls each, the same 1024 states, the order swapped every round), so that both see the same host: the median time of each and
+    the median of the per-round ratios this / baseline."""
+    from clfgmr import load_model
+
+    here = Path(__file__).resolve().parents[1]
+    rng = np.random.default_rng(0)
+    print(f"{rounds} alternating rounds of 7 x {calls} calls; this checkout {here} against {baseline}")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for i, path in enumerate(paths):
+            model = load_model(path)
+            box = model.metadata.get("data_box")
+            lo, hi = ((np.array(box["lo"]), np.array(box["hi"])) if box is not None
+                      else (-model.scaling.position_scale, model.scaling.position_scale))
+            centre, half = (lo + hi) / 2, (hi - lo) / 2 * 1.2
+            states = centre + rng.uniform(-1, 1, (1024, model.n_dims)) * half
+            exes = {}
+            for tag, root in (("baseline", baseline.resolve()), ("this", here)):
+                out = tmp / f"{tag}_{i}"
+                subprocess.run([sys.executable, "-c", EXPORT_WITH, str(root), str(path), str(out)], check=True)
+                np.savetxt(out / "states.txt", states, fmt="%.17g")
+                (out / "harness.c").write_text(HARNESS.replace("PREFIX", "bench_model"))
+                exes[tag] = (compile_c([out / "harness.c", out / "bench_model.c"], out / "harness",
+                                       flags=["-std=c99", "-O2"]), out / "states.txt")
+                if instructions:
+                    count = _instructions_of(exes[tag][0], exes[tag][1], out)
+                    print(f"{str(path)[-40:]:40s} {tag:8s} instructions per call (-O2, callgrind): "
+                          f"{'valgrind not found' if count is None else f'{count:.0f}'}")
+            times: dict[str, list[float]] = {"baseline": [], "this": []}
+            for r in range(rounds):
+                for tag in (("baseline", "this") if r % 2 == 0 else ("this", "baseline")):  # ABBA: no side always first
+                    exe, data = exes[tag]
+                    proc = subprocess.run([str(exe), str(calls), "7", str(data)], capture_output=True, text=True, check=True)
+                    times[tag].append(statistics.median(float(v) for v in proc.stdout.split()))
+            ratio = statistics.median(a / b for a, b in zip(times["this"], times["baseline"]))
+            print(f"{str(path)[-40:]:40s} baseline {statistics.median(times['baseline']):7.1f} ns  "
+                  f"this {statistics.median(times['this']):7.1f} ns  median ratio this/baseline {ratio:.3f}")
+
+
+def _instructions_of(exe: Path, data: Path, out: Path) -> float | None:
+    """:func:`instructions_c` for a built harness ``exe`` and its states file (callgrind's output
+    into the folder ``out``)."""
+    if shutil.which("valgrind") is None:
+        return None
+    counts = []
+    for calls in (1024, 2048):
+        run = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out / 'callgrind.out'}",
+                              str(exe), str(calls), "1", str(data)], capture_output=True, text=True, check=True)
+        found = re.search(r"Collected\s*:\s*(\d+)", run.stderr)
+        if found is None:
+            return None
+        counts.append(int(found.group(1)))
+    return (counts[1] - counts[0]) / 1024
 
 
 def fitted_model(d: int, k: int):
