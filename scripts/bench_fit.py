@@ -26,6 +26,7 @@ generated second harbour).
 Usage::
 
     python scripts/bench_fit.py --case 2d --repeat 5
+    python scripts/bench_fit.py --case 3d --repeat 1 --seeds 0 1 2 3 4   # the speed issue's target, seed by seed
     python scripts/bench_fit.py --case 2d --reference --max-iter 3000
     python scripts/bench_fit.py --case 2d --solver ipopt --hessian exact --repeat 3   # compare configurations
     python scripts/bench_fit.py --case 3d --seed 1 --paper
@@ -57,6 +58,11 @@ from problems.lasa import load_shape, load_shape_with_heading
 #: The lowest J known for ``fit()``'s defaults' problem (any seed, solver or iteration limit: the
 #: same J), and where it comes from: the speed issue's "within 1 % of the best J known".
 BEST_KNOWN = {"2d": (0.009339, "--reference --max-iter 3000, seed 0 of seeds 0-4, 2026-12-21, docs/benchmarks.md")}
+
+#: The speed issue's targets per case, (J at most, wall at most [s]): 3-D "≤ 30 s with the paper's
+#: J" (0.0270), 2-D "≤ 1 s to the best J" (within 1 % of BEST_KNOWN's); a run meets its case's
+#: target when its final J and its wall time are both within them (``--seeds`` prints which do).
+TARGETS = {"3d": (0.0270, 30.0), "2d": (1.01 * BEST_KNOWN["2d"][0], 1.0)}
 
 CASES = {
     "2d": dict(loader=lambda: load_shape("Angle", [0, 1, 2]), n_gaussians=5, n_asym=1),
@@ -171,6 +177,9 @@ def main() -> None:
                     help="the paper's fit (FitOptions.paper(): Ipopt on every sample, rho0 0.1, no gain on the data, no "
                          "rest constraint, no control step) instead of the library's defaults; --solver etc. still apply on top")
     ap.add_argument("--seed", type=int, default=0, help="FitOptions.random_state (default 0)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                    help="several random_state values in turn, --repeat runs each, and a table of each seed's "
+                         "median wall, J and whether it meets the speed issue's target (TARGETS)")
     ap.add_argument("--max-iter", type=int, default=None)
     ap.add_argument("--stall-tol", type=float, default=None)
     ap.add_argument("--no-prefit", action="store_true")
@@ -186,11 +195,30 @@ def main() -> None:
                     help="with --baseline: the cases to compare (default: --case)")
     args = ap.parse_args()
     if args.baseline is not None:
-        compare(args.baseline, args.cases or [args.case], args.repeat, args.seed)
+        for seed in args.seeds or [args.seed]:
+            compare(args.baseline, args.cases or [args.case], args.repeat, seed)
         return
 
+    if args.seeds:
+        rows = [(seed, *measure(ap, args, seed)) for seed in args.seeds]
+        target = TARGETS.get(args.case)
+        print("\n| seed | median wall [s] | iterations | final J | meets the target " +
+              (f"(J <= {target[0]:.6g} in <= {target[1]:g} s) |" if target else "|"))
+        print("| --- | --- | --- | --- | --- |")
+        for seed, wall, iterations, j in rows:
+            met = "" if target is None else ("yes" if j <= target[0] and wall <= target[1] else "no")
+            print(f"| {seed} | {wall:.2f} | {iterations} | {j:.6f} | {met} |")
+        if target is not None:
+            print(f"target met on {sum(j <= target[0] and w <= target[1] for _, w, _, j in rows)} of {len(rows)} seeds")
+        return
+    measure(ap, args, args.seed)
+
+
+def measure(ap: argparse.ArgumentParser, args: argparse.Namespace, seed: int) -> tuple[float, float, float]:
+    """The runs of ``args`` (one case) with ``random_state = seed``, printed as before ``--seeds``
+    existed; returns the median wall [s], iterations and final J."""
     spec = CASES[args.case]
-    kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], random_state=args.seed, hessian=args.hessian)
+    kw = dict(n_gaussians=spec["n_gaussians"], n_asym=spec["n_asym"], random_state=seed, hessian=args.hessian)
     if args.paper:
         kw.update(PAPER)
     if args.subsample is not None:
@@ -247,6 +275,7 @@ def main() -> None:
             t = time_to(tr, "joint", (1 + q) * best)
             marks.append(f"{q:.1%}: {'never' if t is None else f'{t:.2f}s'}")
         print("reference trace, time to within " + ", ".join(marks))
+    return statistics.median(walls), statistics.median(r["iterations"] for r in runs), statistics.median(r["J"] for r in runs)
 
 
 if __name__ == "__main__":
