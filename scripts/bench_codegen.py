@@ -185,25 +185,32 @@ def main() -> None:
                   f" {1e9 * statistics.median(batch):14.1f}ns {numpy_text}")
 
 
+def _model_files(paths: list[Path], rng: np.random.Generator):
+    """For each model file: its index, path, model, the centre and half-widths of its data box
+    enlarged by 20 % (its internal scale's box when the file has none) and 1024 states drawn
+    uniformly in that box, the timed states."""
+    from clfgmr import load_model
+
+    for i, path in enumerate(paths):
+        model = load_model(path)
+        box = model.metadata.get("data_box")
+        if box is not None:
+            lo, hi = np.array(box["lo"]), np.array(box["hi"])
+        else:
+            lo, hi = -model.scaling.position_scale, model.scaling.position_scale
+        centre, half = (lo + hi) / 2, (hi - lo) / 2 * 1.2
+        yield i, path, model, (centre, half), centre + rng.uniform(-1, 1, (1024, model.n_dims)) * half
+
+
 def time_files(paths: list[Path], calls: int, repeat: int, instructions: bool = False) -> None:
     """C -O2, C -O3 native and the CasADi batch per point for model files (whatever terms they
     have: the field is the file's, so no independent numpy twin here)."""
-    from clfgmr import load_model
-
-    rng = np.random.default_rng(0)
     print(f"median of {repeat} repeats; C: {calls} calls per repeat cycling over 1024 states in the data box + 20 %")
     print(f"{'model':40s} {'C -O2':>9s} {'C -O3 native':>13s} {'CasADi batch/pt':>16s}")
+    rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        for i, path in enumerate(paths):
-            model = load_model(path)
-            box = model.metadata.get("data_box")
-            if box is not None:
-                lo, hi = np.array(box["lo"]), np.array(box["hi"])
-            else:
-                lo, hi = -model.scaling.position_scale, model.scaling.position_scale
-            centre, half = (lo + hi) / 2, (hi - lo) / 2 * 1.2
-            states = centre + rng.uniform(-1, 1, (1024, model.n_dims)) * half
+        for i, path, model, (centre, half), states in _model_files(paths, rng):
             o2 = time_c(model, tmp, ["-std=c99", "-O2"], calls, repeat, f"o2_{i}", states)
             o3 = time_c(model, tmp, ["-std=c99", "-O3", "-march=native"], calls, repeat, f"o3_{i}", states)
             if instructions:
@@ -231,22 +238,13 @@ export_c(load_model(sys.argv[2]), sys.argv[3], prefix="bench_model", force=True)
 def compare_checkouts(paths: list[Path], baseline: Path, calls: int, rounds: int, instructions: bool) -> None:
     """Each model file exported by this checkout's clfgmr and by ``baseline``'s, both compiled at
     ``-O2`` with the timing harness and run in alternation (``rounds`` x 7 repeats of ``calls``
-    calls each, the same 1024 states, the order swapped every round), so that both see the same host: the median time of each and
-    the median of the per-round ratios this / baseline."""
-    from clfgmr import load_model
-
+    calls each, the same 1024 states, the order swapped every round), so that both see the same
+    host: the median time of each and the median of the per-round ratios this / baseline."""
     here = Path(__file__).resolve().parents[1]
-    rng = np.random.default_rng(0)
     print(f"{rounds} alternating rounds of 7 x {calls} calls; this checkout {here} against {baseline}")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        for i, path in enumerate(paths):
-            model = load_model(path)
-            box = model.metadata.get("data_box")
-            lo, hi = ((np.array(box["lo"]), np.array(box["hi"])) if box is not None
-                      else (-model.scaling.position_scale, model.scaling.position_scale))
-            centre, half = (lo + hi) / 2, (hi - lo) / 2 * 1.2
-            states = centre + rng.uniform(-1, 1, (1024, model.n_dims)) * half
+        for i, path, _, _, states in _model_files(paths, np.random.default_rng(0)):
             exes = {}
             for tag, root in (("baseline", baseline.resolve()), ("this", here)):
                 out = tmp / f"{tag}_{i}"
