@@ -40,7 +40,9 @@ def maximum(a: Sym, b: Sym) -> Sym:
 def larger(a: Sym, b: Sym) -> Sym:
     """``max(a, b)`` exactly: ``a`` where ``a > b``, else ``b`` (so ``b`` where either is NaN,
     the C expression ``a > b ? a : b``). CasADi writes it inline as a comparison, two selects
-    and an exact addition of 0 (which turns a chosen -0.0 into +0.0).
+    and an exact addition of 0, which turns a chosen -0.0 into +0.0: the one difference from the
+    C expression, the sign of a zero (a floored exponent of -0.0 at a Gaussian's centre; its
+    ``exp`` is 1 either way).
 
     Used for the log-sum-exps' shifts and floors (:mod:`clfgmr.gmr`): being exact, a maximum over
     many values does not depend on the order in which they are taken, so the exported C takes it
