@@ -129,6 +129,8 @@ def main() -> None:
     if args.baseline is not None:
         if not args.model:
             parser.error("--baseline needs --model")
+        if not (args.baseline / "clfgmr" / "__init__.py").is_file():
+            parser.error(f"--baseline {args.baseline}: not a checkout of clfgmr (no clfgmr/__init__.py there)")
         compare_checkouts(args.model, args.baseline, args.calls, args.rounds, args.instructions)
         return
     if args.model:
@@ -228,9 +230,13 @@ def time_files(paths: list[Path], calls: int, repeat: int, instructions: bool = 
 
 EXPORT_WITH = """
 import sys
+from pathlib import Path
 sys.path.insert(0, sys.argv[1])
+import clfgmr
 from clfgmr import load_model
 from clfgmr.codegen import export_c
+if not Path(clfgmr.__file__).resolve().is_relative_to(Path(sys.argv[1]).resolve()):
+    sys.exit(f"{sys.argv[1]}: imported clfgmr from {clfgmr.__file__}, not from this checkout")
 export_c(load_model(sys.argv[2]), sys.argv[3], prefix="bench_model", force=True)
 """
 

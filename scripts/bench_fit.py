@@ -201,7 +201,8 @@ def main() -> None:
 
     if args.seeds:
         rows = [(seed, *measure(ap, args, seed)) for seed in args.seeds]
-        target = TARGETS.get(args.case)
+        # the targets are of fit()'s defaults' objective: another objective's J is not comparable
+        target = TARGETS.get(args.case) if _defaults_objective(args) else None
         print("\n| seed | median wall [s] | iterations | final J | meets the target " +
               (f"(J <= {target[0]:.6g} in <= {target[1]:g} s) |" if target else "|"))
         print("| --- | --- | --- | --- | --- |")
@@ -212,6 +213,12 @@ def main() -> None:
             print(f"target met on {sum(j <= target[0] and w <= target[1] for _, w, _, j in rows)} of {len(rows)} seeds")
         return
     measure(ap, args, args.seed)
+
+
+def _defaults_objective(args: argparse.Namespace) -> bool:
+    """Whether the runs fit ``fit()``'s defaults' objective (no ``--paper``, ``--set`` or balanced
+    weights), the one ``BEST_KNOWN`` and ``TARGETS`` are of."""
+    return not (args.paper or args.set or args.axis_weights != "uniform")
 
 
 def measure(ap: argparse.ArgumentParser, args: argparse.Namespace, seed: int) -> tuple[float, float, float]:
@@ -260,8 +267,7 @@ def measure(ap: argparse.ArgumentParser, args: argparse.Namespace, seed: int) ->
     print(f"MEDIAN wall {statistics.median(walls):.2f}s  iterations {statistics.median(r['iterations'] for r in runs)}  "
           f"final J {statistics.median(r['J'] for r in runs):.6f}  best J used {best:.6f}  "
           f"time-to-1% {statistics.median([t for t in t1s if t is not None]) if any(t is not None for t in t1s) else 'never'}")
-    same_problem = not (args.paper or args.set or args.axis_weights != "uniform")  # the objective of fit()'s defaults
-    if args.case in BEST_KNOWN and same_problem and args.best is None:
+    if args.case in BEST_KNOWN and _defaults_objective(args) and args.best is None:
         known, source = BEST_KNOWN[args.case]
         t_known = [time_to(r["trace"], "joint", 1.01 * known) for r in runs]
         reached = [t for t in t_known if t is not None]
